@@ -13,7 +13,6 @@ export PYOPENGL_PLATFORM ?= osmesa
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --upgrade pip
 
 $(STAMP): $(PY) pyproject.toml constraints.txt
 	$(PY) -m pip install $(TORCH_SPEC)
