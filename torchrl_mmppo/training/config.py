@@ -1,0 +1,597 @@
+"""Typed configuration of the two-stage DAgger-MMPPO recipe: one dataclass per component, plus presets.
+
+A :class:`TrainConfig` holds the run settings (:class:`RunConfig`), the network (:class:`NetworkConfig`)
+and one :class:`StageConfig` per stage; a stage holds the environment, PPO, teacher (DAgger), AMP,
+RND and symmetry settings. Every field is documented where it is declared.
+
+Overrides are dotted keys, from the command line (``--set stage2.ppo.lr=3e-4``) or from a YAML file
+with the same nesting. A key that starts with a stage field (``ppo.lr``, ``env.num_envs``,
+``iterations``) applies to BOTH stages: ``--set ppo.lr=3e-4`` is ``stage1.ppo.lr`` and
+``stage2.ppo.lr``. Values are converted to the field's declared type; an unknown key or an invalid
+value raises :class:`ConfigError` naming the key and the value.
+
+Example:
+    >>> cfg = make_config("smoke", overrides=["ppo.lr=3e-4", "run.seed=3"])
+    >>> cfg.stage1.ppo.lr, cfg.stage2.ppo.lr, cfg.run.seed
+    (0.0003, 0.0003, 3)
+    >>> try:
+    ...     make_config("smoke", overrides=["ppo.clip_epsilon=1.5"])
+    ... except ConfigError as err:
+    ...     print(err)
+    stage1.ppo.clip_epsilon=1.5: must be in (0, 1)
+"""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+
+__all__ = [
+    "ConfigError",
+    "EnvConfig",
+    "NetworkConfig",
+    "PPOConfig",
+    "TeacherConfig",
+    "AMPConfig",
+    "RNDConfig",
+    "SymmetryConfig",
+    "RunConfig",
+    "StageConfig",
+    "TrainConfig",
+    "PRESETS",
+    "make_config",
+    "apply_overrides",
+    "config_to_dict",
+    "config_from_dict",
+    "save_config",
+    "load_config",
+]
+
+
+class ConfigError(ValueError):
+    """An invalid configuration key or value; the message names the dotted key and the value."""
+
+
+def _check(ok: bool, path: str, value: Any, what: str) -> None:
+    if not ok:
+        raise ConfigError(f"{path}={value!r}: {what}")
+
+
+@dataclass
+class EnvConfig:
+    """Settings of :class:`~torchrl_mmppo.envs.HumanoidMimicEnv` (``fixed_base`` is set by the stage)."""
+
+    num_envs: int = 32
+    """Humanoids simulated in one batched env (per process)."""
+    clips: Optional[list[str]] = None
+    """Clip ids of the bundled CMU library to imitate; ``None`` = every bundled walking clip."""
+    ref_steps: int = 5
+    """Future reference frames K in the reference observation."""
+    history: int = 1
+    """Observation history length H (1 = no history)."""
+    no_ref_fraction: float = 0.0
+    """Fraction of episodes without a reference (``ref_mask`` False)."""
+    termination_error_threshold: float = 0.3
+    """Episode terminates when the comic tracking error exceeds this (dm_control: 0.3)."""
+    max_episode_steps: Optional[int] = None
+    """Optional cap on episode length in control steps (truncation); ``None``: clip end only."""
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    """Further keyword arguments passed verbatim to the env (reward weights, ...)."""
+
+    def validate(self, path: str) -> None:
+        _check(self.num_envs >= 1, f"{path}.num_envs", self.num_envs, "must be >= 1")
+        _check(self.ref_steps >= 1, f"{path}.ref_steps", self.ref_steps, "must be >= 1")
+        _check(self.history >= 1, f"{path}.history", self.history, "must be >= 1")
+        _check(0.0 <= self.no_ref_fraction <= 1.0, f"{path}.no_ref_fraction", self.no_ref_fraction, "must be in [0, 1]")
+        _check(self.termination_error_threshold > 0, f"{path}.termination_error_threshold",
+               self.termination_error_threshold, "must be > 0")
+        _check(self.max_episode_steps is None or self.max_episode_steps >= 1, f"{path}.max_episode_steps",
+               self.max_episode_steps, "must be >= 1 or None")
+
+
+@dataclass
+class NetworkConfig:
+    """Actor-critic networks (shared by both stages: stage 2 starts from the stage-1 weights)."""
+
+    backbone: str = "mlp"
+    """``"mlp"`` (fast on CPU) or ``"transformer"`` (the paper's multi-modal transformer)."""
+    actor_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments of ``make_actor`` (hidden sizes, d_model, layers, ...)."""
+    critic_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments of ``make_critic``."""
+
+    def validate(self, path: str) -> None:
+        _check(self.backbone in ("mlp", "transformer"), f"{path}.backbone", self.backbone,
+               "must be one of ['mlp', 'transformer']")
+
+
+@dataclass
+class PPOConfig:
+    """PPO (``MMPPOLoss``), GAE, mini-batching, optimiser and learning-rate schedule."""
+
+    steps_per_env: int = 32
+    """Control steps collected per env per iteration (frames per batch = num_envs * steps_per_env)."""
+    num_epochs: int = 5
+    """Passes over each batch."""
+    num_minibatches: int = 4
+    """Mini-batches per epoch."""
+    gamma: float = 0.95
+    """Discount."""
+    lmbda: float = 0.95
+    """GAE lambda."""
+    clip_epsilon: float = 0.2
+    """PPO ratio clip (and value clip)."""
+    clip_value: bool = True
+    """Clip the value loss around the old value."""
+    entropy_coeff: float = 0.0
+    """Entropy bonus weight."""
+    critic_coeff: float = 1.0
+    """Value loss weight."""
+    normalize_advantage: bool = True
+    """Normalise advantages over the whole batch after GAE (per-mini-batch normalisation is off)."""
+    lr: float = 1e-3
+    """Initial learning rate of the actor-critic optimiser (Adam)."""
+    schedule: str = "adaptive"
+    """``"fixed"``, ``"adaptive"`` (KL rule), ``"linear"`` or ``"cosine"`` (over the stage's iterations)."""
+    desired_kl: float = 0.01
+    """Target KL of the adaptive schedule."""
+    min_lr: float = 1e-4
+    """Floor of the adaptive schedule (and end value of linear/cosine)."""
+    max_lr: float = 1e-2
+    """Cap of the adaptive schedule."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm clip of the actor-critic update."""
+
+    def validate(self, path: str) -> None:
+        for name in ("steps_per_env", "num_epochs", "num_minibatches"):
+            _check(getattr(self, name) >= 1, f"{path}.{name}", getattr(self, name), "must be >= 1")
+        _check(0.0 < self.gamma <= 1.0, f"{path}.gamma", self.gamma, "must be in (0, 1]")
+        _check(0.0 <= self.lmbda <= 1.0, f"{path}.lmbda", self.lmbda, "must be in [0, 1]")
+        _check(0.0 < self.clip_epsilon < 1.0, f"{path}.clip_epsilon", self.clip_epsilon, "must be in (0, 1)")
+        _check(self.entropy_coeff >= 0, f"{path}.entropy_coeff", self.entropy_coeff, "must be >= 0")
+        _check(self.critic_coeff >= 0, f"{path}.critic_coeff", self.critic_coeff, "must be >= 0")
+        _check(self.lr > 0, f"{path}.lr", self.lr, "must be > 0")
+        _check(self.schedule in ("fixed", "adaptive", "linear", "cosine"), f"{path}.schedule", self.schedule,
+               "must be one of ['fixed', 'adaptive', 'linear', 'cosine']")
+        _check(self.desired_kl > 0, f"{path}.desired_kl", self.desired_kl, "must be > 0")
+        _check(0 < self.min_lr <= self.max_lr, f"{path}.min_lr", self.min_lr, f"must be in (0, max_lr={self.max_lr}]")
+        if self.schedule == "adaptive":
+            _check(self.min_lr <= self.lr <= self.max_lr, f"{path}.lr", self.lr,
+                   f"must be in [min_lr={self.min_lr}, max_lr={self.max_lr}] for the adaptive schedule")
+        _check(self.max_grad_norm > 0, f"{path}.max_grad_norm", self.max_grad_norm, "must be > 0")
+
+
+@dataclass
+class TeacherConfig:
+    """The DAgger teacher of stage 2 (spec sections 3-5); ``enabled=False`` is plain PPO (stage 1)."""
+
+    enabled: bool = False
+    """Train with the LoRA DAgger network (needs a stage-1 actor)."""
+    teacher_coef: float = 0.9
+    """Initial rho: the DAgger target is ``rho * mu_D + (1 - rho) * mu_S``."""
+    teacher_coef_range: tuple[float, float] = (0.1, 0.9)
+    """(rho_min, rho_max) of the linear anneal."""
+    teacher_coef_decay: float = 0.98
+    """Anneal factor d: every interval, ``rho -= (1 - d) * (rho_max - rho_min)``."""
+    teacher_coef_interval: int = 1
+    """Iterations between rho anneal steps."""
+    teacher_loss_coef: float = 1.0
+    """Initial lambda_I, the weight of the imitation loss."""
+    teacher_loss_coef_range: tuple[float, float] = (0.05, 1.0)
+    """(lambda_min, lambda_max)."""
+    teacher_loss_coef_decay: float = 0.98
+    """Multiplicative decay of lambda_I per interval."""
+    teacher_loss_coef_interval: int = 1
+    """Iterations between lambda_I decay steps."""
+    teacher_coef_mode: str = "kl"
+    """Imitation loss: ``kl``, ``original_kl``, ``norm``, ``mse`` or ``huber``."""
+    teacher_supervising_intervals: int = 0
+    """No imitation term for iterations k < this."""
+    teacher_updating_intervals: int = 0
+    """No DAgger update for iterations k < this."""
+    teacher_apply_interval: int = 5
+    """Imitation applies on iterations with (k + 1) % this == 0."""
+    teacher_update_interval: int = 1
+    """DAgger update on iterations with (k + 1) % this == 0."""
+    teacher_lr: float = 5e-4
+    """AdamW learning rate of the LoRA parameters."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm clip of the DAgger update."""
+    lora_r: int = 8
+    """LoRA rank."""
+    lora_alpha: float = 16.0
+    """LoRA alpha (scaling alpha / r)."""
+    lora_dropout: float = 0.0
+    """LoRA dropout (0 keeps rollouts and updates on the same function)."""
+
+    def validate(self, path: str) -> None:
+        lo, hi = self.teacher_coef_range
+        _check(0.0 <= lo <= hi <= 1.0, f"{path}.teacher_coef_range", self.teacher_coef_range,
+               "must satisfy 0 <= min <= max <= 1")
+        _check(lo <= self.teacher_coef <= hi, f"{path}.teacher_coef", self.teacher_coef,
+               f"must be in teacher_coef_range {self.teacher_coef_range}")
+        lo, hi = self.teacher_loss_coef_range
+        _check(0.0 <= lo <= hi, f"{path}.teacher_loss_coef_range", self.teacher_loss_coef_range,
+               "must satisfy 0 <= min <= max")
+        _check(lo <= self.teacher_loss_coef <= hi, f"{path}.teacher_loss_coef", self.teacher_loss_coef,
+               f"must be in teacher_loss_coef_range {self.teacher_loss_coef_range}")
+        for name in ("teacher_coef_decay", "teacher_loss_coef_decay"):
+            _check(0.0 < getattr(self, name) <= 1.0, f"{path}.{name}", getattr(self, name), "must be in (0, 1]")
+        modes = ["kl", "original_kl", "norm", "mse", "huber"]
+        _check(self.teacher_coef_mode in modes, f"{path}.teacher_coef_mode", self.teacher_coef_mode,
+               f"must be one of {modes}")
+        for name in ("teacher_coef_interval", "teacher_loss_coef_interval", "teacher_apply_interval",
+                     "teacher_update_interval", "lora_r"):
+            _check(getattr(self, name) >= 1, f"{path}.{name}", getattr(self, name), "must be >= 1")
+        for name in ("teacher_supervising_intervals", "teacher_updating_intervals"):
+            _check(getattr(self, name) >= 0, f"{path}.{name}", getattr(self, name), "must be >= 0")
+        _check(self.teacher_lr > 0, f"{path}.teacher_lr", self.teacher_lr, "must be > 0")
+        _check(self.max_grad_norm > 0, f"{path}.max_grad_norm", self.max_grad_norm, "must be > 0")
+        _check(0.0 <= self.lora_dropout < 1.0, f"{path}.lora_dropout", self.lora_dropout, "must be in [0, 1)")
+
+
+@dataclass
+class AMPConfig:
+    """Adversarial motion prior (spec section 6): a discriminator and a style reward mixed before GAE."""
+
+    enabled: bool = False
+    """Add the AMP style reward."""
+    loss_type: str = "lsgan"
+    """``"lsgan"`` or ``"bce"``."""
+    gradient_penalty_coeff: Optional[float] = None
+    """Weight of the expert gradient penalty; ``None``: 10 for lsgan, 5 for bce."""
+    style_weight: float = 0.5
+    """``mix="lerp"``: ``r = (1 - w) r_task + w r_style``."""
+    reward_scale: float = 1.0
+    """``mix="add"``: ``r = r_task + scale * r_style``."""
+    mix: str = "lerp"
+    """How the style reward enters the reward: ``"lerp"`` or ``"add"``."""
+    lr: float = 1e-3
+    """Adam learning rate of the discriminator."""
+    update_interval: int = 1
+    """Train the discriminator every this many iterations."""
+    pretrain_steps: int = 0
+    """Always train the discriminator for iterations k < this."""
+    num_minibatches: int = 4
+    """Discriminator mini-batches per update."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Discriminator MLP hidden sizes."""
+
+    def validate(self, path: str) -> None:
+        _check(self.loss_type in ("lsgan", "bce"), f"{path}.loss_type", self.loss_type, "must be one of ['lsgan', 'bce']")
+        _check(self.gradient_penalty_coeff is None or self.gradient_penalty_coeff >= 0,
+               f"{path}.gradient_penalty_coeff", self.gradient_penalty_coeff, "must be >= 0 or None")
+        _check(0.0 <= self.style_weight <= 1.0, f"{path}.style_weight", self.style_weight, "must be in [0, 1]")
+        _check(self.mix in ("lerp", "add"), f"{path}.mix", self.mix, "must be one of ['lerp', 'add']")
+        _check(self.lr > 0, f"{path}.lr", self.lr, "must be > 0")
+        for name in ("update_interval", "num_minibatches"):
+            _check(getattr(self, name) >= 1, f"{path}.{name}", getattr(self, name), "must be >= 1")
+        _check(self.pretrain_steps >= 0, f"{path}.pretrain_steps", self.pretrain_steps, "must be >= 0")
+
+
+@dataclass
+class RNDConfig:
+    """Random network distillation (spec section 7): an intrinsic reward added before GAE."""
+
+    enabled: bool = False
+    """Add the RND intrinsic reward."""
+    weight: float = 0.5
+    """Initial weight of the intrinsic reward."""
+    weight_schedule: str = "constant"
+    """``"constant"``, ``"step"`` or ``"linear"`` (over env steps)."""
+    final_weight: float = 0.0
+    """Weight reached by the step/linear schedules."""
+    schedule_steps: int = 100_000
+    """Env steps at which the step schedule switches / the linear schedule ends."""
+    lr: float = 1e-3
+    """Adam learning rate of the predictor."""
+
+    def validate(self, path: str) -> None:
+        _check(self.weight >= 0, f"{path}.weight", self.weight, "must be >= 0")
+        _check(self.weight_schedule in ("constant", "step", "linear"), f"{path}.weight_schedule",
+               self.weight_schedule, "must be one of ['constant', 'step', 'linear']")
+        _check(self.schedule_steps >= 1, f"{path}.schedule_steps", self.schedule_steps, "must be >= 1")
+        _check(self.lr > 0, f"{path}.lr", self.lr, "must be > 0")
+
+
+@dataclass
+class SymmetryConfig:
+    """Left/right symmetry (spec section 8)."""
+
+    augment: bool = False
+    """Double every mini-batch with its mirrored copy (``SymmetryAugment``)."""
+    mirror_loss_coeff: float = 0.0
+    """Weight of the equivariance mirror loss in ``MMPPOLoss`` (0 = off)."""
+
+    def validate(self, path: str) -> None:
+        _check(self.mirror_loss_coeff >= 0, f"{path}.mirror_loss_coeff", self.mirror_loss_coeff, "must be >= 0")
+
+
+@dataclass
+class RunConfig:
+    """Run-level settings: seeding, precision, checkpoints, reporting."""
+
+    seed: int = 0
+    """Base seed; rank r of a multi-process run uses seed + 1000 * r for its env and sampling."""
+    precision: str = "fp32"
+    """``"fp32"`` or ``"bf16"`` (autocast on forward passes; losses and AMP gradient penalty in fp32)."""
+    device: str = "cpu"
+    """``"cpu"``, ``"cuda"`` or ``"auto"``."""
+    num_threads: Optional[int] = None
+    """torch intra-op threads (``None``: torch's default)."""
+    checkpoint_interval: int = 10
+    """Iterations between checkpoints (the last iteration is always saved). Also an episode boundary:
+    the collector restarts its episodes after every checkpoint, so a resumed run continues exactly."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept per stage (older ones are deleted)."""
+    eval_episodes: int = 2
+    """Evaluation episodes per clip at the end of each stage (deterministic actions)."""
+    eval_max_steps: int = 300
+    """Cap on the length of an evaluation episode (control steps)."""
+    render: bool = True
+    """Render a film strip of agent vs reference at the end (skipped with a note if no GL)."""
+    progress: bool = True
+    """Show a tqdm progress bar (rank 0)."""
+
+    def validate(self, path: str) -> None:
+        _check(self.precision in ("fp32", "bf16"), f"{path}.precision", self.precision, "must be one of ['fp32', 'bf16']")
+        _check(self.device in ("cpu", "cuda", "auto"), f"{path}.device", self.device, "must be one of ['cpu', 'cuda', 'auto']")
+        _check(self.num_threads is None or self.num_threads >= 1, f"{path}.num_threads", self.num_threads, "must be >= 1 or None")
+        _check(self.checkpoint_interval >= 1, f"{path}.checkpoint_interval", self.checkpoint_interval, "must be >= 1")
+        _check(self.keep_checkpoints >= 1, f"{path}.keep_checkpoints", self.keep_checkpoints, "must be >= 1")
+        _check(self.eval_episodes >= 0, f"{path}.eval_episodes", self.eval_episodes, "must be >= 0")
+        _check(self.eval_max_steps >= 1, f"{path}.eval_max_steps", self.eval_max_steps, "must be >= 1")
+
+
+@dataclass
+class StageConfig:
+    """One training stage: its length and every component's settings."""
+
+    iterations: int = 100
+    """Learning iterations (collect + update) of this stage."""
+    fixed_base: bool = False
+    """Stage 1 holds the root fixed in the air with state substitution; stage 2 is full physics."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    amp: AMPConfig = field(default_factory=AMPConfig)
+    rnd: RNDConfig = field(default_factory=RNDConfig)
+    symmetry: SymmetryConfig = field(default_factory=SymmetryConfig)
+
+    def validate(self, path: str) -> None:
+        _check(self.iterations >= 1, f"{path}.iterations", self.iterations, "must be >= 1")
+        for name in ("env", "ppo", "teacher", "amp", "rnd", "symmetry"):
+            getattr(self, name).validate(f"{path}.{name}")
+        frames = self.env.num_envs * self.ppo.steps_per_env
+        _check(frames >= self.ppo.num_minibatches, f"{path}.ppo.num_minibatches", self.ppo.num_minibatches,
+               f"must be <= frames per batch ({frames} = env.num_envs * ppo.steps_per_env)")
+
+
+@dataclass
+class TrainConfig:
+    """The whole recipe: run settings, networks, stage 1 (fixed base, PPO) and stage 2 (DAgger-MMPPO)."""
+
+    preset: str = "quickstart"
+    """Name of the preset this config started from (informational)."""
+    run: RunConfig = field(default_factory=RunConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    stage1: StageConfig = field(default_factory=lambda: StageConfig(fixed_base=True))
+    stage2: StageConfig = field(default_factory=lambda: StageConfig(teacher=TeacherConfig(enabled=True)))
+
+    def validate(self) -> "TrainConfig":
+        self.run.validate("run")
+        self.network.validate("network")
+        self.stage1.validate("stage1")
+        self.stage2.validate("stage2")
+        return self
+
+    def stage(self, index: int) -> StageConfig:
+        if index not in (1, 2):
+            raise ConfigError(f"stage={index!r}: must be 1 or 2")
+        return self.stage1 if index == 1 else self.stage2
+
+
+def _quickstart() -> TrainConfig:
+    """Both stages on the bundled walking clips in ~10-15 min on 2 CPU cores (MLP backbone)."""
+    cfg = TrainConfig(preset="quickstart")
+    cfg.stage1.iterations = 60
+    cfg.stage2.iterations = 60
+    for stage in (cfg.stage1, cfg.stage2):
+        stage.env.num_envs = 64
+        stage.ppo.steps_per_env = 32
+    return cfg
+
+
+def _smoke() -> TrainConfig:
+    """Both stages end to end in well under a minute: tiny batches, a few iterations."""
+    cfg = TrainConfig(preset="smoke")
+    cfg.run.checkpoint_interval = 2
+    cfg.run.eval_episodes = 1
+    cfg.run.eval_max_steps = 30
+    cfg.network.actor_kwargs = {}
+    for stage in (cfg.stage1, cfg.stage2):
+        stage.iterations = 3
+        stage.env.num_envs = 8
+        stage.ppo.steps_per_env = 16
+        stage.ppo.num_epochs = 2
+        stage.ppo.num_minibatches = 2
+    cfg.stage2.teacher.teacher_apply_interval = 1
+    return cfg
+
+
+PRESETS = {"quickstart": _quickstart, "smoke": _smoke}
+
+
+def _is_config(obj: Any) -> bool:
+    return dataclasses.is_dataclass(obj) and not isinstance(obj, type)
+
+
+def config_to_dict(cfg: Any) -> dict:
+    """A plain, YAML-friendly dict (tuples become lists)."""
+
+    def plain(v):
+        if _is_config(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return plain(cfg)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v and not key.endswith("kwargs"):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _coerce(value: Any, tp: Any, path: str) -> Any:
+    """Convert ``value`` (possibly a string from the CLI) to the annotated type ``tp``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null", "~")):
+            if type(None) in args:
+                return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], path)
+    if isinstance(value, str) and tp is not str:
+        parsed = yaml.safe_load(value) if value.strip() else value
+        if tp is float and isinstance(parsed, str):
+            try:
+                parsed = float(parsed)
+            except ValueError:
+                pass
+        value = parsed
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{path}={value!r}: expected a boolean (true/false)")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
+            raise ConfigError(f"{path}={value!r}: expected an integer")
+        return int(value)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path}={value!r}: expected a number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}={value!r}: expected a string")
+        return value
+    if origin in (list, tuple):
+        if isinstance(value, (str, int, float)):
+            value = [value]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path}={value!r}: expected a list")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise ConfigError(f"{path}={value!r}: expected {len(args)} values")
+            return tuple(_coerce(v, a, path) for v, a in zip(value, args))
+        elem = args[0] if args else Any
+        items = [v if elem is Any else _coerce(v, elem, path) for v in value]
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}={value!r}: expected a mapping")
+        return dict(value)
+    return value
+
+
+def _set_dotted(cfg: TrainConfig, key: str, value: Any) -> None:
+    parts = key.split(".")
+    obj: Any = cfg
+    for i, part in enumerate(parts):
+        if not _is_config(obj):
+            raise ConfigError(f"{key}: {'.'.join(parts[:i])} is not a section")
+        names = {f.name for f in dataclasses.fields(obj)}
+        if part not in names:
+            where = ".".join(parts[:i]) or "the top level"
+            raise ConfigError(f"{key}: unknown key {part!r} in {where}; valid keys: {sorted(names)}")
+        if i == len(parts) - 1:
+            hints = typing.get_type_hints(type(obj))
+            if _is_config(getattr(obj, part)):
+                if not isinstance(value, dict):
+                    raise ConfigError(f"{key}={value!r}: is a section; set one of its keys instead")
+                for sub, v in _flatten(value).items():
+                    _set_dotted(cfg, f"{key}.{sub}", v)
+                return
+            setattr(obj, part, _coerce(value, hints[part], key))
+        else:
+            obj = getattr(obj, part)
+
+
+_STAGE_FIELDS = {f.name for f in dataclasses.fields(StageConfig)}
+
+
+def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any] | list[str]) -> TrainConfig:
+    """Apply dotted overrides (a mapping, or ``"key=value"`` strings) in place and validate.
+
+    A key whose first part is a stage field (``ppo``, ``env``, ``iterations``, ...) applies to both stages.
+    """
+    if isinstance(overrides, (list, tuple)):
+        pairs = {}
+        for item in overrides:
+            if "=" not in item:
+                raise ConfigError(f"override {item!r}: expected key=value (e.g. ppo.lr=3e-4)")
+            k, v = item.split("=", 1)
+            pairs[k.strip()] = v.strip()
+        overrides = pairs
+    for key, value in _flatten(dict(overrides)).items():
+        if key.split(".")[0] in _STAGE_FIELDS:
+            _set_dotted(cfg, f"stage1.{key}", value)
+            _set_dotted(cfg, f"stage2.{key}", value)
+        else:
+            _set_dotted(cfg, key, value)
+    return cfg.validate()
+
+
+def make_config(preset: str = "quickstart", *, yaml_path: str | Path | None = None,
+                overrides: dict[str, Any] | list[str] | None = None) -> TrainConfig:
+    """Build a validated config: preset, then the YAML file, then the dotted overrides."""
+    if preset not in PRESETS:
+        raise ConfigError(f"preset={preset!r}: must be one of {sorted(PRESETS)}")
+    cfg = PRESETS[preset]()
+    if yaml_path is not None:
+        apply_overrides(cfg, _read_yaml(yaml_path))
+    if overrides:
+        apply_overrides(cfg, overrides)
+    return cfg.validate()
+
+
+def _read_yaml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {str(path)!r}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def config_from_dict(data: dict) -> TrainConfig:
+    """Inverse of :func:`config_to_dict` (validated)."""
+    preset = data.get("preset", "quickstart")
+    cfg = PRESETS[preset]() if preset in PRESETS else TrainConfig()
+    return apply_overrides(cfg, {k: v for k, v in data.items()})
+
+
+def save_config(cfg: TrainConfig, path: str | Path) -> None:
+    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Load a resolved ``config.yaml`` written by :func:`save_config`."""
+    return config_from_dict(_read_yaml(path))
