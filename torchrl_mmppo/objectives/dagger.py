@@ -1,0 +1,167 @@
+"""DAggerLoRALoss: pull the DAgger network's mean toward the student's (spec section 4)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+__all__ = ["DAggerLoRALoss"]
+
+REDUCTIONS = ("mean", "sum", "none")
+
+
+def _unique(keys):
+    out = []
+    for k in keys:
+        if k not in out:
+            out.append(k)
+    return out
+
+
+def _dist_params(network: TensorDictModuleBase, tensordict: TensorDictBase) -> TensorDictBase:
+    """The network's distribution parameters (no sampling) on a shallow selection of the input."""
+    td = tensordict.select(*network.in_keys, strict=False)
+    missing = [k for k in network.in_keys if k not in td.keys(True)]
+    if missing:
+        raise KeyError(f"DAggerLoRALoss: the input lacks {missing} read by {type(network).__name__}")
+    if hasattr(network, "get_dist_params"):
+        return network.get_dist_params(td)
+    return network(td)
+
+
+class DAggerLoRALoss(LossModule):
+    """The DAgger loss of DAgger-MMPPO: the DAgger network's mean follows the student's.
+
+    With ``rho = teacher_coef``, ``mu_D`` the DAgger network's mean (computed with gradient) and
+    ``mu_S`` the student's (computed under ``no_grad``), both recomputed on the batch::
+
+        loss_dagger = SmoothL2(delta)(mu_D, sg(rho * mu_D + (1 - rho) * mu_S))
+
+    averaged over all elements; SmoothL2(x) = 0.5 x^2 if |x| < delta else delta (|x| - delta/2),
+    i.e. the Huber loss of ``(1 - rho)(mu_D - mu_S)``. ``rho = 1`` gives zero loss and zero gradient.
+    Rows whose ``is_mirrored`` entry is True (symmetry augmentation) are left out; TorchRL's
+    validity masks (``loss_mask_key``) apply as in every TorchRL loss. Gradients reach only the
+    DAgger network's trainable parameters (its LoRA adapters with
+    :func:`~torchrl_mmppo.modules.make_dagger_network`). The loss owns no optimizer: give the
+    caller's AdamW ``lora_parameters(dagger_network)`` (spec: ``teacher_lr`` 5e-4).
+
+    Keys (``set_keys``): ``dagger_loc`` (``("dagger", "loc")``, written by the DAgger network),
+    ``loc`` (``"loc"``, written by the student), ``is_mirrored`` (``"is_mirrored"``, optional).
+    Returns ``loss_dagger`` and detached diagnostics ``dagger_student_distance`` (mean over rows of
+    ``||mu_D - mu_S||_2``) and ``teacher_coef``.
+
+    Args:
+        dagger_network: writes ``dagger_loc`` (e.g. from ``make_dagger_network``).
+        actor_network: the student; writes ``loc``. Held for its forward only.
+
+    Keyword Args:
+        teacher_coef: rho in [0, 1], a registered buffer (schedulable: ``loss.teacher_coef = 0.5``).
+        delta: the SmoothL2 threshold (> 0).
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (per element, kept rows only).
+
+    Example:
+        >>> import torch
+        >>> from torchrl.data import Bounded, Composite, Unbounded
+        >>> from torchrl_mmppo.modules import make_actor, make_dagger_network, lora_parameters
+        >>> spec = Composite(observation=Composite(q=Unbounded(shape=(16, 8))), shape=(16,))
+        >>> student = make_actor(spec, Bounded(-1, 1, shape=(16, 3)), hidden_sizes=(32,))
+        >>> dagger = make_dagger_network(student, r=4)
+        >>> loss_fn = DAggerLoRALoss(dagger, student, teacher_coef=0.8)
+        >>> optim = torch.optim.AdamW(lora_parameters(dagger), lr=5e-4)
+        >>> with torch.no_grad():
+        ...     _ = student.module[0].module.backbone.mlp[-1].bias.fill_(0.5)  # the student moves away
+        >>> out = loss_fn(spec.rand())
+        >>> out["loss_dagger"].backward(); optim.step(); optim.zero_grad()
+        >>> sorted(out.keys())
+        ['dagger_student_distance', 'loss_dagger', 'teacher_coef']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read by the loss.
+
+        Attributes:
+            dagger_loc: the DAgger network's mean. Defaults to ``("dagger", "loc")``.
+            loc: the student's mean. Defaults to ``"loc"``.
+            is_mirrored: bool ``[*B]``, True on mirrored rows (left out). Defaults to ``"is_mirrored"``.
+        """
+
+        dagger_loc: NestedKey = ("dagger", "loc")
+        loc: NestedKey = "loc"
+        is_mirrored: NestedKey = "is_mirrored"
+
+    default_keys = _AcceptedKeys
+    _schedulable_buffers = frozenset({"teacher_coef"})
+
+    def __init__(
+        self,
+        dagger_network: TensorDictModuleBase,
+        actor_network: TensorDictModuleBase,
+        *,
+        teacher_coef: float = 0.8,
+        delta: float = 1.0,
+        reduction: str = "mean",
+    ):
+        super().__init__()
+        if not 0.0 <= float(teacher_coef) <= 1.0:
+            raise ValueError(f"teacher_coef must be in [0, 1], got {teacher_coef}")
+        if not delta > 0:
+            raise ValueError(f"delta must be > 0, got {delta}")
+        if reduction not in REDUCTIONS:
+            raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+        self.dagger_network = dagger_network
+        self.actor_network = actor_network
+        self.register_coeff_buffer("teacher_coef", float(teacher_coef), dtype=torch.get_default_dtype())
+        self.delta = float(delta)
+        self.reduction = reduction
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        return _unique(
+            list(self.dagger_network.in_keys) + list(self.actor_network.in_keys) + [self.tensor_keys.is_mirrored]
+        )
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        return ["loss_dagger", "dagger_student_distance", "teacher_coef"]
+
+    def _kept_rows(self, tensordict: TensorDictBase) -> TensorDictBase:
+        mirrored = tensordict.get(self.tensor_keys.is_mirrored, default=None)
+        if mirrored is None:
+            return tensordict
+        if mirrored.dtype != torch.bool or mirrored.shape != tensordict.batch_size:
+            raise ValueError(
+                f"DAggerLoRALoss: {self.tensor_keys.is_mirrored!r} must be bool of shape "
+                f"{tuple(tensordict.batch_size)}, got {mirrored.dtype} {tuple(mirrored.shape)}"
+            )
+        return tensordict[~mirrored]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self._kept_rows(tensordict)
+        mu_d = _dist_params(self.dagger_network, tensordict).get(self.tensor_keys.dagger_loc)
+        with torch.no_grad():
+            mu_s = _dist_params(self.actor_network, tensordict).get(self.tensor_keys.loc)
+        if mu_d.shape != mu_s.shape:
+            raise ValueError(
+                f"DAggerLoRALoss: {self.tensor_keys.dagger_loc!r} has shape {tuple(mu_d.shape)} but "
+                f"{self.tensor_keys.loc!r} has shape {tuple(mu_s.shape)}"
+            )
+        rho = self.teacher_coef.to(mu_d.dtype)
+        target = (rho * mu_d + (1 - rho) * mu_s).detach()
+        elementwise = F.huber_loss(mu_d, target, reduction="none", delta=self.delta)
+        if elementwise.numel() == 0 and self.reduction == "mean":
+            loss = elementwise.sum()
+        else:
+            loss = self._reduce_loss(elementwise, tensordict)
+        with torch.no_grad():
+            distance = (mu_d - mu_s).norm(dim=-1)
+            distance = distance.mean() if distance.numel() else distance.sum()
+        return TensorDict(
+            {"loss_dagger": loss, "dagger_student_distance": distance, "teacher_coef": rho.detach().clone()},
+            batch_size=[],
+        )
