@@ -1,0 +1,418 @@
+"""MMPPOLoss: TorchRL's ClipPPOLoss plus the DAgger imitation term (spec sections 2-3, 8).
+
+Also the seed's :class:`SmoothL2Loss` (Huber) and :class:`L2Loss` (MSE), used by the imitation
+``"huber"`` mode and by the DAgger loss.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, dispatch
+from tensordict.utils import NestedKey
+from torch import distributions as D, nn
+from torchrl.objectives import ClipPPOLoss
+
+from torchrl_mmppo.envs.mirror import MirrorOperator, mirror_loss
+from torchrl_mmppo.objectives.utils import gaussian_loc_scale
+
+__all__ = ["MMPPOLoss", "SmoothL2Loss", "L2Loss", "TEACHER_COEF_MODES"]
+
+#: The imitation modes of spec section 3, in the order the docs list them.
+TEACHER_COEF_MODES = ("kl", "original_kl", "norm", "mse", "huber")
+
+# the DAgger-network keys each mode reads (``kl`` uses the stored sampled action only)
+_MODE_KEYS = {
+    "kl": ("dagger_action",),
+    "original_kl": ("dagger_loc", "dagger_scale"),
+    "norm": ("dagger_loc",),
+    "mse": ("dagger_loc",),
+    "huber": ("dagger_loc",),
+}
+
+
+class SmoothL2Loss(nn.HuberLoss):
+    """The seed's Huber loss: ``0.5 x^2`` if ``|x| < delta`` else ``delta (|x| - 0.5 delta)``, mean.
+
+    A thin, named subclass of :class:`torch.nn.HuberLoss` (same formula), with ``x = input - target``.
+
+    Args:
+        delta: threshold between the quadratic and the linear branch (``> 0``). Default ``1.0``.
+        reduction: ``"mean"`` (default, the seed's), ``"sum"`` or ``"none"``.
+
+    Example:
+        >>> import torch
+        >>> SmoothL2Loss(delta=1.0)(torch.tensor([0.5, 3.0]), torch.zeros(2))
+        tensor(1.3125)
+    """
+
+    def __init__(self, delta: float = 1.0, reduction: str = "mean"):
+        if not delta > 0:
+            raise ValueError(f"SmoothL2Loss delta must be > 0, got {delta}")
+        super().__init__(reduction=reduction, delta=float(delta))
+
+
+class L2Loss(nn.MSELoss):
+    """The seed's L2 loss: ``mean((input - target)^2)`` (a named :class:`torch.nn.MSELoss`).
+
+    Example:
+        >>> import torch
+        >>> L2Loss()(torch.tensor([1.0, 3.0]), torch.zeros(2))
+        tensor(5.)
+    """
+
+    def __init__(self, reduction: str = "mean"):
+        super().__init__(reduction=reduction)
+
+
+@contextlib.contextmanager
+def _eval_mode(module: nn.Module):
+    """Run ``module`` in eval mode (no LoRA dropout) and restore every submodule's flag after."""
+    flags = [(m, m.training) for m in module.modules()]
+    module.eval()
+    try:
+        yield
+    finally:
+        for m, flag in flags:
+            m.training = flag
+
+
+class MMPPOLoss(ClipPPOLoss):
+    """Clipped PPO loss plus the DAgger imitation term of DAgger-MMPPO (and an optional mirror term).
+
+    With ``teacher_loss_coef=None`` this is exactly :class:`~torchrl.objectives.ClipPPOLoss` built
+    with the same arguments: same ``loss_objective`` / ``loss_critic`` / ``loss_entropy`` and
+    diagnostics, no imitation term. Otherwise the output also holds
+
+    * ``loss_imitation = teacher_loss_coef * L_imit`` (0 when the coefficient is 0), and
+    * ``imitation``: ``L_imit`` detached, a diagnostic,
+
+    where ``L_imit`` pulls the student ``N(mu_S, sigma_S)`` toward the DAgger network
+    ``N(mu_D, sigma_D)`` according to ``teacher_coef_mode`` (spec section 3):
+
+    * ``"kl"`` (default): ``-log pi_S(a_D | s)``, the student's negative log-likelihood of the
+      stored sampled DAgger action, summed over action dims;
+    * ``"original_kl"``: ``KL(N(mu_D, sigma_D) || N(mu_S, sigma_S))`` summed over action dims;
+    * ``"norm"``: ``||mu_S - mu_D||_2`` per sample; ``"mse"``: ``mean((mu_S - mu_D)^2)``;
+    * ``"huber"``: :class:`SmoothL2Loss` ``(mu_S, mu_D)`` with ``huber_delta``.
+
+    ``L_imit`` is a mean over the batch rows it uses, whatever ``reduction`` says (``"mean"`` and
+    ``"sum"`` both give the batch mean, so the term never scales with the batch size); with
+    ``reduction="none"`` ``loss_imitation`` is the per-sample term, 0 on the rows not used. The rows
+    used are those where ``is_mirrored`` is False (all rows when the key is absent) and where
+    TorchRL's loss mask (``loss_mask_key``, e.g. ``"shifted_valid"``) holds. The student Gaussian is
+    taken (by :func:`~torchrl_mmppo.objectives.utils.gaussian_loc_scale`, pre-squash for TanhNormal)
+    from the very distribution ClipPPOLoss builds for the ratio: the actor runs once per call.
+    ``mu_D`` / ``sigma_D``: if ``dagger_network`` is given (any TensorDictModule writing
+    ``dagger_loc`` / ``dagger_scale``) it runs under ``no_grad`` and in eval mode on the used rows,
+    else the stored keys are read; either way they are constants, so the imitation gradient reaches
+    the actor's parameters only (loc, and the scale where the mode uses it). The DAgger network is
+    NOT registered as a submodule: its (LoRA) parameters are not in ``loss.parameters()``, they have
+    their own optimizer.
+
+    ``teacher_loss_coef`` (and ``mirror_loss_coeff``) are registered float buffers, so a schedule
+    changes them in place (``loss.teacher_loss_coef.fill_(0.0)`` or ``loss.teacher_loss_coef = 0.0``).
+
+    With ``mirror`` (a :class:`~torchrl_mmppo.envs.mirror.MirrorOperator`) and ``mirror_loss_coeff``
+    the output holds ``loss_mirror = mirror_loss_coeff * mirror_loss(actor, rows, mirror)`` (spec
+    section 8, always a scalar batch mean), computed on the original (not mirrored) rows only.
+
+    Args:
+        actor_network: probabilistic actor with a Gaussian distribution (IndependentNormal, Normal,
+            TanhNormal) whose scale is a trained parameter.
+        critic_network: value operator writing ``state_value``.
+
+    Keyword Args:
+        dagger_network: optional module recomputing ``mu_D`` / ``sigma_D``; see above.
+        clip_epsilon, entropy_coeff, critic_coeff, clip_value, normalize_advantage, loss_critic_type:
+            as in ClipPPOLoss (``clip_value=True`` clips the value by ``clip_epsilon``); the defaults
+            here are rsl_rl's (no entropy bonus weight, squared-error clipped value loss).
+        teacher_coef_mode: one of ``"kl"``, ``"original_kl"``, ``"norm"``, ``"mse"``, ``"huber"``.
+        teacher_loss_coef: ``lambda_I`` (``>= 0``); ``None`` disables the imitation term.
+        huber_delta: ``delta`` of the ``"huber"`` mode. Default ``1.0``.
+        mirror_loss_coeff, mirror: the mirror term; both or neither.
+        **kwargs: any other ClipPPOLoss option (``reduction``, ``functional``, ``separate_losses``...).
+
+    Accepted keys (``set_keys``): ClipPPOLoss's, plus ``dagger_action=("dagger", "action")``,
+    ``dagger_loc=("dagger", "loc")``, ``dagger_scale=("dagger", "scale")`` and
+    ``is_mirrored="is_mirrored"``.
+
+    Example:
+        >>> import torch
+        >>> from torch import nn
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule, AddStateIndependentNormalScale
+        >>> from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
+        >>> net = nn.Sequential(nn.Linear(3, 2), AddStateIndependentNormalScale(2))
+        >>> actor = ProbabilisticActor(TensorDictModule(net, [("observation", "x")], ["loc", "scale"]),
+        ...     in_keys=["loc", "scale"], distribution_class=IndependentNormal, return_log_prob=True)
+        >>> critic = ValueOperator(nn.Linear(3, 1), in_keys=[("observation", "x")])
+        >>> loss = MMPPOLoss(actor, critic, teacher_coef_mode="mse", teacher_loss_coef=0.5)
+        >>> B = 4
+        >>> data = TensorDict({("observation", "x"): torch.randn(B, 3), "action": torch.randn(B, 2),
+        ...     "action_log_prob": torch.randn(B), "advantage": torch.randn(B, 1),
+        ...     "value_target": torch.randn(B, 1), "state_value": torch.randn(B, 1),
+        ...     ("dagger", "loc"): torch.zeros(B, 2)}, [B])
+        >>> out = loss(data)
+        >>> total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"] + out["loss_imitation"]
+        >>> total.backward()
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_critic', 'loss_entropy', 'loss_imitation', 'loss_objective']
+    """
+
+    @dataclass
+    class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
+        """ClipPPOLoss's keys plus the DAgger-network keys and the mirrored-row flag.
+
+        Attributes:
+            dagger_action: the DAgger network's sampled action stored at collection (``"kl"`` mode).
+                Defaults to ``("dagger", "action")``.
+            dagger_loc: the DAgger network's mean ``mu_D``. Defaults to ``("dagger", "loc")``.
+            dagger_scale: the DAgger network's std ``sigma_D``. Defaults to ``("dagger", "scale")``.
+            is_mirrored: bool ``[*B]`` flag of the mirrored half written by SymmetryAugment; those
+                rows are left out of the imitation and mirror terms. Defaults to ``"is_mirrored"``.
+        """
+
+        dagger_action: NestedKey = ("dagger", "action")
+        dagger_loc: NestedKey = ("dagger", "loc")
+        dagger_scale: NestedKey = ("dagger", "scale")
+        is_mirrored: NestedKey = "is_mirrored"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    _schedulable_buffers = frozenset({"teacher_loss_coef", "mirror_loss_coeff"})
+
+    def __init__(
+        self,
+        actor_network=None,
+        critic_network=None,
+        *,
+        dagger_network: TensorDictModuleBase | None = None,
+        clip_epsilon: float = 0.2,
+        entropy_coeff: float = 0.0,
+        critic_coeff: float = 1.0,
+        clip_value: bool | float | None = True,
+        normalize_advantage: bool = False,
+        loss_critic_type: str = "l2",
+        teacher_coef_mode: str = "kl",
+        teacher_loss_coef: float | None = None,
+        huber_delta: float = 1.0,
+        mirror_loss_coeff: float | None = None,
+        mirror: MirrorOperator | None = None,
+        **kwargs,
+    ):
+        if teacher_coef_mode not in TEACHER_COEF_MODES:
+            raise ValueError(
+                f"unknown teacher_coef_mode {teacher_coef_mode!r}; valid modes are {list(TEACHER_COEF_MODES)}"
+            )
+        if teacher_loss_coef is not None and not float(teacher_loss_coef) >= 0:
+            raise ValueError(f"teacher_loss_coef must be >= 0 (or None to disable), got {teacher_loss_coef}")
+        if (mirror_loss_coeff is None) != (mirror is None):
+            raise ValueError(
+                "mirror_loss_coeff and mirror must be given together (got "
+                f"mirror_loss_coeff={mirror_loss_coeff!r}, mirror={type(mirror).__name__})"
+            )
+        if mirror is not None and not isinstance(mirror, MirrorOperator):
+            raise TypeError(f"mirror must be a MirrorOperator, got {type(mirror).__name__}")
+        super().__init__(
+            actor_network,
+            critic_network,
+            clip_epsilon=clip_epsilon,
+            entropy_coeff=entropy_coeff,
+            critic_coeff=critic_coeff,
+            clip_value=clip_value,
+            normalize_advantage=normalize_advantage,
+            loss_critic_type=loss_critic_type,
+            **kwargs,
+        )
+        device = self.entropy_coeff.device
+        self.teacher_coef_mode = teacher_coef_mode
+        # kept out of the module tree on purpose: its parameters belong to the DAgger optimizer
+        self.__dict__["dagger_network"] = dagger_network
+        self.huber = SmoothL2Loss(huber_delta, reduction="none")
+        self.register_coeff_buffer(
+            "teacher_loss_coef",
+            None if teacher_loss_coef is None else float(teacher_loss_coef),
+            device=device,
+            dtype=torch.float32,
+        )
+        self.register_coeff_buffer(
+            "mirror_loss_coeff",
+            None if mirror_loss_coeff is None else float(mirror_loss_coeff),
+            device=device,
+            dtype=torch.float32,
+        )
+        self.mirror = mirror
+        self._student_dist = None
+        self._in_keys = None
+        self._out_keys = None
+
+    # ----------------------------------------------------------------------------------- keys
+    @property
+    def imitation_enabled(self) -> bool:
+        return self.__dict__.get("_buffers", {}).get("teacher_loss_coef") is not None
+
+    def _set_in_keys(self):
+        super()._set_in_keys()
+        mode = self.__dict__.get("teacher_coef_mode")
+        if mode is None or not self.imitation_enabled:
+            return
+        keys = list(self._in_keys)
+        net = self.__dict__.get("dagger_network")
+        if net is not None and mode != "kl":
+            needed = list(net.in_keys)
+        else:
+            needed = [getattr(self.tensor_keys, name) for name in _MODE_KEYS[mode]]
+        for key in needed:
+            if key not in keys:
+                keys.append(key)
+        self._in_keys = keys
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    @property
+    def out_keys(self):
+        if self._out_keys is None:
+            keys = list(super().out_keys)
+            if self.imitation_enabled:
+                keys.extend(["loss_imitation", "imitation"])
+            if self.mirror is not None:
+                keys.append("loss_mirror")
+            self._out_keys = keys
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values):
+        self._out_keys = values
+
+    # -------------------------------------------------------------------------------- forward
+    def _log_weight(self, tensordict: TensorDictBase, adv_shape: torch.Size):
+        # keep the current-policy distribution ClipPPOLoss builds for the ratio, so the
+        # imitation term reuses it instead of running the actor a second time
+        out = super()._log_weight(tensordict, adv_shape)
+        self._student_dist = out[1]
+        return out
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._student_dist = None
+        try:
+            td_out = super().forward(tensordict)
+            dist = self._student_dist
+        finally:
+            self._student_dist = None
+        if self.imitation_enabled or self.mirror is not None:
+            rows = self._used_rows(tensordict)
+        if self.imitation_enabled:
+            per_sample = self._imitation_per_sample(tensordict, dist, rows)
+            if rows is None:
+                l_imit = per_sample.mean()
+            else:
+                l_imit = per_sample[rows].sum() / rows.sum().clamp_min(1)
+            if self.reduction == "none":
+                term = per_sample if rows is None else torch.where(rows, per_sample, torch.zeros_like(per_sample))
+            else:
+                term = l_imit
+            td_out.set("loss_imitation", self.teacher_loss_coef * term)
+            td_out.set("imitation", l_imit.detach())
+        if self.mirror is not None:
+            td_out.set("loss_mirror", self.mirror_loss_coeff * self._mirror_loss(tensordict, rows))
+        return td_out
+
+    def _used_rows(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """Bool mask ``[*B]`` of the rows the imitation / mirror terms use (``None``: all of them)."""
+        rows = None
+        keys = [self.tensor_keys.is_mirrored, *self._loss_mask_keys()]
+        for i, key in enumerate(keys):
+            value = tensordict.get(key, None)
+            if value is None:
+                continue
+            while value.ndim > tensordict.batch_dims and value.shape[-1] == 1:
+                value = value.squeeze(-1)
+            if value.shape != tensordict.batch_size or value.dtype != torch.bool:
+                raise ValueError(
+                    f"{key!r} must be a bool tensor of the batch shape {tuple(tensordict.batch_size)}, "
+                    f"got {value.dtype} of shape {tuple(value.shape)}"
+                )
+            value = ~value if i == 0 else value
+            rows = value if rows is None else rows & value
+        return rows
+
+    def _read(self, tensordict: TensorDictBase, name: str, source: str = "the input TensorDict"):
+        key = getattr(self.tensor_keys, name)
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"MMPPOLoss with teacher_coef_mode={self.teacher_coef_mode!r} needs the key {key!r} "
+                f"(tensor_keys.{name}) in {source}; rename it with set_keys({name}=...) if it lives elsewhere"
+            )
+        return value.detach()
+
+    def _dagger_gaussian(self, tensordict: TensorDictBase, rows: torch.Tensor | None):
+        """``(mu_D, sigma_D)`` on all rows; sigma_D is ``None`` for the modes that do not need it."""
+        needs_scale = self.teacher_coef_mode == "original_kl"
+        net = self.dagger_network
+        if net is None:
+            loc = self._read(tensordict, "dagger_loc")
+            return loc, self._read(tensordict, "dagger_scale") if needs_scale else None
+        # run the DAgger network only on the rows the term uses, then scatter back
+        sub = tensordict if rows is None else tensordict[rows]
+        with torch.no_grad(), _eval_mode(net):
+            out = net(sub.select(*net.in_keys, strict=False).copy())
+        source = "the dagger_network's output"
+        loc_rows = self._read(out, "dagger_loc", source)
+        scale_rows = self._read(out, "dagger_scale", source) if needs_scale else None
+        if rows is None:
+            return loc_rows, scale_rows
+        loc = loc_rows.new_zeros(*tensordict.batch_size, *loc_rows.shape[sub.batch_dims:])
+        loc[rows] = loc_rows
+        scale = None
+        if needs_scale:
+            scale = torch.ones_like(loc)
+            scale[rows] = scale_rows
+        return loc, scale
+
+    def _imitation_per_sample(self, tensordict, dist: D.Distribution, rows) -> torch.Tensor:
+        """Per-sample ``L_imit`` of shape ``[*B]`` (spec section 3); gradient into the actor only."""
+        mode = self.teacher_coef_mode
+        if mode == "kl":
+            action = self._read(tensordict, "dagger_action")
+            log_prob = dist.log_prob(action)
+            if log_prob.shape == action.shape:  # a plain (non-Independent) Normal
+                log_prob = log_prob.sum(-1)
+            return -log_prob
+        loc_s, scale_s = gaussian_loc_scale(dist)
+        loc_d, scale_d = self._dagger_gaussian(tensordict, rows)
+        if loc_d.shape != loc_s.shape:
+            raise ValueError(
+                f"{self.tensor_keys.dagger_loc!r} has shape {tuple(loc_d.shape)} but the student's "
+                f"loc has shape {tuple(loc_s.shape)}"
+            )
+        if mode == "original_kl":
+            return D.kl_divergence(D.Normal(loc_d, scale_d), D.Normal(loc_s, scale_s)).sum(-1)
+        if mode == "norm":
+            return torch.linalg.vector_norm(loc_s - loc_d, dim=-1)
+        if mode == "mse":
+            return (loc_s - loc_d).pow(2).mean(-1)
+        return self.huber(loc_s, loc_d).mean(-1)
+
+    def _mirror_loss(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> torch.Tensor:
+        sub = tensordict if rows is None else tensordict[rows]
+        if sub.numel() == 0:
+            return self.mirror_loss_coeff.new_zeros(())
+        with (
+            self.actor_network_params.to_module(self.actor_network, preserve_module_state=False)
+            if self.functional
+            else contextlib.nullcontext()
+        ):
+            return mirror_loss(self.actor_network, sub, self.mirror)
