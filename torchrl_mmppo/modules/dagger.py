@@ -30,7 +30,8 @@ def default_lora_targets(net: nn.Module) -> tuple[str, ...]:
 
 
 def _parameter_module(actor: ProbabilisticTensorDictSequential) -> TensorDictModule:
-    modules = list(actor.module) if hasattr(actor, "module") else []
+    is_sequence = isinstance(actor, ProbabilisticTensorDictSequential)
+    modules = list(actor.module) if is_sequence else []
     if len(modules) != 2 or not isinstance(modules[0], TensorDictModule):
         raise TypeError(
             "make_dagger_network expects a ProbabilisticActor made of one TensorDictModule that writes "
