@@ -1,0 +1,156 @@
+"""The vectorised comic reward and termination error against dm_control's own functions.
+
+dm_control's side: its walker (``CMUHumanoidPositionControlledV2020`` on a floor, built by its own MJCF
+code), its ``utils.get_features`` on its ``Physics``, ``rewards.comic_reward_fn`` and the task's
+``_compute_termination_error``. Our side: :class:`MimicCore` on the same states, 100 of them, built by
+perturbing reference-initialised humanoids.
+"""
+import types
+
+import numpy as np
+import pytest
+
+from torchrl_mmppo.envs import rewards
+from torchrl_mmppo.envs.humanoid_mimic import MimicCore
+
+NUM_STATES = 100
+
+
+@pytest.fixture(scope="module")
+def dm():
+    from dm_control import mjcf
+    from dm_control.locomotion.arenas import floors
+    from dm_control.locomotion.tasks.reference_pose import utils
+    from dm_control.locomotion.walkers import cmu_humanoid
+
+    arena = floors.Floor()
+    walker = utils.add_walker(cmu_humanoid.CMUHumanoidPositionControlledV2020, arena)
+    arena.mjcf_model.option.timestep = 0.005
+    return walker, mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+
+
+@pytest.fixture(scope="module")
+def perturbed_core():
+    """100 humanoids at random reference frames, then pushed off the reference (pose and velocity noise)."""
+    core = MimicCore(num_envs=NUM_STATES, seed=0, nthread=1)
+    core.reset()
+    rng = np.random.default_rng(1)
+    qpos, qvel = np.array(core._qpos), np.array(core._qvel)
+    w = core.walker
+    scale = rng.uniform(0.0, 1.0, (NUM_STATES, 1))  # from tiny to large errors (some beyond termination)
+    qpos[:, w.root_qposadr[:3]] += 0.1 * scale * rng.normal(size=(NUM_STATES, 3))
+    qpos[:, w.root_qposadr[3:]] += 0.2 * scale * rng.normal(size=(NUM_STATES, 4))
+    qpos[:, w.root_qposadr[3:]] /= np.linalg.norm(qpos[:, w.root_qposadr[3:]], axis=1, keepdims=True)
+    qpos[:, w.joint_qposadr] += 0.4 * scale * rng.normal(size=(NUM_STATES, 56))
+    qvel += 2.0 * scale * rng.normal(size=qvel.shape)
+    core.set_state(qpos, qvel)
+    return core
+
+
+def _dm_reward(dm, core, i):
+    """dm_control's comic reward and termination error of env ``i`` of ``core``, computed by dm_control."""
+    from dm_control.locomotion.tasks.reference_pose import tracking, utils
+
+    walker, physics = dm
+    w = core.walker
+    qpos, qvel = np.array(core._qpos[i]), np.array(core._qvel[i])
+    utils.set_walker(
+        physics, walker,
+        np.concatenate([qpos[w.root_qposadr], qpos[w.joint_qposadr]]),
+        np.concatenate([qvel[w.root_dofadr], qvel[w.joint_dofadr]]),
+    )
+    physics.forward()
+    walker_features = utils.get_features(physics, walker)
+    clip, frame = int(core.clip[i]), int(core.frame[i])
+    reference = core.motion_library.reference_features(clip, frame)
+    reference = {k: v.numpy().astype(np.float64) for k, v in reference.items()}
+    task = types.SimpleNamespace(
+        _clip_reference_features={k: v[None] for k, v in reference.items()},
+        _time_step=0,
+        _walker_joints=np.array(physics.bind(walker.mocap_joints).qpos),
+        _walker_features=walker_features,
+        _body_idxs=np.arange(len(walker.mocap_tracking_bodies)),
+        _body_error_multiplier=1.0,
+        _props=[],
+    )
+    tracking.ReferencePosesTask._compute_termination_error(task)
+    out = rewards_dm().comic_reward_fn(
+        termination_error=task._termination_error,
+        termination_error_threshold=0.3,
+        walker_features={k: np.array(v) for k, v in walker_features.items()},
+        reference_features={k: np.array(v) for k, v in reference.items()},
+    )
+    return out, task._termination_error
+
+
+def rewards_dm():
+    from dm_control.locomotion.tasks.reference_pose import rewards as dm_rewards
+
+    return dm_rewards
+
+
+def test_env_reward_equals_dm_control_on_100_states(dm, perturbed_core):
+    ours = perturbed_core.evaluate()
+    _, our_terms = rewards.comic_reward(ours["walker"], ours["reference"], ours["tracking_error"], 0.3)
+    errors = []
+    for i in range(NUM_STATES):
+        out, termination_error = _dm_reward(dm, perturbed_core, i)
+        errors.append(termination_error)
+        np.testing.assert_allclose(ours["tracking_error"][i], termination_error, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(ours["reward"][i], out.reward, rtol=0, atol=1e-5)
+        for name, value in out.reward_terms.items():
+            np.testing.assert_allclose(our_terms[name][i], value, rtol=0, atol=1e-5, err_msg=name)
+    errors = np.asarray(errors)
+    # the states span the interesting range: tracked, drifting, and beyond dm_control's threshold
+    assert errors.min() < 0.05 and errors.max() > 0.3
+
+
+def test_reward_at_reference_initialisation_is_near_perfect():
+    core = MimicCore(num_envs=8, seed=3, nthread=1)
+    core.reset()
+    ev = core.evaluate()
+    # dm_control requires < 1e-2 at initialisation (it raises otherwise: proto/walker mismatch)
+    assert ev["tracking_error"].max() < 1e-2
+    # all terms near their maxima except the centre of mass, whose stored reference lags a frame and sits ~2 cm low
+    assert np.all(ev["reward"] > 1.4) and np.all(ev["reward"] <= 1.45 + 1e-9)
+
+
+def test_pure_functions_match_dm_control_on_random_features():
+    dm_rewards = rewards_dm()
+    rng = np.random.default_rng(0)
+    n = 20
+
+    def features():
+        quats = rng.normal(size=(n, 31, 4))
+        return {
+            "center_of_mass": rng.normal(size=(n, 3)) * 0.1,
+            "joints_velocity": rng.normal(size=(n, 56)),
+            "appendages": rng.normal(size=(n, 5, 3)) * 0.1,
+            "body_quaternions": quats,
+        }
+
+    walker, reference = features(), features()
+    err = rng.uniform(0, 0.3, n)
+    reward, terms = rewards.comic_reward(walker, reference, err, 0.3)
+    for i in range(n):
+        out = dm_rewards.comic_reward_fn(
+            termination_error=err[i], termination_error_threshold=0.3,
+            walker_features={k: v[i].copy() for k, v in walker.items()},
+            reference_features={k: v[i].copy() for k, v in reference.items()},
+        )
+        assert abs(reward[i] - out.reward) < 1e-10
+        for name, value in out.reward_terms.items():
+            assert abs(terms[name][i] - value) < 1e-10
+    for i in range(n):
+        expected = dm_rewards.bounded_quat_dist(walker["body_quaternions"][i].copy(), reference["body_quaternions"][i].copy())
+        np.testing.assert_allclose(rewards.bounded_quat_dist(walker["body_quaternions"][i], reference["body_quaternions"][i]),
+                                   expected[:, 0], atol=1e-12)
+
+
+def test_tracking_error_by_hand():
+    joints, bodies = np.zeros((2, 56)), np.zeros((2, 31, 3))
+    ref_joints, ref_bodies = joints.copy(), bodies.copy()
+    ref_joints[0, :28] = 0.4  # mean |dj| = 0.2
+    ref_bodies[1, :, 2] = 0.3  # mean |db| = 0.1 over the 93 coordinates
+    np.testing.assert_allclose(rewards.tracking_error(joints, ref_joints, bodies, ref_bodies), [0.1, 0.05])
+    np.testing.assert_allclose(rewards.tracking_error(joints, ref_joints, bodies, ref_bodies, 2.0), [0.1, 0.1])

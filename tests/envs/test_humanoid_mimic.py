@@ -1,0 +1,219 @@
+"""HumanoidMimicEnv / MimicCore: specs, episodes, fixed base, reference masking, actions, AMP, mirror."""
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_mmppo.envs.humanoid_mimic import OBSERVATION_TERMS, REFERENCE_TERMS, HumanoidMimicEnv, MimicCore
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def library():
+    from torchrl_mmppo.envs.motions import MotionLibrary
+
+    return MotionLibrary()
+
+
+def _env(library, num_envs=3, **kwargs):
+    kwargs.setdefault("seed", 0)
+    return HumanoidMimicEnv(num_envs=num_envs, motion_library=library, nthread=1, **kwargs)
+
+
+def _hold_policy(env):
+    """Actions that hold the current reference pose (a decent open-loop tracker for a few steps)."""
+    core = env.core
+
+    def policy(td):
+        g = core.reference.start[core.clip] + core.frame + 1
+        action = core.walker.pose_to_action(core.reference.fields["joints"][g])
+        td["action"] = torch.as_tensor(np.clip(action, -1, 1), dtype=torch.float32)
+        return td
+
+    return policy
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"history": 3, "ref_steps": 2}, {"fixed_base": True, "no_ref_fraction": 0.5}])
+def test_check_env_specs(library, kwargs):
+    env = _env(library, **kwargs)
+    check_env_specs(env)
+    spec = env.observation_spec
+    assert set(spec["observation"].keys()) == set(OBSERVATION_TERMS)
+    assert set(spec["ref_observation"].keys()) == set(REFERENCE_TERMS)
+    h = kwargs.get("history", 1)
+    k = kwargs.get("ref_steps", 5)
+    assert spec["observation", "joint_pos"].shape == ((3, h, 56) if h > 1 else (3, 56))
+    assert spec["ref_observation", "joints"].shape == (3, k * 56)
+    assert env.action_spec.shape == (3, 56)
+    assert float(env.action_spec.space.low.min()) == -1.0 and float(env.action_spec.space.high.max()) == 1.0
+    assert env.control_dt == pytest.approx(0.03)
+
+
+def test_seeded_rollouts_reproducible(library):
+    def rollout(env):
+        env.set_seed(7)
+        return env.rollout(6, _hold_policy(env), break_when_any_done=False)
+
+    env_a, env_b = _env(library, seed=1), _env(library, seed=2)
+    a, b = rollout(env_a), rollout(env_b)
+    assert (a == b).all()
+    assert (rollout(env_a) == a).all()
+    env_b.set_seed(8)
+    other = env_b.reset()
+    starts = lambda td: set(zip(td["clip_index"].tolist(), td["frame_index"].tolist()))  # noqa: E731
+    assert starts(other) != starts(a[:, 0])
+
+
+def test_partial_reset_touches_only_masked_envs(library):
+    env = _env(library, num_envs=4)
+    td = env.reset()
+    for _ in range(3):
+        td = env.step(_hold_policy(env)(td))["next"]
+    before = td.clone()
+    qpos_before = np.array(env.core._qpos)
+    mask = torch.tensor([True, False, True, False])
+    out = env.reset(TensorDict({"_reset": mask.unsqueeze(-1)}, [4]).update(before.exclude("done", "terminated", "truncated")))
+    keep = ~mask
+    assert (out[keep] == before[keep].select(*out.keys(True, True))).all()
+    np.testing.assert_array_equal(env.core._qpos[keep.numpy()], qpos_before[keep.numpy()])
+    # the masked envs restarted: reference-initialised, so the tracking error is back near zero
+    assert (out["tracking_error"][mask] < 1e-2).all()
+    assert not np.array_equal(env.core._qpos[mask.numpy()], qpos_before[mask.numpy()])
+
+
+def test_termination_follows_tracking_error(library):
+    env = _env(library, num_envs=4, termination_error_threshold=0.05)
+    td = env.reset()
+    td["action"] = torch.ones(4, 56)  # every joint driven to its upper limit: tracking fails quickly
+    terminated = False
+    for _ in range(20):
+        out = env.step(td)
+        nxt = out["next"]
+        expected = nxt["tracking_error"] > 0.05
+        assert (nxt["terminated"] == expected).all()
+        assert (nxt["done"] == (nxt["terminated"] | nxt["truncated"])).all()
+        terminated = terminated or bool(nxt["terminated"].any())
+        if nxt["terminated"].all():
+            break
+        td = nxt.clone().set("action", torch.ones(4, 56))
+    assert terminated
+
+
+def test_truncation_at_clip_end(library):
+    core = MimicCore(num_envs=2, motion_library=library, seed=0, nthread=1, termination_error_threshold=1e9)
+    core.reset()
+    last = core.reference.length[core.clip] - 1 - core.ref_steps
+    core.frame[:] = last - 2
+    for step in range(2):
+        _, _, terminated, truncated, _ = core.step(core.prev_action)
+        assert not terminated.any()
+        assert truncated.all() == (step == 1) and truncated.any() == (step == 1)
+    np.testing.assert_array_equal(core.frame, last)
+
+
+def test_fixed_base_root_follows_raised_reference_and_substitutes_base_terms(library):
+    env = _env(library, num_envs=3, fixed_base=True)
+    core = env.core
+    td = env.reset()
+    policy = _hold_policy(env)
+    w, f = core.walker, core.reference.fields
+    for _ in range(4):
+        td = env.step(policy(td))["next"]
+        g = core.reference.start[core.clip] + core.frame
+        np.testing.assert_allclose(core._qpos[:, w.root_qposadr[:3]], f["position"][g] + [0, 0, core.fixed_base_lift])
+        quat = f["quaternion"][g] / np.linalg.norm(f["quaternion"][g], axis=1, keepdims=True)
+        np.testing.assert_allclose(core._qpos[:, w.root_qposadr[3:]], quat, atol=1e-12)
+        np.testing.assert_array_equal(core._qvel[:, w.root_dofadr], 0.0)
+        # feet and hands clear of the floor
+        assert core._xpos[:, w.end_effector_body_ids, 2].min() > 0.2
+        # state substitution: base terms are the reference's (unraised) values
+        obs = td["observation"]
+        np.testing.assert_allclose(obs["root_height"][:, 0], f["position"][g][:, 2], atol=1e-6)
+        rot = _rotation(quat)
+        np.testing.assert_allclose(obs["root_lin_vel"], np.einsum("nji,nj->ni", rot, f["velocity"][g]), atol=1e-5)
+        np.testing.assert_allclose(obs["root_ang_vel"], f["angular_velocity"][g], atol=1e-6)
+        np.testing.assert_allclose(obs["gravity"], -rot[:, 2, :], atol=1e-6)
+        # with the root on the reference, tracking is about the joints: errors stay small under a holding policy
+        assert (td["tracking_error"] < 0.05).all()
+
+
+def _rotation(quat):
+    from torchrl_mmppo.envs.motions import quat_to_matrix
+
+    return quat_to_matrix(torch.as_tensor(quat)).numpy()
+
+
+def test_no_ref_fraction_masks_reference_terms(library):
+    env = _env(library, num_envs=40, no_ref_fraction=0.5)
+    td = env.reset()
+    mask = td["ref_mask"]
+    assert 5 < int(mask.sum()) < 35
+    for term in REFERENCE_TERMS:
+        value = td["ref_observation", term]
+        assert (value[~mask] == 0).all()
+        assert (value[mask].abs().sum(-1) > 0).all()
+    assert not _env(library, num_envs=4, no_ref_fraction=1.0).reset()["ref_mask"].any()
+    assert _env(library, num_envs=4).reset()["ref_mask"].all()
+
+
+def test_non_finite_action_raises_naming_envs(library):
+    env = _env(library, num_envs=4)
+    td = env.reset()
+    action = torch.zeros(4, 56)
+    action[1, 3] = float("nan")
+    action[3, 0] = float("inf")
+    with pytest.raises(ValueError, match=r"env indices \[1, 3\]"):
+        env.step(td.set("action", action))
+
+
+def test_out_of_range_actions_are_clipped(library):
+    env = _env(library, num_envs=2)
+    td = env.reset()
+    action = torch.linspace(-3, 3, 56).expand(2, 56).clone()
+    out = env.step(td.set("action", action))["next"]
+    clipped = action.clamp(-1, 1)
+    np.testing.assert_array_equal(env.core._ctrl[:, env.core.walker.actuator_ids], clipped.numpy())
+    torch.testing.assert_close(out["observation", "prev_action"], clipped)
+
+
+def test_history_stacks_oldest_first(library):
+    env = _env(library, num_envs=2, history=3)
+    td = env.reset()
+    first = td["observation", "joint_pos"]
+    assert (first == first[:, -1:]).all()  # filled with the reset frame
+    nxt = env.step(_hold_policy(env)(td))["next"]
+    torch.testing.assert_close(nxt["observation", "joint_pos"][:, :-1], first[:, 1:])
+    torch.testing.assert_close(nxt["observation", "joint_pos"][:, -1], nxt["privileged", "joint_pos"])
+
+
+def test_amp_observation_at_reset_equals_library_features(library):
+    env = _env(library, num_envs=6)
+    td = env.reset()
+    expected = library.amp_features_at(td["clip_index"], td["frame_index"])
+    # equal up to forward kinematics vs the stored end effectors (< 0.1 mm)
+    torch.testing.assert_close(td["amp_observation"], expected, atol=1e-4, rtol=0)
+
+
+def test_diagnostics_and_privileged_terms(library):
+    env = _env(library, num_envs=2)
+    td = env.reset()
+    nxt = env.step(_hold_policy(env)(td))["next"]
+    for key in ("tracking_error", "joint_error", "mpjpe", "mpjpe_local"):
+        assert nxt[key].shape == (2, 1) and (nxt[key] >= 0).all()
+    assert (nxt["frame_index"] == td["frame_index"] + 1).all()
+    assert (nxt["clip_index"] == td["clip_index"]).all()
+    torch.testing.assert_close(nxt["privileged", "tracking_error"], nxt["tracking_error"])
+    assert (nxt["mpjpe"] < 200).all()  # millimetres, after one step of a holding policy
+
+
+def test_recording_for_rendering(library):
+    env = _env(library, num_envs=2)
+    td = env.reset()
+    env.start_recording(1)
+    for _ in range(3):
+        td = env.step(_hold_policy(env)(td))["next"]
+    agent, ref = env.stop_recording()
+    assert agent.shape == ref.shape == (4, 63)
+    np.testing.assert_array_equal(agent[-1], env.core._qpos[1])
