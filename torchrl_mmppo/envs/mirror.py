@@ -1,7 +1,8 @@
 """Left/right mirror operators on TensorDict observation terms and actions (embodiment-agnostic).
 
 A :class:`TermMirror` mirrors one feature vector along its last dimension: ``y = x[..., perm] * sign``
-(a permutation that swaps left and right entries, and sign flips for lateral components). A
+(a permutation that swaps left and right entries, and sign flips for lateral components), plus an
+optional constant ``offset`` for affine encodings (e.g. an action rescaled from an asymmetric joint range). A
 :class:`MirrorOperator` holds one per observation term (``M_o``), per reference term (``M_ref``), per
 privileged term, for the AMP features, and for the action (``M_a``). The CMU humanoid's operator is
 built by :func:`torchrl_mmppo.envs.cmu_mirror.cmu_humanoid_mirror`; tests build small synthetic ones.
@@ -17,11 +18,13 @@ __all__ = ["TermMirror", "MirrorOperator", "mirror_loss"]
 
 
 class TermMirror:
-    """Mirror of one feature vector: ``x[..., perm] * sign`` on the last dimension.
+    """Mirror of one feature vector: ``x[..., perm] * sign + offset`` on the last dimension.
 
     Args:
         perm: index permutation of length ``d`` (entry ``i`` of the output reads entry ``perm[i]``).
         sign: ``+1`` / ``-1`` per output entry (defaults to all ``+1``).
+        offset: constant added per output entry (defaults to zeros). A mirror is an involution only
+            if ``offset[perm] * sign == -offset``; the constructor checks it.
 
     Example:
         >>> import torch
@@ -30,14 +33,24 @@ class TermMirror:
         tensor([ 2.,  1.,  3., -4.])
     """
 
-    def __init__(self, perm: Sequence[int] | torch.Tensor, sign: Sequence[float] | torch.Tensor | None = None):
+    def __init__(
+        self,
+        perm: Sequence[int] | torch.Tensor,
+        sign: Sequence[float] | torch.Tensor | None = None,
+        offset: Sequence[float] | torch.Tensor | None = None,
+    ):
         perm = torch.as_tensor(perm, dtype=torch.long)
         if perm.ndim != 1 or sorted(perm.tolist()) != list(range(perm.numel())):
             raise ValueError(f"perm must be a permutation of range({perm.numel()}), got {perm.tolist()}")
         sign = torch.ones(perm.numel()) if sign is None else torch.as_tensor(sign, dtype=torch.float32)
         if sign.shape != perm.shape or not bool(((sign == 1) | (sign == -1)).all()):
             raise ValueError(f"sign must hold +1/-1 for each of the {perm.numel()} entries")
-        self.perm, self.sign = perm, sign
+        offset = torch.zeros(perm.numel()) if offset is None else torch.as_tensor(offset, dtype=torch.float32)
+        if offset.shape != perm.shape:
+            raise ValueError(f"offset must have {perm.numel()} entries, got shape {tuple(offset.shape)}")
+        if not torch.allclose(offset[perm] * sign, -offset, atol=1e-6):
+            raise ValueError("offset makes the mirror not an involution: need offset[perm] * sign == -offset")
+        self.perm, self.sign, self.offset = perm, sign, offset
 
     @classmethod
     def identity(cls, dim: int) -> "TermMirror":
@@ -59,7 +72,7 @@ class TermMirror:
         """The same mirror applied to ``repeats`` concatenated copies (e.g. K future frames, or 3D points)."""
         d = base.dim
         perm = torch.cat([base.perm + k * d for k in range(repeats)])
-        return cls(perm, base.sign.repeat(repeats))
+        return cls(perm, base.sign.repeat(repeats), base.offset.repeat(repeats))
 
     @property
     def dim(self) -> int:
@@ -68,7 +81,10 @@ class TermMirror:
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[-1] != self.dim:
             raise ValueError(f"TermMirror of dim {self.dim} got a tensor whose last dim is {x.shape[-1]}")
-        return x[..., self.perm.to(x.device)] * self.sign.to(device=x.device, dtype=x.dtype)
+        y = x[..., self.perm.to(x.device)] * self.sign.to(device=x.device, dtype=x.dtype)
+        if bool(self.offset.any()):
+            y = y + self.offset.to(device=x.device, dtype=x.dtype)
+        return y
 
     def __repr__(self) -> str:
         return f"TermMirror(dim={self.dim})"
