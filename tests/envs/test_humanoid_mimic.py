@@ -217,3 +217,40 @@ def test_recording_for_rendering(library):
     agent, ref = env.stop_recording()
     assert agent.shape == ref.shape == (4, 63)
     np.testing.assert_array_equal(agent[-1], env.core._qpos[1])
+
+
+@pytest.mark.parametrize("history", [1, 2])
+def test_mirror_twice_is_identity_on_env_data(library, history):
+    env = _env(library, num_envs=3, history=history, no_ref_fraction=0.3)
+    td = env.rollout(3, _hold_policy(env), break_when_any_done=False)
+    mirror = env.mirror
+    once = mirror.mirror_tensordict(td)
+    twice = mirror.mirror_tensordict(once)
+    for key in td.keys(True, True):
+        torch.testing.assert_close(twice[key], td[key], atol=1e-5, rtol=0, msg=lambda m, k=key: f"{k}: {m}")
+    # the mirror is not the identity: joints and lateral quantities change
+    assert not torch.allclose(once["observation", "joint_pos"], td["observation", "joint_pos"])
+    assert not torch.allclose(once["next", "ref_observation", "appendages"], td["next", "ref_observation", "appendages"])
+
+
+def test_mirrored_state_gives_mirrored_observation(library):
+    """Simulating the physically mirrored state yields the mirror of the observation (up to the model's asymmetry)."""
+    from torchrl_mmppo.envs.cmu_mirror import CMUMirror
+
+    core = MimicCore(num_envs=2, motion_library=library, seed=0, nthread=1)
+    obs = core.reset()
+    cmu = CMUMirror(core.walker)
+    w = core.walker
+    qpos, qvel = np.array(core._qpos), np.array(core._qvel)
+    p, q, j = cmu.mirror_pose(qpos[:, w.root_qposadr[:3]], qpos[:, w.root_qposadr[3:]], qpos[:, w.joint_qposadr])
+    v, av, jv = cmu.mirror_velocity(qvel[:, w.root_dofadr[:3]], qvel[:, w.root_dofadr[3:]], qvel[:, w.joint_dofadr])
+    qpos[:, w.root_qposadr[:3]], qpos[:, w.root_qposadr[3:]], qpos[:, w.joint_qposadr] = p, q, j
+    qvel[:, w.root_dofadr[:3]], qvel[:, w.root_dofadr[3:]], qvel[:, w.joint_dofadr] = v, av, jv
+    core.set_state(qpos, qvel)
+    mirrored_obs = core._observe(reset_ids=np.arange(2))[0]
+    op = core.mirror_operator()
+    for term in ("joint_pos", "joint_vel", "gravity", "root_lin_vel", "root_ang_vel", "end_effectors", "root_height"):
+        expected = op.terms["observation"][term](torch.as_tensor(obs["observation", term]))
+        got = torch.as_tensor(mirrored_obs["observation", term])
+        torch.testing.assert_close(got, expected, atol=1e-2, rtol=0, msg=lambda m, t=term: f"{t}: {m}")
+

@@ -77,7 +77,10 @@ from torchrl.envs import GymLikeEnv
 from torchrl_mmppo.envs import rewards
 from torchrl_mmppo.envs.walker import PHYSICS_TIMESTEP, WalkerModel, build_walker_model
 
-__all__ = ["RewardWeights", "MimicCore", "HumanoidMimicEnv", "OBSERVATION_TERMS", "REFERENCE_TERMS"]
+__all__ = [
+    "RewardWeights", "MimicCore", "HumanoidMimicEnv", "OBSERVATION_TERMS", "REFERENCE_TERMS",
+    "OBSERVATION_KINDS", "REFERENCE_KINDS",
+]
 
 CONTROL_TIMESTEP = 0.03
 # term -> size, for one time step
@@ -94,6 +97,19 @@ OBSERVATION_TERMS = {
 BASE_TERMS = ("root_height", "gravity", "root_lin_vel", "root_ang_vel")
 REFERENCE_TERMS = {"joints": 56, "root_pos": 3, "root_quat": 4, "appendages": 15}
 EXTRA_PRIVILEGED_TERMS = {"actuator_activation": 56, "body_heights": 31, "tracking_error": 1, "clip_phase": 1}
+# term -> kind of torchrl_mmppo.envs.cmu_mirror.TERM_KINDS (how the term changes under a left/right mirror)
+OBSERVATION_KINDS = {
+    "joint_pos": "joints",
+    "joint_vel": "joint_vel",
+    "root_height": "scalar",
+    "gravity": "vector3",
+    "root_lin_vel": "vector3",
+    "root_ang_vel": "angular3",
+    "end_effectors": "end_effectors",
+    "prev_action": "action",
+}
+REFERENCE_KINDS = {"joints": "joints", "root_pos": "vector3", "root_quat": "quaternion_relative",
+                   "appendages": "appendages"}
 DIAGNOSTICS = ("tracking_error", "joint_error", "mpjpe", "mpjpe_local")
 _REFERENCE_FIELDS = (
     "position", "quaternion", "joints", "joints_velocity", "velocity", "angular_velocity",
@@ -360,6 +376,26 @@ class MimicCore:
         _, agent, ref = self._recording
         self._recording = None
         return np.asarray(agent), np.asarray(ref)
+
+    def mirror_operator(self):
+        """The CMU humanoid's left/right :class:`~torchrl_mmppo.envs.mirror.MirrorOperator` for these terms.
+
+        Observation and privileged terms mirror by kind (:data:`OBSERVATION_KINDS`; the actuators'
+        filter states like actions, per-body heights by the body permutation, errors and phase are
+        invariant), reference terms per future frame (:data:`REFERENCE_KINDS`), and the AMP features.
+        """
+        from torchrl_mmppo.envs.cmu_mirror import CMUMirror
+        from torchrl_mmppo.envs.mirror import TermMirror
+
+        cmu = CMUMirror(self.walker)
+        privileged = {
+            **OBSERVATION_KINDS,
+            "actuator_activation": "action",
+            "body_heights": TermMirror(cmu.body_perm),
+            "tracking_error": "scalar",
+            "clip_phase": "scalar",
+        }
+        return cmu.operator(OBSERVATION_KINDS, REFERENCE_KINDS, privileged, ref_steps=self.ref_steps)
 
     def close(self) -> None:
         self._batch = None
@@ -717,6 +753,13 @@ class HumanoidMimicEnv(GymLikeEnv):
     @property
     def control_dt(self) -> float:
         return self._env.control_dt
+
+    @property
+    def mirror(self):
+        """The CMU humanoid's left/right :class:`~torchrl_mmppo.envs.mirror.MirrorOperator` (:meth:`MimicCore.mirror_operator`)."""
+        if self._mirror is None:
+            self._mirror = self._env.mirror_operator()
+        return self._mirror
 
     @property
     def core(self) -> MimicCore:
