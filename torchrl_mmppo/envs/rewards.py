@@ -24,7 +24,7 @@ COMIC_TERMS = ("appendages", "body_quaternions", "center_of_mass", "joints_veloc
 
 
 def bounded_quat_dist(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Angle-like quaternion distance in [0, pi/2] over the last axis: ``[..., 4] -> [...]``.
+    """Half the rotation angle between two orientations, in [0, pi/2], over the last axis: ``[..., 4] -> [...]``.
 
     Same as dm_control's ``rewards.bounded_quat_dist`` (without its trailing singleton axis, and without
     normalising the inputs in place).
@@ -34,7 +34,7 @@ def bounded_quat_dist(source: np.ndarray, target: np.ndarray) -> np.ndarray:
         >>> q = np.array([[1.0, 0, 0, 0]])
         >>> r = np.array([[np.cos(0.25), np.sin(0.25), 0, 0]])  # 0.5 rad about x
         >>> np.round(bounded_quat_dist(q, r), 6)
-        array([0.5])
+        array([0.25])
     """
     source = source / np.linalg.norm(source, axis=-1, keepdims=True)
     target = target / np.linalg.norm(target, axis=-1, keepdims=True)
@@ -62,8 +62,8 @@ def tracking_error(
     Example:
         >>> import numpy as np
         >>> j, b = np.zeros((1, 56)), np.zeros((1, 31, 3))
-        >>> float(tracking_error(j, j + 0.2, b, b + 0.1)[0])
-        0.15000000000000002
+        >>> round(float(tracking_error(j, j + 0.2, b, b + 0.1)[0]), 6)
+        0.15
     """
     n = joints.shape[0]
     error_joints = np.abs(joints - ref_joints).reshape(n, -1).mean(axis=1)
