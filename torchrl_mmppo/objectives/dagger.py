@@ -4,11 +4,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
+
+from torchrl_mmppo.objectives.mmppo import SmoothL2Loss
 
 __all__ = ["DAggerLoRALoss"]
 
@@ -34,6 +35,16 @@ def _dist_params(network: TensorDictModuleBase, tensordict: TensorDictBase) -> T
     return network(td)
 
 
+def _read(tensordict: TensorDictBase, key: NestedKey, network: TensorDictModuleBase) -> torch.Tensor:
+    value = tensordict.get(key, default=None)
+    if value is None:
+        raise KeyError(
+            f"DAggerLoRALoss: {type(network).__name__} did not write {key!r} (it writes "
+            f"{list(network.out_keys)}); rename with loss.set_keys(...)"
+        )
+    return value
+
+
 class DAggerLoRALoss(LossModule):
     """The DAgger loss of DAgger-MMPPO: the DAgger network's mean follows the student's.
 
@@ -47,8 +58,11 @@ class DAggerLoRALoss(LossModule):
     Rows whose ``is_mirrored`` entry is True (symmetry augmentation) are left out; TorchRL's
     validity masks (``loss_mask_key``) apply as in every TorchRL loss. Gradients reach only the
     DAgger network's trainable parameters (its LoRA adapters with
-    :func:`~torchrl_mmppo.modules.make_dagger_network`). The loss owns no optimizer: give the
-    caller's AdamW ``lora_parameters(dagger_network)`` (spec: ``teacher_lr`` 5e-4).
+    :func:`~torchrl_mmppo.modules.make_dagger_network`). The DAgger network runs in whatever
+    mode it is in (train mode: LoRA dropout active, as a regulariser of the adapters). The loss
+    owns no optimizer: give the caller's AdamW ``lora_parameters(dagger_network)`` (spec:
+    ``teacher_lr`` 5e-4). The student is held for its forward only and is not a submodule, so
+    ``loss.parameters()`` are the DAgger network's and ``loss.to(device)`` does not move the student.
 
     Keys (``set_keys``): ``dagger_loc`` (``("dagger", "loc")``, written by the DAgger network),
     ``loc`` (``"loc"``, written by the student), ``is_mirrored`` (``"is_mirrored"``, optional).
@@ -57,7 +71,7 @@ class DAggerLoRALoss(LossModule):
 
     Args:
         dagger_network: writes ``dagger_loc`` (e.g. from ``make_dagger_network``).
-        actor_network: the student; writes ``loc``. Held for its forward only.
+        actor_network: the student; writes ``loc``. Held for its forward only (not a submodule).
 
     Keyword Args:
         teacher_coef: rho in [0, 1], a registered buffer (schedulable: ``loss.teacher_coef = 0.5``).
@@ -115,9 +129,12 @@ class DAggerLoRALoss(LossModule):
         if reduction not in REDUCTIONS:
             raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
         self.dagger_network = dagger_network
-        self.actor_network = actor_network
+        # Not registered as a submodule: the student belongs to MMPPOLoss and its optimizer, so
+        # this loss's parameters() are the DAgger network's only (LoRA alone trainable).
+        self.__dict__["actor_network"] = actor_network
         self.register_coeff_buffer("teacher_coef", float(teacher_coef), dtype=torch.get_default_dtype())
         self.delta = float(delta)
+        self.smooth_l2 = SmoothL2Loss(delta, reduction="none")
         self.reduction = reduction
 
     @property
@@ -143,9 +160,10 @@ class DAggerLoRALoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self._kept_rows(tensordict)
-        mu_d = _dist_params(self.dagger_network, tensordict).get(self.tensor_keys.dagger_loc)
+        keys = self.tensor_keys
+        mu_d = _read(_dist_params(self.dagger_network, tensordict), keys.dagger_loc, self.dagger_network)
         with torch.no_grad():
-            mu_s = _dist_params(self.actor_network, tensordict).get(self.tensor_keys.loc)
+            mu_s = _read(_dist_params(self.actor_network, tensordict), keys.loc, self.actor_network)
         if mu_d.shape != mu_s.shape:
             raise ValueError(
                 f"DAggerLoRALoss: {self.tensor_keys.dagger_loc!r} has shape {tuple(mu_d.shape)} but "
@@ -153,7 +171,7 @@ class DAggerLoRALoss(LossModule):
             )
         rho = self.teacher_coef.to(mu_d.dtype)
         target = (rho * mu_d + (1 - rho) * mu_s).detach()
-        elementwise = F.huber_loss(mu_d, target, reduction="none", delta=self.delta)
+        elementwise = self.smooth_l2(mu_d, target)
         if elementwise.numel() == 0 and self.reduction == "mean":
             loss = elementwise.sum()
         else:
