@@ -1,5 +1,12 @@
 """Shared fixtures for the environment tests: the compiled walker and the motion library (built once)."""
+import os
+
 import pytest
+
+# Headless rendering: MuJoCo picks its GL backend when first imported (see torchrl_mmppo.envs.render).
+if not os.environ.get("DISPLAY") and "MUJOCO_GL" not in os.environ:
+    os.environ["MUJOCO_GL"] = "osmesa"
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 
 @pytest.fixture(scope="session")

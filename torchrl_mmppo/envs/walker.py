@@ -255,8 +255,12 @@ def build_walker_model(timestep: float = PHYSICS_TIMESTEP) -> WalkerModel:
 
 
 @functools.lru_cache(maxsize=2)
-def build_render_model(timestep: float = PHYSICS_TIMESTEP) -> RenderModel:
+def build_render_model(timestep: float = PHYSICS_TIMESTEP, ghost_alpha: float = 0.5) -> RenderModel:
     """Agent walker plus a reference ghost (dm_control's ghost: grey, contype/conaffinity 0, no actuators).
+
+    ``ghost_alpha`` sets the ghost's opacity (dm_control uses 0.999). The model is for kinematic
+    display (set poses, ``mj_kinematics``): the ghost has mass and a free joint, so stepping it
+    would let it fall.
 
     Example:
         >>> rm = build_render_model()
@@ -264,9 +268,14 @@ def build_render_model(timestep: float = PHYSICS_TIMESTEP) -> RenderModel:
         (56, 0, 0)
     """
     arena, walkers = _build_arena(ghost=True, timestep=timestep)
+    if not 0.0 < ghost_alpha <= 1.0:
+        raise ValueError(f"ghost_alpha must be in (0, 1], got {ghost_alpha}")
     model = _compile(arena)
-    return RenderModel(model=model, agent=_tables(model, walkers["walker"], "walker/"),
-                       ghost=_tables(model, walkers["ghost"], "ghost/"))
+    ghost = _tables(model, walkers["ghost"], "ghost/")
+    ghost_bodies = [b for b in range(model.nbody) if model.body(b).name.startswith("ghost/")]
+    mask = np.isin(model.geom_bodyid, ghost_bodies)
+    model.geom_rgba[mask, 3] = np.minimum(model.geom_rgba[mask, 3], ghost_alpha)
+    return RenderModel(model=model, agent=_tables(model, walkers["walker"], "walker/"), ghost=ghost)
 
 
 def set_pose(
