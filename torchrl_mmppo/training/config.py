@@ -78,10 +78,12 @@ class EnvConfig:
     """Fraction of episodes without a reference (``ref_mask`` False)."""
     termination_error_threshold: float = 0.3
     """Episode terminates when the comic tracking error exceeds this (dm_control: 0.3)."""
-    max_episode_steps: Optional[int] = None
-    """Optional cap on episode length in control steps (truncation); ``None``: clip end only."""
+    reward_weights: dict[str, float] = field(default_factory=dict)
+    """``RewardWeights`` fields (``comic``, ``alive``, ``energy``, ``action_rate``); unset ones keep the env's defaults."""
+    nthread: int = 2
+    """Threads of the env's physics thread pool."""
     kwargs: dict[str, Any] = field(default_factory=dict)
-    """Further keyword arguments passed verbatim to the env (reward weights, ...)."""
+    """Further keyword arguments passed verbatim to the env (e.g. ``fixed_base_lift``, ``min_steps``)."""
 
     def validate(self, path: str) -> None:
         _check(self.num_envs >= 1, f"{path}.num_envs", self.num_envs, "must be >= 1")
@@ -90,8 +92,10 @@ class EnvConfig:
         _check(0.0 <= self.no_ref_fraction <= 1.0, f"{path}.no_ref_fraction", self.no_ref_fraction, "must be in [0, 1]")
         _check(self.termination_error_threshold > 0, f"{path}.termination_error_threshold",
                self.termination_error_threshold, "must be > 0")
-        _check(self.max_episode_steps is None or self.max_episode_steps >= 1, f"{path}.max_episode_steps",
-               self.max_episode_steps, "must be >= 1 or None")
+        _check(self.nthread >= 1, f"{path}.nthread", self.nthread, "must be >= 1")
+        known = ("comic", "alive", "energy", "action_rate")
+        for name in self.reward_weights:
+            _check(name in known, f"{path}.reward_weights", self.reward_weights, f"unknown term {name!r}; known: {list(known)}")
 
 
 @dataclass
@@ -176,18 +180,20 @@ class TeacherConfig:
     """Initial rho: the DAgger target is ``rho * mu_D + (1 - rho) * mu_S``."""
     teacher_coef_range: tuple[float, float] = (0.1, 0.9)
     """(rho_min, rho_max) of the linear anneal."""
-    teacher_coef_decay: float = 0.98
-    """Anneal factor d: every interval, ``rho -= (1 - d) * (rho_max - rho_min)``."""
-    teacher_coef_interval: int = 1
+    teacher_coef_decay: Optional[float] = 0.98
+    """Anneal factor d: every interval, ``rho -= (1 - d) * (rho_max - rho_min)``; ``None``: constant rho."""
+    teacher_coef_decay_interval: int = 1
     """Iterations between rho anneal steps."""
     teacher_loss_coef: float = 1.0
     """Initial lambda_I, the weight of the imitation loss."""
     teacher_loss_coef_range: tuple[float, float] = (0.05, 1.0)
     """(lambda_min, lambda_max)."""
-    teacher_loss_coef_decay: float = 0.98
-    """Multiplicative decay of lambda_I per interval."""
-    teacher_loss_coef_interval: int = 1
+    teacher_loss_coef_decay: Optional[float] = 0.98
+    """Decay factor of lambda_I per interval; ``None``: constant lambda_I."""
+    teacher_loss_coef_decay_interval: int = 1
     """Iterations between lambda_I decay steps."""
+    teacher_loss_coef_direction: str = "decay"
+    """``"decay"``: ``lambda <- max(min, lambda * d)``; ``"increase"``: linear growth toward the max."""
     teacher_coef_mode: str = "kl"
     """Imitation loss: ``kl``, ``original_kl``, ``norm``, ``mse`` or ``huber``."""
     teacher_supervising_intervals: int = 0
@@ -221,11 +227,14 @@ class TeacherConfig:
         _check(lo <= self.teacher_loss_coef <= hi, f"{path}.teacher_loss_coef", self.teacher_loss_coef,
                f"must be in teacher_loss_coef_range {self.teacher_loss_coef_range}")
         for name in ("teacher_coef_decay", "teacher_loss_coef_decay"):
-            _check(0.0 < getattr(self, name) <= 1.0, f"{path}.{name}", getattr(self, name), "must be in (0, 1]")
+            value = getattr(self, name)
+            _check(value is None or 0.0 <= value <= 1.0, f"{path}.{name}", value, "must be in [0, 1] or None")
+        _check(self.teacher_loss_coef_direction in ("decay", "increase"), f"{path}.teacher_loss_coef_direction",
+               self.teacher_loss_coef_direction, "must be one of ['decay', 'increase']")
         modes = ["kl", "original_kl", "norm", "mse", "huber"]
         _check(self.teacher_coef_mode in modes, f"{path}.teacher_coef_mode", self.teacher_coef_mode,
                f"must be one of {modes}")
-        for name in ("teacher_coef_interval", "teacher_loss_coef_interval", "teacher_apply_interval",
+        for name in ("teacher_coef_decay_interval", "teacher_loss_coef_decay_interval", "teacher_apply_interval",
                      "teacher_update_interval", "lora_r"):
             _check(getattr(self, name) >= 1, f"{path}.{name}", getattr(self, name), "must be >= 1")
         for name in ("teacher_supervising_intervals", "teacher_updating_intervals"):
@@ -246,11 +255,11 @@ class AMPConfig:
     gradient_penalty_coeff: Optional[float] = None
     """Weight of the expert gradient penalty; ``None``: 10 for lsgan, 5 for bce."""
     style_weight: float = 0.5
-    """``mix="lerp"``: ``r = (1 - w) r_task + w r_style``."""
+    """``mix="interpolate"``: ``r = (1 - w) r_task + w r_style``."""
     reward_scale: float = 1.0
     """``mix="add"``: ``r = r_task + scale * r_style``."""
-    mix: str = "lerp"
-    """How the style reward enters the reward: ``"lerp"`` or ``"add"``."""
+    mix: str = "interpolate"
+    """How the style reward enters the reward: ``"interpolate"`` or ``"add"``."""
     lr: float = 1e-3
     """Adam learning rate of the discriminator."""
     update_interval: int = 1
@@ -267,7 +276,7 @@ class AMPConfig:
         _check(self.gradient_penalty_coeff is None or self.gradient_penalty_coeff >= 0,
                f"{path}.gradient_penalty_coeff", self.gradient_penalty_coeff, "must be >= 0 or None")
         _check(0.0 <= self.style_weight <= 1.0, f"{path}.style_weight", self.style_weight, "must be in [0, 1]")
-        _check(self.mix in ("lerp", "add"), f"{path}.mix", self.mix, "must be one of ['lerp', 'add']")
+        _check(self.mix in ("interpolate", "add"), f"{path}.mix", self.mix, "must be one of ['interpolate', 'add']")
         _check(self.lr > 0, f"{path}.lr", self.lr, "must be > 0")
         for name in ("update_interval", "num_minibatches"):
             _check(getattr(self, name) >= 1, f"{path}.{name}", getattr(self, name), "must be >= 1")
@@ -335,6 +344,8 @@ class RunConfig:
     """Cap on the length of an evaluation episode (control steps)."""
     render: bool = True
     """Render a film strip of agent vs reference at the end (skipped with a note if no GL)."""
+    render_steps: int = 90
+    """Control steps of the rendered episode (3 s at 0.03 s per step)."""
     progress: bool = True
     """Show a tqdm progress bar (rank 0)."""
 
@@ -346,6 +357,7 @@ class RunConfig:
         _check(self.keep_checkpoints >= 1, f"{path}.keep_checkpoints", self.keep_checkpoints, "must be >= 1")
         _check(self.eval_episodes >= 0, f"{path}.eval_episodes", self.eval_episodes, "must be >= 0")
         _check(self.eval_max_steps >= 1, f"{path}.eval_max_steps", self.eval_max_steps, "must be >= 1")
+        _check(self.render_steps >= 1, f"{path}.render_steps", self.render_steps, "must be >= 1")
 
 
 @dataclass
@@ -413,6 +425,7 @@ def _smoke() -> TrainConfig:
     cfg.run.checkpoint_interval = 2
     cfg.run.eval_episodes = 1
     cfg.run.eval_max_steps = 30
+    cfg.run.render_steps = 12
     cfg.network.actor_kwargs = {}
     for stage in (cfg.stage1, cfg.stage2):
         stage.iterations = 3
@@ -446,11 +459,14 @@ def config_to_dict(cfg: Any) -> dict:
     return plain(cfg)
 
 
+_MAPPING_FIELDS = ("kwargs", "reward_weights")
+
+
 def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        if isinstance(v, dict) and v and not key.endswith("kwargs"):
+        if isinstance(v, dict) and v and not key.endswith(_MAPPING_FIELDS):
             out.update(_flatten(v, key + "."))
         else:
             out[key] = v

@@ -1,0 +1,604 @@
+"""One training stage of DAgger-MMPPO, wired from TorchRL components.
+
+Data flows one way (ARCHITECTURE.md): ``HumanoidMimicEnv`` (+ ``VecNormV2`` observation
+normalisation) -> TorchRL ``Collector`` (policy: the student actor, plus in stage 2 the DAgger network
+writing ``("dagger", ...)``) -> optional RND intrinsic reward and AMP style reward on the batch ->
+``GAE(vectorized=True)`` -> whole-batch advantage normalisation -> ``TensorDictReplayBuffer(
+LazyTensorStorage, SamplerWithoutReplacement)`` mini-batches -> optional ``SymmetryAugment`` ->
+``MMPPOLoss`` (+ ``DAggerLoRALoss`` with its own AdamW on the LoRA parameters, ``AMPLoss``, the RND
+predictor) -> optimisers with gradient clipping -> schedules (``TeacherSchedule.apply`` every
+iteration, the learning-rate schedule).
+
+Stage 1 (``fixed_base=True``, teacher off) is plain PPO. Stage 2 starts the student actor AND the
+critic from stage 1's weights (copied; the critic's value of the fixed-base task is a better start
+than a random one, and GAE re-fits it within a few iterations) and the observation normaliser from
+stage 1's statistics; the DAgger network is ``make_dagger_network(stage-1 actor)``.
+
+Resumable exactly. Every ``run.checkpoint_interval`` iterations the stage writes a checkpoint with
+every weight, optimiser, normaliser, schedule, counter and RNG state (all ranks'), and the collector
+starts fresh episodes from a seed that depends only on (seed, rank, iteration). Checkpoints are
+episode boundaries, so a run resumed from one continues exactly as the uninterrupted run does.
+
+Multi-process (``torchrun``): each rank collects with its own seed; parameters are broadcast from
+rank 0 at the start, every optimiser's gradients are averaged every mini-batch, the adaptive-LR KL is
+averaged, normaliser statistics are averaged after each collection, and only rank 0 writes. At the
+end of the stage the ranks check that their parameters are bit-identical.
+
+Example:
+    >>> from torchrl_mmppo.training import make_config, StageTrainer
+    >>> cfg = make_config("smoke")
+    >>> trainer = StageTrainer(cfg, stage=1, directory="runs/example/stage1")   # doctest: +SKIP
+    >>> summary = trainer.train()                                                # doctest: +SKIP
+"""
+from __future__ import annotations
+
+import math
+import random
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.objectives.value import GAE
+
+from torchrl_mmppo.training.checkpoint import CheckpointError, CheckpointManager, rng_state, set_rng_state
+from torchrl_mmppo.training.components import (
+    get_vecnorm,
+    make_env,
+    make_networks,
+    normalized_keys,
+    symmetrize_vecnorm,
+    sync_vecnorm,
+)
+from torchrl_mmppo.training.config import TrainConfig, config_to_dict
+from torchrl_mmppo.training.distributed import DistContext
+from torchrl_mmppo.training.precision import autocast_forward
+from torchrl_mmppo.training.report import MetricsLogger
+
+__all__ = ["StageTrainer", "RunError", "seed_everything", "find_stage_checkpoint"]
+
+
+class RunError(RuntimeError):
+    """A run-level problem: a missing or incompatible ``--init-from``, a bad ``--resume`` folder."""
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+def find_stage_checkpoint(path: str | Path, stage: int = 1) -> Path:
+    """The latest checkpoint of ``stage`` under ``path`` (a run folder, a stage folder or a checkpoint file)."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    candidates = [path / f"stage{stage}" / "checkpoints", path / "checkpoints"]
+    for folder in candidates:
+        latest = CheckpointManager(folder).latest()
+        if latest is not None:
+            return latest
+    if not path.exists():
+        raise RunError(f"--init-from {str(path)!r} does not exist")
+    raise RunError(
+        f"--init-from {str(path)!r}: no stage-{stage} checkpoint found (looked for ckpt_*.pt in "
+        + " and ".join(repr(str(c)) for c in candidates) + ")"
+    )
+
+
+def _mean(values: list[float]) -> float:
+    return float(sum(values) / len(values)) if values else float("nan")
+
+
+class StageTrainer:
+    """Trains one stage (1: fixed base, PPO; 2: DAgger-MMPPO) and writes its stage folder.
+
+    The folder gets ``checkpoints/``, ``metrics.csv``, ``csv/`` and ``tensorboard/`` (rank 0 only).
+
+    Args:
+        cfg: the whole (validated) :class:`~torchrl_mmppo.training.config.TrainConfig`.
+        stage: 1 or 2.
+        directory: the stage folder.
+        ctx: the process's :class:`~torchrl_mmppo.training.distributed.DistContext` (default: single process).
+        init_from: stage 2: a stage-1 checkpoint, stage folder or run folder (required when the teacher is on).
+        resume: continue from the latest checkpoint in ``directory/checkpoints``.
+    """
+
+    def __init__(self, cfg: TrainConfig, stage: int, directory: str | Path, *, ctx: DistContext | None = None,
+                 init_from: str | Path | None = None, resume: bool = False):
+        self.cfg = cfg
+        self.stage = stage
+        self.scfg = cfg.stage(stage)
+        self.directory = Path(directory)
+        self.ctx = ctx if ctx is not None else DistContext()
+        self.device = self.ctx.device
+        run = cfg.run
+        if run.num_threads is not None:
+            torch.set_num_threads(run.num_threads)
+        self.seed = run.seed + 1000 * self.ctx.rank + 100 * stage
+        seed_everything(self.seed)
+        self.checkpoints = CheckpointManager(self.directory / "checkpoints", keep=run.keep_checkpoints)
+
+        init_state = None
+        if init_from is not None:
+            ckpt = find_stage_checkpoint(init_from, stage=1)
+            init_state = CheckpointManager.load(ckpt)
+            self.init_from = ckpt
+        else:
+            self.init_from = None
+        if self.scfg.teacher.enabled and init_state is None:
+            raise RunError(
+                f"stage {stage} trains with the DAgger teacher (stage{stage}.teacher.enabled=true), which is built "
+                "from a stage-1 actor: pass --init-from RUN (a run folder with stage1/checkpoints) or run both stages"
+            )
+
+        p = self.scfg.ppo
+        self.env = make_env(self.scfg, seed=self.seed, device="cpu",
+                            normalizer_state=None if init_state is None else init_state["normalizer"])
+        self.vecnorm = get_vecnorm(self.env)
+        self.base_env = self.env.base_env
+        self.actor, self.critic = make_networks(self.env, cfg.network)
+        if init_state is not None:
+            self._load_init(init_state)
+        self.actor.to(self.device)
+        self.critic.to(self.device)
+
+        self._build_teacher()
+        self._build_amp()
+        self._build_rnd()
+        if run.precision == "bf16":
+            nets = [self.actor, self.critic] + ([self.dagger] if self.dagger is not None else [])
+            autocast_forward(nets, self.device.type)
+
+        sym = self.scfg.symmetry
+        self.mirror = self.base_env.mirror if (sym.augment or sym.mirror_loss_coeff > 0) else None
+        self.augment = None
+        if sym.augment:
+            from torchrl_mmppo.transforms import SymmetryAugment
+
+            self.augment = SymmetryAugment(self.mirror)
+        self._build_loss()
+
+        self.frames_per_batch = self.scfg.env.num_envs * p.steps_per_env
+        policy = self.actor if self.dagger is None else TensorDictSequential(self.actor, self.dagger)
+        self.policy = policy
+        self.collector = Collector(
+            self.env,
+            policy,
+            frames_per_batch=self.frames_per_batch,
+            total_frames=-1,
+            policy_device=self.device,
+            storing_device=self.device,
+            env_device="cpu",
+            auto_register_policy_transforms=False,
+        )
+        self._batches = iter(self.collector)
+        self.replay_buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(self.frames_per_batch, device=self.device),
+            sampler=SamplerWithoutReplacement(drop_last=True),
+            batch_size=self.frames_per_batch // p.num_minibatches,
+        )
+
+        self.iteration = 0
+        self.frames = 0
+        self.wall_time = 0.0
+        self.ctx.broadcast_parameters(self._synced_modules())
+        if resume:
+            self._resume()
+
+    # ------------------------------------------------------------------ construction
+    def _load_init(self, state: dict) -> None:
+        for name, module in (("actor", self.actor), ("critic", self.critic)):
+            try:
+                module.load_state_dict(state[name])
+            except (RuntimeError, KeyError) as err:
+                raise RunError(
+                    f"--init-from {str(self.init_from)!r}: its {name} does not fit this stage's networks "
+                    f"(network config or observation terms differ): {err}"
+                ) from err
+
+    def _build_teacher(self) -> None:
+        t = self.scfg.teacher
+        self.dagger = self.dagger_loss = self.dagger_optim = self.teacher_schedule = None
+        if not t.enabled:
+            return
+        from torchrl_mmppo.modules import lora_parameters, make_dagger_network
+        from torchrl_mmppo.objectives import DAggerLoRALoss
+        from torchrl_mmppo.schedules import TeacherSchedule
+
+        self.dagger = make_dagger_network(self.actor, r=t.lora_r, alpha=t.lora_alpha, dropout=t.lora_dropout)
+        self.dagger.to(self.device)
+        self.lora_params = list(lora_parameters(self.dagger))
+        self.dagger_loss = DAggerLoRALoss(self.dagger, self.actor, teacher_coef=t.teacher_coef)
+        self.dagger_optim = torch.optim.AdamW(self.lora_params, lr=t.teacher_lr)
+        self.teacher_schedule = TeacherSchedule(
+            t.teacher_coef,
+            t.teacher_loss_coef,
+            teacher_coef_range=t.teacher_coef_range,
+            teacher_coef_decay=t.teacher_coef_decay,
+            teacher_coef_decay_interval=t.teacher_coef_decay_interval,
+            teacher_loss_coef_range=t.teacher_loss_coef_range,
+            teacher_loss_coef_decay=t.teacher_loss_coef_decay,
+            teacher_loss_coef_decay_interval=t.teacher_loss_coef_decay_interval,
+            teacher_loss_coef_direction=t.teacher_loss_coef_direction,
+            teacher_supervising_intervals=t.teacher_supervising_intervals,
+            teacher_updating_intervals=t.teacher_updating_intervals,
+            teacher_apply_interval=t.teacher_apply_interval,
+            teacher_update_interval=t.teacher_update_interval,
+        )
+
+    def _build_amp(self) -> None:
+        a = self.scfg.amp
+        self.amp_loss = self.amp_optim = self.style = self.amp_replay = None
+        if not a.enabled:
+            return
+        from torchrl_mmppo.modules import Discriminator
+        from torchrl_mmppo.objectives import AMPLoss
+        from torchrl_mmppo.transforms import StyleRewardTransform
+        from torchrl_mmppo.transforms.amp_reward import AMPReplay
+
+        feature_dim = self.env.observation_spec["amp_observation"].shape[-1]
+        disc = Discriminator(feature_dim, hidden=a.hidden_sizes).to(self.device)
+        self.discriminator = disc
+        self.amp_loss = AMPLoss(disc, loss_type=a.loss_type, gradient_penalty_coeff=a.gradient_penalty_coeff)
+        self.amp_optim = torch.optim.Adam(disc.parameters(), lr=a.lr)
+        self.style = StyleRewardTransform(disc, loss_type=a.loss_type, mixing=a.mix, style_weight=a.style_weight,
+                                          amp_reward_scale=a.reward_scale)
+        self.amp_generator = torch.Generator().manual_seed(self.seed + 17)
+        library = self.base_env.motion_library
+        self.amp_replay = AMPReplay(lambda n: library.sample_amp_pairs(n, generator=self.amp_generator),
+                                    generator=self.amp_generator)
+
+    def _build_rnd(self) -> None:
+        r = self.scfg.rnd
+        self.rnd = None
+        if not r.enabled:
+            return
+        from torchrl.modules import MLP
+
+        from torchrl_mmppo.transforms import RNDTransform
+
+        keys = [k for k in normalized_keys(self.env.observation_spec) if k[0] == "observation"]
+        dim = sum(int(np.prod(self.env.observation_spec[k].shape[1:])) for k in keys)
+        target = MLP(in_features=dim, out_features=64, num_cells=[128, 128])
+        predictor = MLP(in_features=dim, out_features=64, num_cells=[128, 128])
+        self.rnd = RNDTransform(
+            target, predictor, in_keys=keys, weight=r.weight, final_weight=r.final_weight,
+            weight_schedule=r.weight_schedule, final_step=r.schedule_steps,
+            control_dt=float(self.base_env.control_dt), lr=r.lr,
+        ).to(self.device)
+
+    def _build_loss(self) -> None:
+        from torchrl_mmppo.objectives import MMPPOLoss
+        from torchrl_mmppo.schedules import make_lr_schedule
+
+        p, t, sym = self.scfg.ppo, self.scfg.teacher, self.scfg.symmetry
+        mirror_kwargs = {}
+        if sym.mirror_loss_coeff > 0:
+            mirror_kwargs = dict(mirror_loss_coeff=sym.mirror_loss_coeff, mirror=self.mirror)
+        self.loss = MMPPOLoss(
+            self.actor,
+            self.critic,
+            dagger_network=self.dagger if t.enabled and t.teacher_coef_mode != "kl" else None,
+            clip_epsilon=p.clip_epsilon,
+            entropy_coeff=p.entropy_coeff,
+            critic_coeff=p.critic_coeff,
+            clip_value=p.clip_value,
+            normalize_advantage=False,
+            teacher_coef_mode=t.teacher_coef_mode,
+            teacher_loss_coef=t.teacher_loss_coef if t.enabled else None,
+            **mirror_kwargs,
+        )
+        self.gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=self.critic, vectorized=True)
+        self.params = [q for q in list(self.actor.parameters()) + list(self.critic.parameters()) if q.requires_grad]
+        self.optim = torch.optim.Adam(self.params, lr=p.lr)
+        kwargs = {"fixed": dict(lr=p.lr), "linear": dict(min_lr=p.min_lr), "cosine": dict(min_lr=p.min_lr),
+                  "adaptive": dict(lr=p.lr, desired_kl=p.desired_kl, min_lr=p.min_lr, max_lr=p.max_lr)}[p.schedule]
+        self.lr_schedule = make_lr_schedule(p.schedule, self.optim, total_iterations=self.scfg.iterations, **kwargs)
+
+    def _synced_modules(self) -> list[torch.nn.Module]:
+        mods = [self.actor, self.critic]
+        if self.dagger is not None:
+            mods.append(self.dagger)
+        if self.amp_loss is not None:
+            mods.append(self.discriminator)
+        if self.rnd is not None:
+            mods.append(self.rnd)
+        return mods
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        state = {
+            "iteration": self.iteration,
+            "stage": self.stage,
+            "frames": self.frames,
+            "wall_time": self.wall_time,
+            "config": config_to_dict(self.cfg),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "normalizer": self.vecnorm.state_dict(),
+            "optim": self.optim.state_dict(),
+            "loss": self.loss.state_dict(),
+            "lr_schedule": self.lr_schedule.state_dict(),
+        }
+        if self.dagger is not None:
+            state.update(dagger=self.dagger.state_dict(), dagger_optim=self.dagger_optim.state_dict(),
+                         dagger_loss=self.dagger_loss.state_dict(), teacher_schedule=self.teacher_schedule.state_dict())
+        if self.amp_loss is not None:
+            state.update(discriminator=self.discriminator.state_dict(), amp_optim=self.amp_optim.state_dict(),
+                         amp_loss=self.amp_loss.state_dict(), style=self.style.state_dict(),
+                         amp_generator=self.amp_generator.get_state())
+        if self.rnd is not None:
+            state.update(rnd=self.rnd.state_dict(), rnd_optim=self.rnd.optimizer.state_dict())
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.iteration = int(state["iteration"])
+        self.frames = int(state["frames"])
+        self.wall_time = float(state["wall_time"])
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.vecnorm.load_state_dict(state["normalizer"])
+        self.optim.load_state_dict(state["optim"])
+        self.loss.load_state_dict(state["loss"])
+        self.lr_schedule.load_state_dict(state["lr_schedule"])
+        if self.dagger is not None:
+            self.dagger.load_state_dict(state["dagger"])
+            self.dagger_optim.load_state_dict(state["dagger_optim"])
+            self.dagger_loss.load_state_dict(state["dagger_loss"])
+            self.teacher_schedule.load_state_dict(state["teacher_schedule"])
+        if self.amp_loss is not None:
+            self.discriminator.load_state_dict(state["discriminator"])
+            self.amp_optim.load_state_dict(state["amp_optim"])
+            self.amp_loss.load_state_dict(state["amp_loss"])
+            self.style.load_state_dict(state["style"])
+            self.amp_generator.set_state(state["amp_generator"])
+        if self.rnd is not None:
+            self.rnd.load_state_dict(state["rnd"])
+            self.rnd.optimizer.load_state_dict(state["rnd_optim"])
+
+    def _resume(self) -> None:
+        latest = self.checkpoints.latest()
+        if latest is None:
+            raise RunError(f"--resume: no checkpoint in {str(self.checkpoints.directory)!r}")
+        state = CheckpointManager.load(latest)
+        if state.get("stage") != self.stage:
+            raise CheckpointError(f"checkpoint {str(latest)!r} is of stage {state.get('stage')}, expected {self.stage}")
+        self.load_state_dict(state)
+        ranks = state.get("rng", [])
+        if len(ranks) != self.ctx.world_size:
+            raise RunError(
+                f"--resume: the checkpoint was written by {len(ranks)} process(es), this run has {self.ctx.world_size}"
+            )
+        set_rng_state(ranks[self.ctx.rank])
+
+    def _save(self) -> Path | None:
+        rngs = self._gather_rng()
+        if not self.ctx.is_rank0:
+            return None
+        state = self.state_dict()
+        state["rng"] = rngs
+        return self.checkpoints.save(state, self.iteration)
+
+    def _gather_rng(self) -> list:
+        mine = rng_state()
+        if not self.ctx.active:
+            return [mine]
+        import torch.distributed as dist
+
+        out = [None] * self.ctx.world_size
+        dist.all_gather_object(out, mine)
+        return out
+
+    # ------------------------------------------------------------------ one iteration
+    def _restart_episodes(self, k: int) -> None:
+        self.env.set_seed(self.seed + 7919 * (k + 1))
+        self.collector.reset()
+
+    def _collect(self) -> TensorDictBase:
+        if self.dagger is not None:
+            self.dagger.eval()
+        batch = next(self._batches)
+        if self.dagger is not None:
+            self.dagger.train()
+        sync_vecnorm(self.vecnorm, self.ctx)
+        if self.mirror is not None:
+            symmetrize_vecnorm(self.vecnorm, self.mirror)
+        return batch
+
+    def _episode_metrics(self, batch: TensorDictBase) -> dict[str, float]:
+        nxt = batch.get("next")
+        m = {"train/reward": float(nxt.get("reward").mean())}
+        for key in ("tracking_error", "joint_error", "mpjpe", "mpjpe_local"):
+            if key in nxt.keys():
+                m[f"train/{key}"] = float(nxt.get(key).float().mean())
+        done = nxt.get("done").squeeze(-1)
+        if bool(done.any()):
+            terminated = nxt.get("terminated").squeeze(-1)[done]
+            m["train/success_rate"] = float((~terminated).float().mean())
+            m["train/episode_return"] = float(nxt.get("episode_reward").squeeze(-1)[done].mean())
+            m["train/episodes"] = float(done.sum())
+        for key in ("style_reward", "intrinsic_reward"):
+            if key in nxt.keys():
+                m[f"train/{key}"] = float(nxt.get(key).mean())
+        return m
+
+    @torch.no_grad()
+    def _kl(self, mb: TensorDictBase) -> float:
+        """Mean Gaussian KL(behaviour || current policy) on a mini-batch (the adaptive-LR signal)."""
+        from torchrl_mmppo.objectives.utils import gaussian_loc_scale
+        from torchrl_mmppo.schedules import gaussian_kl
+
+        loc, scale = gaussian_loc_scale(self.actor.get_dist(mb.clone(False)))
+        return float(gaussian_kl(mb.get("loc"), mb.get("scale"), loc, scale))
+
+    def _step(self, optim, params, loss: torch.Tensor, max_norm: float) -> float:
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.ctx.all_reduce_grads(params)
+        norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+        optim.step()
+        return float(norm)
+
+    def _update(self, batch: TensorDictBase, k: int, flags: dict) -> dict[str, float]:
+        p = self.scfg.ppo
+        logs: dict[str, list[float]] = {}
+
+        def add(name, value):
+            logs.setdefault(name, []).append(float(value))
+
+        flat = batch.reshape(-1)
+        rb = self.replay_buffer
+        rb.empty()
+        rb.extend(flat)
+        imitation_on = flags.get("imitation_applies", False)
+        dagger_on = flags.get("dagger_update", False)
+        for _ in range(p.num_epochs):
+            for _ in range(p.num_minibatches):
+                mb = rb.sample()
+                if self.augment is not None:
+                    mb = self.augment(mb.exclude("index"))
+                out = self.loss(mb)
+                total = out["loss_objective"] + out["loss_critic"]
+                if "loss_entropy" in out.keys():
+                    total = total + out["loss_entropy"]
+                if "loss_imitation" in out.keys():
+                    add("loss/imitation", out["imitation"])
+                    if imitation_on:
+                        total = total + out["loss_imitation"]
+                if "loss_mirror" in out.keys():
+                    total = total + out["loss_mirror"]
+                    add("loss/mirror", out["loss_mirror"].detach())
+                add("loss/objective", out["loss_objective"].detach())
+                add("loss/critic", out["loss_critic"].detach())
+                if self.lr_schedule.needs_kl:
+                    kl = self.ctx.mean(self._kl(mb))
+                    add("train/kl", kl)
+                    self.lr_schedule.step_minibatch(kl)
+                add("grad_norm/actor_critic", self._step(self.optim, self.params, total, p.max_grad_norm))
+                if dagger_on:
+                    d = self.dagger_loss(mb)
+                    self._step(self.dagger_optim, self.lora_params, d["loss_dagger"], self.scfg.teacher.max_grad_norm)
+                    add("loss/dagger", d["loss_dagger"].detach())
+                    add("train/dagger_student_distance", d["dagger_student_distance"])
+        if self.amp_loss is not None:
+            a = self.scfg.amp
+            if k % a.update_interval == 0 or k < a.pretrain_steps:
+                n = max(1, self.amp_replay.current.numel() // a.num_minibatches)
+                for _ in range(a.num_minibatches):
+                    out = self.amp_loss(self.amp_replay.sample(n))
+                    loss = out["loss_discriminator"] + out["loss_gradient_penalty"]
+                    self._step(self.amp_optim, list(self.discriminator.parameters()), loss, 1e9)
+                    add("loss/discriminator", out["loss_discriminator"].detach())
+                    add("loss/gradient_penalty", out["loss_gradient_penalty"].detach())
+                    add("amp/expert_accuracy", out["expert_accuracy"])
+                    add("amp/policy_accuracy", out["policy_accuracy"])
+        if self.rnd is not None:
+            rnd_params = list(self.rnd.predictor_network.parameters())
+            loss = self.rnd.loss(batch)
+            self._step(self.rnd.optimizer, rnd_params, loss, 1e9)
+            add("loss/rnd", loss.detach())
+        return {name: _mean(v) for name, v in logs.items()}
+
+    def _iteration(self, k: int) -> dict[str, float]:
+        t0 = time.perf_counter()
+        flags = {}
+        if self.teacher_schedule is not None:
+            flags = self.teacher_schedule.apply(k, self.loss, self.dagger_loss)
+        if k % self.cfg.run.checkpoint_interval == 0:
+            self._restart_episodes(k)
+        batch = self._collect()
+        t_collect = time.perf_counter() - t0
+        metrics = self._episode_metrics(batch)
+        with torch.no_grad():
+            if self.rnd is not None:
+                batch = self.rnd(batch)
+            if self.amp_replay is not None:
+                self.amp_replay.extend(batch)
+                batch = self.style(batch)
+            self.gae(batch)
+            if self.scfg.ppo.normalize_advantage:
+                adv = batch.get("advantage")
+                batch.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
+        metrics.update(self._update(batch, k, flags))
+        lr_used = self.optim.param_groups[0]["lr"]
+        self.lr_schedule.step_iteration()
+        self.collector.update_policy_weights_()
+        self.frames += batch.numel() * self.ctx.world_size
+        dt = time.perf_counter() - t0
+        metrics.update({
+            "schedule/lr": lr_used,
+            "perf/fps": batch.numel() * self.ctx.world_size / dt,
+            "perf/collect_s": t_collect,
+            "perf/iteration_s": dt,
+            "frames": float(self.frames),
+        })
+        if self.teacher_schedule is not None:
+            metrics["schedule/rho"] = float(self.dagger_loss.teacher_coef)
+            metrics["schedule/lambda_I"] = float(flags["teacher_loss_coef"])
+            metrics["schedule/imitation_applied"] = float(bool(flags.get("imitation_applies", False)))
+            metrics["schedule/dagger_updated"] = float(bool(flags.get("dagger_update", False)))
+        return metrics
+
+    # ------------------------------------------------------------------ loop
+    def train(self, stop_after: int | None = None) -> dict[str, float]:
+        """Run the remaining iterations (at most ``stop_after`` in this call); return the last metrics."""
+        run, total = self.cfg.run, self.scfg.iterations
+        logger = None
+        if self.ctx.is_rank0:
+            logger = MetricsLogger(self.directory, resume_iteration=self.iteration - 1 if self.iteration else None)
+        bar = None
+        if self.ctx.is_rank0 and run.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, initial=self.iteration, desc=f"stage {self.stage}", unit="it", dynamic_ncols=True)
+        last: dict[str, float] = {}
+        done_here = 0
+        try:
+            while self.iteration < total and (stop_after is None or done_here < stop_after):
+                k = self.iteration
+                t0 = time.perf_counter()
+                last = self._iteration(k)
+                self.iteration = k + 1
+                done_here += 1
+                self.wall_time += time.perf_counter() - t0
+                if logger is not None:
+                    logger.log(last, step=k)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(fps=f"{last['perf/fps']:.0f}", reward=f"{last['train/reward']:.3f}",
+                                    err=f"{last.get('train/tracking_error', float('nan')):.3f}")
+                if self.iteration % run.checkpoint_interval == 0 or self.iteration == total:
+                    self._save()
+            if self.iteration == total:
+                last["dist/max_param_divergence"] = self.check_ranks_in_sync()
+        finally:
+            if bar is not None:
+                bar.close()
+            if logger is not None:
+                logger.close()
+        return last
+
+    def check_ranks_in_sync(self) -> float:
+        """Max |theta_rank - theta_rank0| over every trained parameter; raises if the ranks diverged."""
+        if not self.ctx.active:
+            return 0.0
+        import torch.distributed as dist
+
+        flat = torch.cat([q.detach().reshape(-1).float() for m in self._synced_modules() for q in m.parameters()])
+        ref = flat.clone()
+        dist.broadcast(ref, src=0)
+        diff = (flat - ref).abs().max()
+        dist.all_reduce(diff, op=dist.ReduceOp.MAX)
+        if float(diff) != 0.0:
+            raise RuntimeError(f"ranks diverged: max parameter difference to rank 0 is {float(diff):.3g}")
+        return float(diff)
+
+    def close(self) -> None:
+        self.collector.shutdown()
