@@ -106,14 +106,6 @@ def assets_dir() -> str:
     return os.path.join(os.path.dirname(envpool_assets.__file__), "mujoco", "locomotion", "assets_dm_control")
 
 
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 class _Reader:
     def __init__(self, buf: bytes, path: str):
         self.buf, self.path, self.offset = buf, path, 0

@@ -127,7 +127,7 @@ class WalkerModel:
         target = lo + (c + 1.0) * 0.5 * (hi - lo)
         return target[..., self.mocap_to_actuator]
 
-    def qpos(self, root_pos, root_quat, joints) -> np.ndarray:
+    def qpos(self, root_pos, root_quat, joints) -> tuple[np.ndarray, np.ndarray]:
         """Batched qpos entries of this walker: returns ``(adr [63], values [..., 63])`` to write as ``qpos[..., adr] = values``."""
         root_pos, root_quat, joints = (np.asarray(x, dtype=np.float64) for x in (root_pos, root_quat, joints))
         _check_last(root_pos, 3, "root_pos")
@@ -140,7 +140,7 @@ class WalkerModel:
         )
         return np.concatenate([self.root_qposadr, self.joint_qposadr]), values
 
-    def qvel(self, root_linvel, root_angvel_local, joints_vel) -> np.ndarray:
+    def qvel(self, root_linvel, root_angvel_local, joints_vel) -> tuple[np.ndarray, np.ndarray]:
         """Batched qvel entries: ``(adr [62], values [..., 62])``; angular velocity in the root frame."""
         parts = [np.asarray(x, dtype=np.float64) for x in (root_linvel, root_angvel_local, joints_vel)]
         for x, d, n in zip(parts, (3, 3, self.num_joints), ("root_linvel", "root_angvel_local", "joints_vel")):
