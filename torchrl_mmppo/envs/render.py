@@ -131,7 +131,7 @@ def render_filmstrip(qpos_agent_seq, qpos_ref_seq, path, n_frames: int = 6, **re
 
 
 def render_video(qpos_agent_seq, qpos_ref_seq, path, fps: float = 1 / 0.03, **render_kwargs) -> str:
-    """Write an MP4 (needs ``imageio-ffmpeg``: ``pip install torchrl-mmppo[video]``) or a GIF (``.gif``); returns the path."""
+    """Write an MP4 (through ``imageio-ffmpeg``, a dependency) or a GIF (``.gif``); returns the path."""
     import imageio.v3 as iio
 
     path = os.fspath(path)
@@ -142,8 +142,8 @@ def render_video(qpos_agent_seq, qpos_ref_seq, path, fps: float = 1 / 0.03, **re
         try:
             import imageio_ffmpeg  # noqa: F401
         except ImportError as err:
-            raise ImportError("writing MP4 needs imageio-ffmpeg: `pip install imageio-ffmpeg` "
-                              "(or `pip install torchrl-mmppo[video]`), or pass a .gif path") from err
+            raise ImportError("writing MP4 needs imageio-ffmpeg (a dependency of torchrl-mmppo): "
+                              "`pip install imageio-ffmpeg`, or pass a .gif path") from err
     frames = render_frames(qpos_agent_seq, qpos_ref_seq, **render_kwargs)
     if ext == ".mp4":
         iio.imwrite(path, frames, fps=fps, codec="libx264", macro_block_size=1)
