@@ -356,11 +356,11 @@ def test_torchrl_loss_mask_is_respected(nets):
 
 
 # -------------------------------------------------------------------------- gradient isolation
-@pytest.mark.parametrize("mode", TEACHER_COEF_MODES)
-@pytest.mark.parametrize("with_network", [False, True])
+@pytest.mark.parametrize(
+    "mode, with_network",
+    [(m, False) for m in TEACHER_COEF_MODES] + [(m, True) for m in NET_MODES],  # kl reads the stored action only
+)
 def test_imitation_gradient_reaches_only_the_actor(nets, make_dagger_network, mode, with_network):
-    if with_network and mode == "kl":
-        pytest.skip("the kl mode reads the stored DAgger action only")
     actor, critic, batch = nets
     dnet = make_dagger_network() if with_network else None
     loss = MMPPOLoss(actor, critic, dagger_network=dnet, teacher_coef_mode=mode, teacher_loss_coef=1.0)
@@ -484,7 +484,7 @@ def test_mirror_term(nets, mirror_op):
     loss = MMPPOLoss(actor, critic, mirror_loss_coeff=0.2, mirror=mirror_op)
     out = loss(batch)
     expected = mirror_loss(actor, batch, mirror_op)
-    assert float(expected) > 0
+    assert expected.item() > 0
     torch.testing.assert_close(out["loss_mirror"], 0.2 * expected)
     assert "loss_mirror" in loss.out_keys
     out["loss_mirror"].backward()
@@ -505,7 +505,7 @@ def test_mirror_term_is_zero_for_an_equivariant_actor(make_actor, make_critic, m
     _set_gaussian(actor, torch.eye(2), torch.zeros(2), [1.0, 1.0])
     op = MirrorOperator({"x": TermMirror([1, 0])}, action=TermMirror([1, 0]))
     out = MMPPOLoss(actor, critic, mirror_loss_coeff=1.0, mirror=op)(make_batch(obs_dim=2, act_dim=2, actor=actor))
-    assert float(out["loss_mirror"]) == 0.0
+    assert out["loss_mirror"].item() == 0.0
 
 
 # ------------------------------------------------------------------------ SmoothL2 / L2 losses
@@ -529,6 +529,38 @@ def test_smooth_l2_loss(delta, x, expected):
 def test_l2_loss():
     torch.testing.assert_close(L2Loss()(torch.tensor([1.0, -3.0, 2.0]), torch.tensor([0.0, 0.0, 1.0])), torch.tensor(11.0 / 3))
     assert isinstance(L2Loss(), nn.Module) and isinstance(SmoothL2Loss(), nn.Module)
+
+
+def test_kl_gaussian_diagnostic(hand_setup):
+    actor, critic, batch = hand_setup
+    old_loc, old_scale = torch.tensor([[0.0, -0.5], [1.0, 0.0]]), torch.tensor([[1.0, 1.0], [0.4, 2.5]])
+    batch.set("loc", old_loc)
+    batch.set("scale", old_scale)
+    loss = MMPPOLoss(actor, critic)
+    out = loss(batch)
+    per = [
+        sum(math.log(s1 / s0) + (s0**2 + (m0 - m1) ** 2) / (2 * s1**2) - 0.5 for m0, s0, m1, s1 in zip(lo, so, x, SIGMA_S))
+        for lo, so, x in zip(old_loc.tolist(), old_scale.tolist(), X)
+    ]
+    torch.testing.assert_close(out["kl_gaussian"], torch.tensor(sum(per) / 2))
+    assert not out["kl_gaussian"].requires_grad
+    batch.set("is_mirrored", torch.tensor([False, True]))
+    torch.testing.assert_close(loss(batch)["kl_gaussian"], torch.tensor(per[0]))
+    assert "kl_gaussian" not in loss(batch.exclude("loc")).keys()
+    loss.set_keys(behavior_loc="old_loc")
+    batch.rename_key_("loc", "old_loc")
+    torch.testing.assert_close(loss(batch)["kl_gaussian"], torch.tensor(per[0]))
+
+
+def test_non_functional_loss(nets, mirror_op):
+    actor, critic, batch = nets
+    kwargs = dict(teacher_coef_mode="original_kl", teacher_loss_coef=1.0, mirror_loss_coeff=0.5, mirror=mirror_op)
+    ref = MMPPOLoss(actor, critic, **kwargs)(batch)
+    out = MMPPOLoss(actor, critic, functional=False, **kwargs)(batch)
+    for key in (*PPO_TERMS, "loss_imitation", "loss_mirror"):
+        torch.testing.assert_close(out[key], ref[key])
+    (out["loss_imitation"] + out["loss_mirror"]).backward()
+    assert _nonzero(_linear(actor).weight.grad)
 
 
 def test_forward_with_td_keyword(nets):

@@ -173,12 +173,18 @@ class MMPPOLoss(ClipPPOLoss):
             dagger_scale: the DAgger network's std ``sigma_D``. Defaults to ``("dagger", "scale")``.
             is_mirrored: bool ``[*B]`` flag of the mirrored half written by SymmetryAugment; those
                 rows are left out of the imitation and mirror terms. Defaults to ``"is_mirrored"``.
+            behavior_loc, behavior_scale: the actor's Gaussian stored at collection (TorchRL's
+                ``"loc"`` / ``"scale"``). When both are in the batch the output carries the detached
+                diagnostic ``kl_gaussian``, the mean ``KL(behaviour || current)`` summed over action
+                dims, which :class:`~torchrl_mmppo.schedules.AdaptiveKLLR` needs (no extra actor pass).
         """
 
         dagger_action: NestedKey = ("dagger", "action")
         dagger_loc: NestedKey = ("dagger", "loc")
         dagger_scale: NestedKey = ("dagger", "scale")
         is_mirrored: NestedKey = "is_mirrored"
+        behavior_loc: NestedKey = "loc"
+        behavior_scale: NestedKey = "scale"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -311,8 +317,10 @@ class MMPPOLoss(ClipPPOLoss):
             dist = self._student_dist
         finally:
             self._student_dist = None
-        if self.imitation_enabled or self.mirror is not None:
-            rows = self._used_rows(tensordict)
+        rows = self._used_rows(tensordict)
+        kl = self._behavior_kl(tensordict, dist, rows)
+        if kl is not None:
+            td_out.set("kl_gaussian", kl)
         if self.imitation_enabled:
             per_sample = self._imitation_per_sample(tensordict, dist, rows)
             if rows is None:
@@ -347,6 +355,26 @@ class MMPPOLoss(ClipPPOLoss):
             value = ~value if i == 0 else value
             rows = value if rows is None else rows & value
         return rows
+
+    def _behavior_kl(self, tensordict: TensorDictBase, dist: D.Distribution, rows) -> torch.Tensor | None:
+        old_loc = tensordict.get(self.tensor_keys.behavior_loc, None)
+        old_scale = tensordict.get(self.tensor_keys.behavior_scale, None)
+        if old_loc is None or old_scale is None:
+            return None
+        try:
+            loc, scale = gaussian_loc_scale(dist)
+        except TypeError:  # not a Gaussian actor: the diagnostic does not apply
+            return None
+        if old_loc.shape != loc.shape or old_scale.shape != scale.shape:
+            raise ValueError(
+                f"stored {self.tensor_keys.behavior_loc!r} / {self.tensor_keys.behavior_scale!r} have shapes "
+                f"{tuple(old_loc.shape)} / {tuple(old_scale.shape)}, the actor's Gaussian {tuple(loc.shape)}"
+            )
+        with torch.no_grad():
+            kl = D.kl_divergence(D.Normal(old_loc, old_scale), D.Normal(loc, scale)).sum(-1)
+            if rows is None:
+                return kl.mean()
+            return kl[rows].sum() / rows.sum().clamp_min(1)
 
     def _read(self, tensordict: TensorDictBase, name: str, source: str = "the input TensorDict"):
         key = getattr(self.tensor_keys, name)
