@@ -8,7 +8,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
 from torchrl_mmppo.modules import MMTransformer, make_actor, make_critic
-from torchrl_mmppo.modules.builders import TermMLP, TermTransformer
+from torchrl_mmppo.modules.builders import TRANSFORMER_PRESETS, TermMLP, TermTransformer
 
 BACKBONES = ["mlp", "transformer"]
 
@@ -151,17 +151,34 @@ def test_unbatched_and_batched_specs_build_the_same_network(synth):
     assert b(td)["action"].shape == (3, 2, synth.action_dim)
 
 
-def test_transformer_presets(synth, spec, action_spec):
-    actor = make_actor(spec, action_spec, backbone="transformer", transformer="cpu")
-    mm = [m for m in actor.modules() if isinstance(m, MMTransformer)][0]
+def _mm(module):
+    return [m for m in module.modules() if isinstance(m, MMTransformer)][0]
+
+
+def test_transformer_presets_and_token_modes(synth, spec, action_spec):
+    assert TRANSFORMER_PRESETS["paper"] == {"d_model": 256, "num_heads": 8, "num_layers": 2, "tokens": "term"}
+    paper = _mm(make_actor(spec, action_spec, backbone="transformer"))
+    assert paper.d_model == 256 and len(paper.layers) == 2 and paper.layers[0].attn.num_heads == 8
+    assert len(paper.obs_tokenizers) == 5 and len(paper.ref_tokenizers) == 3  # one token per term
+    # "cpu": d_model 64, one token per observation group and history length
+    hist_spec = synth.spec(history=4)
+    mm = _mm(make_actor(hist_spec, action_spec, backbone="transformer", transformer="cpu"))
     assert mm.d_model == 64 and len(mm.layers) == 1
+    assert [t.terms for t in mm.obs_tokenizers] == [("joints",), ("joints_vel", "root_height", "gravity", "end_effectors")]
+    assert [t.terms for t in mm.ref_tokenizers] == [("ref_joints", "ref_root_pose", "ref_appendages")]
+    critic = make_critic(spec, backbone="transformer", transformer="cpu", obs_groups=("observation", "privileged"))
+    assert [len(t.terms) for t in _mm(critic).obs_tokenizers] == [5, 2]
+    assert critic(synth.td(spec))["state_value"].shape == (6, 1)
+    # explicit groups override the mode; a dict configuration works too
     actor = make_actor(spec, action_spec, backbone="transformer",
-                       transformer=synth.small_transformer,
+                       transformer=dict(synth.small_transformer, tokens="group"),
                        obs_token_groups={"joint_state": ["joints", "joints_vel"],
                                          "base": ["root_height", "gravity", "end_effectors"]})
-    mm = [m for m in actor.modules() if isinstance(m, MMTransformer)][0]
-    assert len(mm.obs_tokenizers) == 2 and len(mm.ref_tokenizers) == 3
+    mm = _mm(actor)
+    assert len(mm.obs_tokenizers) == 2 and len(mm.ref_tokenizers) == 1
     assert actor(synth.td(spec))["loc"].shape == (6, synth.action_dim)
+    with pytest.raises(ValueError, match="unknown tokens mode 'word'"):
+        make_actor(spec, action_spec, backbone="transformer", transformer=dict(synth.small_transformer, tokens="word"))
 
 
 def test_bad_configuration_raises(synth, spec, action_spec):

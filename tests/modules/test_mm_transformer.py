@@ -6,7 +6,6 @@ import torch.nn.functional as F
 
 from torchrl_mmppo.modules import MMTransformer
 from torchrl_mmppo.modules.mm_transformer import (
-    TRANSFORMER_PRESETS,
     SelfAttention,
     SwiGLUProjection,
     TemporalConvEncoder,
@@ -155,13 +154,11 @@ def test_token_layout_groups_and_embeddings():
         MMTransformer(OBS, 6, obs_groups={"a": ["joints"], "b": ["joints_vel"]}, d_model=16, num_heads=4)
 
 
-def test_paper_defaults_and_presets():
+def test_paper_defaults():
     net = MMTransformer({"q": 4}, 2)
     assert net.d_model == 256 and len(net.layers) == 2 and net.layers[0].attn.num_heads == 8
     assert net.layers[0].fc1.out_features == 4 * 256
     assert all(m.p == 0.0 for m in net.modules() if isinstance(m, nn.Dropout))
-    assert TRANSFORMER_PRESETS["paper"] == {"d_model": 256, "num_heads": 8, "num_layers": 2}
-    assert TRANSFORMER_PRESETS["cpu"]["d_model"] == 64
 
 
 def test_bad_inputs_raise_clear_errors():

@@ -7,8 +7,12 @@ adding a term to the env needs no change here. Two backbones behind one builder:
 - ``"mlp"``: the terms flattened and concatenated (reference terms multiplied by the mask, so a
   masked reference is zero whatever the env stored, and the mask appended as a 0/1 input), then
   a TorchRL :class:`~torchrl.modules.MLP` with ELU. Fast on CPU.
-- ``"transformer"``: :class:`~torchrl_mmppo.modules.MMTransformer` (sizes from
-  :data:`~torchrl_mmppo.modules.mm_transformer.TRANSFORMER_PRESETS` or a dict of kwargs).
+- ``"transformer"``: :class:`~torchrl_mmppo.modules.MMTransformer`, sized by a preset of
+  :data:`TRANSFORMER_PRESETS` or a dict of its kwargs. Tokenisation: ``tokens="term"`` gives one
+  token per term (the paper), ``tokens="group"`` one token per observation group (and history
+  length), i.e. ``[CLS] obs [SEP] ref [SEP]`` with a single obs and a single ref token: on
+  2 CPU cores that is ~5x cheaper than per-term tokens at d_model 64 (see the report numbers).
+  The ``"cpu"`` presets use ``"group"``.
 
 The actor's std is state-independent: tensordict's ``AddStateIndependentNormalScale`` holds a
 learned log-std (parameter ``state_independent_scale``), ``scale = exp(log_std).clamp_min(min_std)``.
@@ -25,11 +29,22 @@ from torch import nn
 from torchrl.data import Composite
 from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, ValueOperator
 
-from torchrl_mmppo.modules.mm_transformer import TRANSFORMER_PRESETS, MMTransformer
+from torchrl_mmppo.modules.mm_transformer import MMTransformer
 
-__all__ = ["make_actor", "make_critic", "TermMLP", "TermTransformer", "GaussianPolicyNet"]
+__all__ = ["make_actor", "make_critic", "TermMLP", "TermTransformer", "GaussianPolicyNet", "TRANSFORMER_PRESETS"]
 
 BACKBONES = ("mlp", "transformer")
+TOKEN_MODES = ("term", "group")
+
+#: Named transformer configurations: MMTransformer sizes plus the tokenisation mode.
+#: ``"paper"`` is the published model (MMTransformer's defaults, one token per term);
+#: the ``"cpu"`` ones fit the CPU budget of ARCHITECTURE.md ("Networks on a CPU budget").
+TRANSFORMER_PRESETS: dict[str, dict] = {
+    "paper": {"d_model": 256, "num_heads": 8, "num_layers": 2, "tokens": "term"},
+    "cpu": {"d_model": 64, "num_heads": 4, "num_layers": 1, "tokens": "group"},
+    "cpu_2layer": {"d_model": 64, "num_heads": 4, "num_layers": 2, "tokens": "group"},
+    "cpu_term": {"d_model": 64, "num_heads": 4, "num_layers": 1, "tokens": "term"},
+}
 
 
 def _group_shapes(observation_spec: Composite, group: str) -> dict[str, tuple[int, ...]]:
@@ -187,6 +202,20 @@ def _resolve_transformer(transformer) -> dict:
     return dict(transformer)
 
 
+def _token_groups(shapes: Mapping[str, tuple[int, ...]], tokens: str, kind: str):
+    """``"term"``: None (one token per term); ``"group"``: one token per (obs group, history length)."""
+    if tokens not in TOKEN_MODES:
+        raise ValueError(f"unknown tokens mode {tokens!r}; expected one of {TOKEN_MODES}")
+    if tokens == "term" or not shapes:
+        return None
+    groups: dict[str, list[str]] = {}
+    for name, shape in shapes.items():
+        prefix = name.split("/", 1)[0] if "/" in name else kind
+        key = prefix if len(shape) == 1 else f"{prefix}_history{shape[0]}"
+        groups.setdefault(key, []).append(name)
+    return groups
+
+
 def _build_backbone(backbone, obs_shapes, ref_shapes, has_mask, out_features, hidden_sizes,
                     activation_class, transformer, obs_token_groups, ref_token_groups):
     if backbone == "mlp":
@@ -194,6 +223,11 @@ def _build_backbone(backbone, obs_shapes, ref_shapes, has_mask, out_features, hi
                        hidden_sizes=hidden_sizes, activation_class=activation_class)
     if backbone == "transformer":
         kwargs = _resolve_transformer(transformer)
+        tokens = kwargs.pop("tokens", "term")
+        if obs_token_groups is None:
+            obs_token_groups = _token_groups(obs_shapes, tokens, "observation")
+        if ref_token_groups is None:
+            ref_token_groups = _token_groups(ref_shapes, tokens, "ref_observation")
         kwargs.update(obs_groups=obs_token_groups, ref_groups=ref_token_groups)
         return TermTransformer(obs_shapes, ref_shapes, has_mask, out_features=out_features, **kwargs)
     raise ValueError(f"unknown backbone {backbone!r}; expected one of {BACKBONES}")
@@ -263,9 +297,11 @@ def make_actor(
         action_spec: the action spec (or a Composite holding ``"action"``); its last dim is A.
         backbone: ``"mlp"`` or ``"transformer"``.
         hidden_sizes, activation_class: the MLP backbone (default (256, 256), ELU).
-        transformer: a preset name of ``TRANSFORMER_PRESETS`` (``"paper"``, ``"cpu"``,
-            ``"cpu_2layer"``) or a dict of :class:`MMTransformer` kwargs.
-        obs_token_groups, ref_token_groups: transformer tokens made of several terms.
+        transformer: a preset name of :data:`TRANSFORMER_PRESETS` (``"paper"``, ``"cpu"``,
+            ``"cpu_2layer"``, ``"cpu_term"``) or a dict of :class:`MMTransformer` kwargs, optionally
+            with ``"tokens"``: ``"term"`` (default) or ``"group"``.
+        obs_token_groups, ref_token_groups: explicit transformer tokens (token name -> terms);
+            they override the preset's ``tokens`` mode.
         init_std: initial action std (0.3 suits position-controlled joints with actions in [-1, 1]).
         min_std: floor of the std.
 

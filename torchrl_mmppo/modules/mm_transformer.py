@@ -7,16 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["MMTransformer", "TRANSFORMER_PRESETS"]
-
-#: Named sizes. ``"paper"`` is the published model (also MMTransformer's defaults); ``"cpu"`` and
-#: ``"cpu_2layer"`` fit the CPU budget of ARCHITECTURE.md ("Networks on a CPU budget").
-TRANSFORMER_PRESETS: dict[str, dict] = {
-    "paper": {"d_model": 256, "num_heads": 8, "num_layers": 2},
-    "cpu": {"d_model": 64, "num_heads": 4, "num_layers": 1},
-    "cpu_2layer": {"d_model": 64, "num_heads": 4, "num_layers": 2},
-}
-
+__all__ = ["MMTransformer"]
 
 class SwiGLUProjection(nn.Module):
     """``w_out(silu(w_gate x) * w_value x)``: the token projection for terms without history."""
@@ -164,8 +155,8 @@ class MMTransformer(nn.Module):
         obs_groups / ref_groups: token name -> list of terms, to put several terms in one token
             (terms in a group must share their history length); every term must appear exactly
             once. Default: one token per term.
-        d_model, num_heads, num_layers: sizes (paper defaults 256, 8, 2; see
-            :data:`TRANSFORMER_PRESETS`).
+        d_model, num_heads, num_layers: sizes (the paper's 256, 8, 2 by default; CPU presets
+            live in :data:`torchrl_mmppo.modules.builders.TRANSFORMER_PRESETS`).
         ffn_ratio: FFN width as a multiple of ``d_model`` (4).
         dropout: attention/FFN dropout (0.0, so rollouts and updates see the same function).
 
