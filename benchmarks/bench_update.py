@@ -1,0 +1,539 @@
+"""Cost of one PPO learning update: TorchRL ClipPPOLoss, MMPPOLoss variants and rsl_rl's PPO.
+
+Every variant learns from the SAME synthetic rollout (``num_envs x num_steps`` frames with the
+humanoid's observation layout, see :func:`observation_layout`) with the same sizes: a 2x256 ELU MLP
+actor (state-independent Gaussian scale) and critic, ``epochs x mini_batches`` Adam steps, clip 0.2,
+clipped value loss, entropy 0.01, grad-norm clip 1.0, fixed learning rate. One "update" is what a
+trainer does between two collections and is timed as a whole:
+
+* GAE (gamma 0.99, lambda 0.95) over the rollout, with whole-batch advantage normalisation, is
+  INCLUDED in every variant (TorchRL's :class:`~torchrl.objectives.value.GAE`, which evaluates the
+  critic on the rollout; rsl_rl's ``PPO.compute_returns``, which reuses the values stored at
+  collection and evaluates only the last observation);
+* then ``epochs`` passes over ``mini_batches`` shuffled mini-batches (TorchRL: a
+  ``TensorDictReplayBuffer`` with ``SamplerWithoutReplacement``; rsl_rl: its ``RolloutStorage``
+  generator), each a forward, backward, clip and optimizer step.
+
+Collection itself (the actor's actions, log-probs and, for MMPPO, the DAgger network's outputs) is
+done once before timing and is not part of the update.
+
+Variants:
+
+* ``clip_ppo`` (a): TorchRL's ``ClipPPOLoss`` with plain TorchRL MLP modules on the concatenated
+  observation (what a TorchRL user writes);
+* ``clip_ppo_mm_nets``: the same loss on this library's ``make_actor``/``make_critic`` MLP networks
+  (separates network cost from loss cost);
+* ``mmppo_no_imitation`` (b): ``MMPPOLoss`` with the imitation term off;
+* ``mmppo_full`` (c): ``MMPPOLoss`` with imitation on every mini-batch plus a ``DAggerLoRALoss`` step
+  (own AdamW) on every mini-batch, DAgger network = ``make_dagger_network`` of the MLP actor;
+* ``mmppo_full_transformer`` (d): (c) with the MMTransformer CPU preset for actor, critic and DAgger;
+* ``rsl_rl`` (e): rsl_rl 5.5.1 ``PPO.compute_returns`` + ``PPO.update`` with ``MLPModel`` actor and
+  critic and a ``RolloutStorage``.
+
+Run ``python benchmarks/bench_update.py --json benchmarks/results/bench_update.json``; ``--quick``
+shrinks everything for a seconds-long smoke run. Timings: ``warmup`` untimed updates, then the
+median of ``repeats`` timed ones, all under the same ``torch.set_num_threads(threads)``.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.common import format_table, machine_info, median_time, set_threads, write_json  # noqa: E402
+
+VARIANTS = (
+    "clip_ppo",
+    "clip_ppo_mm_nets",
+    "mmppo_no_imitation",
+    "mmppo_full",
+    "mmppo_full_transformer",
+    "rsl_rl",
+)
+RATIOS = {
+    "mmppo_full_vs_rsl_rl": ("mmppo_full", "rsl_rl"),
+    "mmppo_full_vs_clip_ppo": ("mmppo_full", "clip_ppo"),
+    "mmppo_no_imitation_vs_clip_ppo": ("mmppo_no_imitation", "clip_ppo"),
+    "clip_ppo_vs_rsl_rl": ("clip_ppo", "rsl_rl"),
+    "clip_ppo_mm_nets_vs_clip_ppo": ("clip_ppo_mm_nets", "clip_ppo"),
+    "mmppo_full_transformer_vs_mmppo_full": ("mmppo_full_transformer", "mmppo_full"),
+}
+TARGETS = {"mmppo_full_vs_rsl_rl": 1.0, "mmppo_full_vs_clip_ppo": 1.3}
+
+
+@dataclasses.dataclass
+class BenchConfig:
+    """Sizes and hyper-parameters shared by every variant."""
+
+    num_envs: int = 64
+    num_steps: int = 64
+    epochs: int = 5
+    mini_batches: int = 4
+    hidden: tuple[int, ...] = (256, 256)
+    action_dim: int = 56
+    lr: float = 1e-3
+    teacher_lr: float = 5e-4
+    teacher_coef: float = 0.9
+    teacher_loss_coef: float = 1.0
+    transformer: str = "cpu"
+    clip_epsilon: float = 0.2
+    entropy_coef: float = 0.01
+    value_coef: float = 1.0
+    max_grad_norm: float = 1.0
+    gamma: float = 0.99
+    lam: float = 0.95
+    done_probability: float = 0.01
+    no_ref_fraction: float = 0.1
+    threads: int = 2
+    warmup: int = 2
+    repeats: int = 7
+    transformer_warmup: int = 1
+    transformer_repeats: int = 3
+    layout: str = "auto"
+    seed: int = 0
+
+    @property
+    def frames(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @classmethod
+    def quick(cls) -> BenchConfig:
+        """A seconds-long configuration for smoke tests (numbers are meaningless)."""
+        return cls(num_envs=4, num_steps=8, epochs=1, mini_batches=2, hidden=(32, 32), threads=1,
+                   warmup=0, repeats=1, transformer_warmup=0, transformer_repeats=1, layout="synthetic")
+
+
+# The humanoid's observation terms (HumanoidMimicEnv defaults: 56 joints, K=5 reference frames
+# flattened into the last dim). Used when the env is not importable or with ``--layout synthetic``.
+SYNTHETIC_LAYOUT = {
+    "observation": {
+        "joints_pos": 56, "joints_vel": 56, "root_height": 1, "gravity": 3, "root_linvel": 3,
+        "root_angvel": 3, "end_effectors": 12, "prev_action": 56,
+    },
+    "ref_observation": {"ref_joints": 5 * 56, "ref_root_pos": 5 * 3, "ref_root_rot": 5 * 6,
+                        "ref_appendages": 5 * 15},
+    "privileged": {"root_linvel_world": 3, "contacts": 4},
+}
+
+
+def observation_layout(kind: str) -> tuple[dict[str, dict[str, int]], str]:
+    """The (group -> term -> dim) layout of the observations, and where it came from.
+
+    ``"env"`` reads it from ``HumanoidMimicEnv``'s observation spec; ``"synthetic"`` uses
+    :data:`SYNTHETIC_LAYOUT`; ``"auto"`` tries the env and falls back to the synthetic layout.
+    """
+    if kind not in ("auto", "env", "synthetic"):
+        raise ValueError(f"layout must be 'auto', 'env' or 'synthetic', got {kind!r}")
+    if kind == "synthetic":
+        return copy.deepcopy(SYNTHETIC_LAYOUT), "synthetic"
+    try:
+        from torchrl_mmppo.envs import HumanoidMimicEnv
+
+        env = HumanoidMimicEnv(num_envs=1)
+    except (ImportError, AttributeError, TypeError) as err:
+        if kind == "env":
+            raise
+        return copy.deepcopy(SYNTHETIC_LAYOUT), f"synthetic (env unavailable: {type(err).__name__})"
+    spec = env.observation_spec
+    layout = {}
+    for group in ("observation", "ref_observation", "privileged"):
+        if group in spec.keys():
+            layout[group] = {term: int(sub.shape[-1] if len(sub.shape) == 2 else sub.shape[-2:].numel())
+                             for term, sub in spec[group].items()}
+    env.close()
+    return layout, "HumanoidMimicEnv"
+
+
+def make_rollout(cfg: BenchConfig, layout: dict[str, dict[str, int]]):
+    """A synthetic rollout TensorDict ``[num_envs, num_steps]`` with the contract's keys.
+
+    Observations are standard normal; rewards uniform; ``done`` with probability
+    ``done_probability`` (a quarter of them truncations); ``ref_mask`` False for
+    ``no_ref_fraction`` of the samples. :func:`flatten_rollout` turns it into the flat layout of
+    the plain TorchRL and rsl_rl networks.
+    """
+    from tensordict import TensorDict
+
+    g = torch.Generator().manual_seed(cfg.seed)
+    shape = (cfg.num_envs, cfg.num_steps)
+
+    def groups(td: TensorDict):
+        for group, terms in layout.items():
+            for term, dim in terms.items():
+                td[group, term] = torch.randn(*shape, dim, generator=g)
+        td["ref_mask"] = torch.rand(shape, generator=g) >= cfg.no_ref_fraction
+        if "ref_observation" in layout:
+            td["ref_observation"].apply_(lambda x: x * td["ref_mask"].unsqueeze(-1))
+
+    td = TensorDict(batch_size=shape)
+    groups(td)
+    nxt = TensorDict(batch_size=shape)
+    groups(nxt)
+    done = torch.rand(*shape, 1, generator=g) < cfg.done_probability
+    truncated = done & (torch.rand(*shape, 1, generator=g) < 0.25)
+    nxt["reward"] = torch.rand(*shape, 1, generator=g)
+    nxt["done"] = done
+    nxt["terminated"] = done & ~truncated
+    nxt["truncated"] = truncated
+    td["next"] = nxt
+    td["done"] = torch.zeros(*shape, 1, dtype=torch.bool)
+    td["terminated"] = torch.zeros(*shape, 1, dtype=torch.bool)
+    return td
+
+
+def flatten_rollout(rollout, layout):
+    """The rollout with its observation groups replaced by two flat inputs (also under "next").
+
+    ``("flat", "policy")``: observation and reference terms concatenated (the actor's input);
+    ``("flat", "critic")``: the same plus the privileged terms. The structured groups are dropped,
+    so a flat variant moves no more data through its mini-batches than it uses.
+    """
+    groups = [g for g in ("observation", "ref_observation", "privileged") if g in layout]
+
+    def flat(td):
+        policy = [td["observation", t] for t in layout["observation"]]
+        policy += [td["ref_observation", t] for t in layout.get("ref_observation", {})]
+        critic = policy + [td["privileged", t] for t in layout.get("privileged", {})]
+        out = td.exclude(*groups, "ref_mask", "next")
+        out["flat", "policy"] = torch.cat(policy, -1)
+        out["flat", "critic"] = torch.cat(critic, -1)
+        return out
+
+    out = flat(rollout)
+    out["next"] = flat(rollout["next"]).update(rollout["next"].exclude(*groups, "ref_mask"))
+    return out
+
+
+def flat_dims(layout) -> tuple[int, int]:
+    policy = sum(layout["observation"].values()) + sum(layout.get("ref_observation", {}).values())
+    return policy, policy + sum(layout.get("privileged", {}).values())
+
+
+# ---------------------------------------------------------------------------------------------
+# TorchRL-side helpers
+
+
+def _plain_torchrl_networks(cfg: BenchConfig, layout):
+    from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
+    from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, ValueOperator
+
+    d_policy, d_critic = flat_dims(layout)
+    body = nn.Sequential(
+        MLP(in_features=d_policy, out_features=cfg.action_dim, num_cells=list(cfg.hidden),
+            activation_class=nn.ELU),
+        AddStateIndependentNormalScale(cfg.action_dim, scale_lb=1e-3),
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(body, in_keys=[("flat", "policy")], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"], distribution_class=IndependentNormal, return_log_prob=True,
+    )
+    critic = ValueOperator(
+        MLP(in_features=d_critic, out_features=1, num_cells=list(cfg.hidden), activation_class=nn.ELU),
+        in_keys=[("flat", "critic")],
+    )
+    return actor, critic
+
+
+def _collect(actor, rollout, extra: Callable | None = None):
+    """Emulate collection: the behaviour policy's action, log-prob (and extra outputs)."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        actor(rollout)
+        if extra is not None:
+            extra(rollout)
+    return rollout
+
+
+def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable):
+    """GAE once, then ``epochs x mini_batches`` calls of ``step(mini_batch)``.
+
+    The mini-batch buffer receives the rollout without its "next" entries (GAE consumed them), so
+    every TorchRL variant gathers only what its losses read.
+    """
+    from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
+
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(cfg.frames),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=cfg.frames // cfg.mini_batches,
+    )
+
+    def update():
+        with torch.no_grad():
+            data = gae(rollout)
+        buffer.empty()
+        buffer.extend(data.exclude("next").reshape(-1))
+        for _ in range(cfg.epochs):
+            for mini_batch in buffer:
+                step(mini_batch)
+
+    return update
+
+
+def _gae(cfg, critic):
+    from torchrl.objectives.value import GAE
+
+    return GAE(gamma=cfg.gamma, lmbda=cfg.lam, value_network=critic, average_gae=True, deactivate_vmap=True)
+
+
+def _ppo_step(loss_module, optimizer, params, cfg) -> Callable:
+    def step(mini_batch):
+        out = loss_module(mini_batch)
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+        optimizer.step()
+
+    return step
+
+
+def _clip_ppo_loss(cfg, actor, critic):
+    from torchrl.objectives import ClipPPOLoss
+
+    return ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
+                       critic_coeff=cfg.value_coef, loss_critic_type="l2", clip_value=True,
+                       normalize_advantage=False)
+
+
+def build_clip_ppo(cfg: BenchConfig, layout, rollout):
+    """(a) TorchRL ClipPPOLoss with plain TorchRL MLP modules."""
+    torch.manual_seed(cfg.seed)
+    actor, critic = _plain_torchrl_networks(cfg, layout)
+    rollout = _collect(actor, flatten_rollout(rollout, layout))
+    loss_module = _clip_ppo_loss(cfg, actor, critic)
+    params = list(loss_module.parameters())
+    optimizer = torch.optim.Adam(params, lr=cfg.lr)
+    return _torchrl_update_fn(cfg, rollout, _gae(cfg, critic), _ppo_step(loss_module, optimizer, params, cfg))
+
+
+def _mm_networks(cfg: BenchConfig, rollout, backbone: str):
+    """make_actor / make_critic over the rollout's terms; the critic reads observation + privileged
+    terms (+ reference), i.e. the same inputs as the flat critic of the baselines."""
+    from torchrl.data import Bounded, Categorical, Composite, Unbounded
+
+    from torchrl_mmppo.modules import make_actor, make_critic
+
+    groups = {}
+    for group in ("observation", "ref_observation", "privileged"):
+        if group in rollout.keys():
+            groups[group] = Composite(
+                {term: Unbounded(shape=rollout[group, term].shape[2:]) for term in rollout[group].keys()},
+                shape=(),
+            )
+    obs_spec = Composite(groups, ref_mask=Categorical(2, shape=(), dtype=torch.bool))
+    action_spec = Bounded(-1.0, 1.0, shape=(cfg.action_dim,))
+    kwargs = {"backbone": backbone, "hidden_sizes": cfg.hidden, "activation_class": nn.ELU}
+    if backbone == "transformer":
+        kwargs["transformer"] = cfg.transformer
+    critic_groups = tuple(g for g in ("observation", "privileged") if g in groups)
+    actor = make_actor(obs_spec, action_spec, **kwargs)
+    critic = make_critic(obs_spec, obs_groups=critic_groups, **kwargs)
+    return actor, critic
+
+
+def build_clip_ppo_mm_nets(cfg: BenchConfig, layout, rollout):
+    """ClipPPOLoss on this library's make_actor / make_critic MLP networks."""
+    torch.manual_seed(cfg.seed)
+    actor, critic = _mm_networks(cfg, rollout, "mlp")
+    rollout = _collect(actor, rollout.clone())
+    loss_module = _clip_ppo_loss(cfg, actor, critic)
+    params = list(loss_module.parameters())
+    optimizer = torch.optim.Adam(params, lr=cfg.lr)
+    return _torchrl_update_fn(cfg, rollout, _gae(cfg, critic), _ppo_step(loss_module, optimizer, params, cfg))
+
+
+def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool):
+    from torchrl_mmppo.modules import lora_parameters, make_dagger_network
+    from torchrl_mmppo.objectives import MMPPOLoss
+
+    torch.manual_seed(cfg.seed)
+    actor, critic = _mm_networks(cfg, rollout, backbone)
+    dagger = make_dagger_network(actor) if imitation else None
+    rollout = _collect(actor, rollout.clone(), extra=dagger)
+    loss_module = MMPPOLoss(
+        actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
+        critic_coeff=cfg.value_coef, loss_critic_type="l2", clip_value=True, normalize_advantage=False,
+        teacher_coef_mode="kl", teacher_loss_coef=cfg.teacher_loss_coef if imitation else None,
+    )
+    params = [p for p in loss_module.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=cfg.lr)
+    ppo_step = _ppo_step(loss_module, optimizer, params, cfg)
+    if not imitation:
+        return _torchrl_update_fn(cfg, rollout, _gae(cfg, critic), ppo_step)
+
+    from torchrl_mmppo.objectives import DAggerLoRALoss
+
+    dagger_loss = DAggerLoRALoss(dagger, actor, teacher_coef=cfg.teacher_coef)
+    dagger_params = list(lora_parameters(dagger))
+    dagger_optimizer = torch.optim.AdamW(dagger_params, lr=cfg.teacher_lr)
+
+    def step(mini_batch):
+        ppo_step(mini_batch)
+        out = dagger_loss(mini_batch)
+        dagger_optimizer.zero_grad(set_to_none=True)
+        out["loss_dagger"].backward()
+        nn.utils.clip_grad_norm_(dagger_params, cfg.max_grad_norm)
+        dagger_optimizer.step()
+
+    return _torchrl_update_fn(cfg, rollout, _gae(cfg, critic), step)
+
+
+def build_mmppo_no_imitation(cfg, layout, rollout):
+    """(b) MMPPOLoss with the imitation term off (teacher_coef=None)."""
+    return _build_mmppo(cfg, rollout, backbone="mlp", imitation=False)
+
+
+def build_mmppo_full(cfg, layout, rollout):
+    """(c) MMPPOLoss with imitation + DAggerLoRALoss step, MLP networks."""
+    return _build_mmppo(cfg, rollout, backbone="mlp", imitation=True)
+
+
+def build_mmppo_full_transformer(cfg, layout, rollout):
+    """(d) (c) with the MMTransformer CPU preset."""
+    return _build_mmppo(cfg, rollout, backbone="transformer", imitation=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# rsl_rl
+
+
+def build_rsl_rl(cfg: BenchConfig, layout, rollout):
+    """(e) rsl_rl 5.5.1: MLPModel actor/critic, RolloutStorage, PPO.compute_returns + PPO.update."""
+    from tensordict import TensorDict
+    from rsl_rl.algorithms import PPO
+    from rsl_rl.models import MLPModel
+    from rsl_rl.storage import RolloutStorage
+
+    torch.manual_seed(cfg.seed)
+
+    def obs_at(td, t):
+        return TensorDict({"policy": td["flat", "policy"][:, t], "critic": td["flat", "critic"][:, t]},
+                          batch_size=[cfg.num_envs])
+
+    rollout = flatten_rollout(rollout, layout)
+    obs0 = obs_at(rollout, 0)
+    obs_groups = {"actor": ["policy"], "critic": ["critic"]}
+    actor = MLPModel(obs0, obs_groups, "actor", cfg.action_dim, hidden_dims=cfg.hidden, activation="elu",
+                     distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0,
+                                       "std_type": "log"})
+    critic = MLPModel(obs0, obs_groups, "critic", 1, hidden_dims=cfg.hidden, activation="elu")
+    storage = RolloutStorage("rl", cfg.num_envs, cfg.num_steps, obs0, [cfg.action_dim])
+    alg = PPO(actor, critic, storage, num_learning_epochs=cfg.epochs, num_mini_batches=cfg.mini_batches,
+              clip_param=cfg.clip_epsilon, gamma=cfg.gamma, lam=cfg.lam, value_loss_coef=cfg.value_coef,
+              entropy_coef=cfg.entropy_coef, learning_rate=cfg.lr, max_grad_norm=cfg.max_grad_norm,
+              use_clipped_value_loss=True, schedule="fixed", normalize_advantage_per_mini_batch=False)
+    alg.train_mode()
+    with torch.no_grad():
+        for t in range(cfg.num_steps):
+            alg.act(obs_at(rollout, t))
+            nxt = rollout["next"]
+            alg.process_env_step(obs_at(nxt, t), nxt["reward"][:, t, 0], nxt["done"][:, t, 0],
+                                 {"time_outs": nxt["truncated"][:, t, 0].float()})
+    last_obs = obs_at(rollout["next"], cfg.num_steps - 1)
+
+    def update():
+        with torch.no_grad():
+            alg.compute_returns(last_obs)
+        alg.update()
+
+    return update
+
+
+BUILDERS = {
+    "clip_ppo": build_clip_ppo,
+    "clip_ppo_mm_nets": build_clip_ppo_mm_nets,
+    "mmppo_no_imitation": build_mmppo_no_imitation,
+    "mmppo_full": build_mmppo_full,
+    "mmppo_full_transformer": build_mmppo_full_transformer,
+    "rsl_rl": build_rsl_rl,
+}
+
+
+def run(cfg: BenchConfig, variants=VARIANTS) -> dict:
+    """Build and time each variant; return the JSON payload (see the module docstring)."""
+    unknown = set(variants) - set(BUILDERS)
+    if unknown:
+        raise ValueError(f"unknown variants {sorted(unknown)}; valid: {list(BUILDERS)}")
+    threads = set_threads(cfg.threads)
+    layout, layout_source = observation_layout(cfg.layout)
+    rollout = make_rollout(cfg, layout)
+    seconds, raw, errors = {}, {}, {}
+    for name in variants:
+        try:
+            update = BUILDERS[name](cfg, layout, rollout)
+        except ImportError as err:  # an optional dependency (rsl_rl) or a module not built yet
+            errors[name] = f"{type(err).__name__}: {err}"
+            continue
+        transformer = name.endswith("transformer")
+        stats = median_time(update, warmup=cfg.transformer_warmup if transformer else cfg.warmup,
+                            repeats=cfg.transformer_repeats if transformer else cfg.repeats)
+        raw[name] = stats
+        seconds[name] = stats["median_s"] / cfg.frames * 1000.0
+    ratios = {key: seconds[a] / seconds[b] for key, (a, b) in RATIOS.items() if a in seconds and b in seconds}
+    d_policy, d_critic = flat_dims(layout)
+    config = dataclasses.asdict(cfg)
+    config.update(frames=cfg.frames, threads_used=threads, layout_source=layout_source,
+                  actor_input_dim=d_policy, critic_input_dim=d_critic, gae="included (once per update)",
+                  lr_schedule="fixed", optimizer="Adam (DAgger: AdamW)")
+    return {
+        "seconds_per_1k_frames": seconds,
+        "ratios": ratios,
+        "targets": {k: {"max": v, "met": ratios[k] <= v} for k, v in TARGETS.items() if k in ratios},
+        "update_seconds": raw,
+        "unavailable": errors,
+        "machine": machine_info(),
+        "config": config,
+    }
+
+
+def format_result(result: dict) -> str:
+    seconds = result["seconds_per_1k_frames"]
+    rows = []
+    for name in VARIANTS:
+        if name in seconds:
+            stats = result["update_seconds"][name]
+            rows.append([name, seconds[name], stats["median_s"], stats["min_s"], stats["max_s"]])
+        elif name in result["unavailable"]:
+            rows.append([name, "n/a", result["unavailable"][name][:60], "", ""])
+    lines = [format_table(["variant", "s / 1k frames", "update s (median)", "min", "max"], rows), ""]
+    ratio_rows = [[k, v, TARGETS.get(k, "")] for k, v in result["ratios"].items()]
+    lines.append(format_table(["ratio", "value", "target <="], ratio_rows))
+    m = result["machine"]
+    lines.append(f"\n{m['cpu']}, {m['cpu_count']} cores, torch threads {m['torch_threads']}, "
+                 f"load {m['load_average_1_5_15']}, frames/update {result['config']['frames']}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--json", type=Path, default=None, help="write the results to this JSON file")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, one repeat (smoke test)")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads for all variants")
+    parser.add_argument("--repeats", type=int, default=None)
+    parser.add_argument("--warmup", type=int, default=None)
+    parser.add_argument("--layout", choices=("auto", "env", "synthetic"), default=None)
+    args = parser.parse_args(argv)
+    cfg = BenchConfig.quick() if args.quick else BenchConfig()
+    for field in ("threads", "repeats", "warmup", "layout"):
+        if getattr(args, field) is not None:
+            setattr(cfg, field, getattr(args, field))
+    result = run(cfg, args.variants)
+    print(format_result(result))
+    if args.json is not None:
+        write_json(args.json, result)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,154 @@
+"""Helpers shared by the benchmark scripts: timing, machine description, tables and JSON.
+
+The benchmarks are scripts, not tests: they print a table and, with ``--json PATH``, write the
+numbers together with a description of the machine they ran on (CPU, cores, load average, thread
+count, library versions) so a reader can judge how comparable two result files are.
+
+Example:
+    >>> from benchmarks.common import median_time, format_table
+    >>> stats = median_time(lambda: sum(range(1000)), warmup=1, repeats=3)
+    >>> sorted(stats)
+    ['max_s', 'median_s', 'min_s', 'repeats', 'times_s']
+    >>> print(format_table(["name", "value"], [["a", 1.0]]))
+    name  value
+    ----  -----
+    a     1.000
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+__all__ = [
+    "median_time",
+    "machine_info",
+    "format_table",
+    "write_json",
+    "set_threads",
+    "repo_root",
+]
+
+
+def repo_root() -> Path:
+    """The repository root (the folder holding ``benchmarks/``)."""
+    return Path(__file__).resolve().parent.parent
+
+
+def set_threads(threads: int) -> int:
+    """Set torch's intra-op and inter-op thread counts once for the whole process; return it.
+
+    Every variant of a benchmark runs under the same setting, so the comparison is fair.
+    """
+    import torch
+
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    torch.set_num_threads(threads)
+    try:
+        torch.set_num_interop_threads(threads)
+    except RuntimeError:
+        # inter-op threads can only be set before the first parallel op; intra-op is what matters here
+        pass
+    return torch.get_num_threads()
+
+
+def median_time(fn: Callable[[], object], *, warmup: int, repeats: int,
+                setup: Callable[[], object] | None = None) -> dict:
+    """Time ``fn`` with ``warmup`` untimed calls, then ``repeats`` timed calls.
+
+    ``setup`` (untimed) runs before every call, e.g. to restore parameters. Returns the median,
+    min, max and all the timed durations in seconds (wall clock, ``time.perf_counter``).
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    for _ in range(warmup):
+        if setup is not None:
+            setup()
+        fn()
+    times = []
+    for _ in range(repeats):
+        if setup is not None:
+            setup()
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return {
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "max_s": max(times),
+        "repeats": repeats,
+        "times_s": times,
+    }
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info() -> dict:
+    """Describe the machine and software stack the numbers were measured on."""
+    import tensordict
+    import torch
+    import torchrl
+
+    info = {
+        "cpu": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch_interop_threads": torch.get_num_interop_threads(),
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    try:
+        info["load_average_1_5_15"] = list(os.getloadavg())
+    except OSError:
+        info["load_average_1_5_15"] = None
+    try:
+        from importlib.metadata import version
+
+        info["rsl_rl"] = version("rsl-rl-lib")
+    except Exception:  # noqa: BLE001 - rsl_rl is an optional benchmark dependency
+        info["rsl_rl"] = None
+    return info
+
+
+def _cell(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return str(value)
+
+
+def format_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """A plain-text table with left-aligned columns (floats with three decimals)."""
+    cells = [[str(h) for h in header]] + [[_cell(v) for v in row] for row in rows]
+    widths = [max(len(row[i]) for row in cells) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def write_json(path: str | os.PathLike, payload: dict) -> Path:
+    """Write ``payload`` as indented JSON, creating parent folders; return the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+    tmp.replace(path)
+    return path

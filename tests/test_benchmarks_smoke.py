@@ -1,0 +1,60 @@
+"""Smoke test of benchmarks/bench_update.py: the script runs at a tiny size and writes the documented JSON.
+
+No timing is asserted (benchmarks are never timed tests); only that every variant ran, produced a
+positive finite cost, and that the JSON carries the keys benchmarks/README.md documents.
+"""
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / "benchmarks" / "bench_update.py"
+HAS_RSL_RL = importlib.util.find_spec("rsl_rl") is not None
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "bench_update.json"
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--quick", "--json", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert "s / 1k frames" in proc.stdout
+    return json.loads(out.read_text())
+
+
+def test_json_has_documented_sections(result):
+    assert {"seconds_per_1k_frames", "ratios", "targets", "update_seconds", "unavailable", "machine",
+            "config"} <= set(result)
+    assert {"cpu", "cpu_count", "torch_threads", "load_average_1_5_15", "torch", "torchrl"} <= set(result["machine"])
+    assert result["config"]["frames"] == result["config"]["num_envs"] * result["config"]["num_steps"]
+    assert result["config"]["threads_used"] == result["machine"]["torch_threads"]
+
+
+def test_every_variant_ran(result):
+    expected = {"clip_ppo", "clip_ppo_mm_nets", "mmppo_no_imitation", "mmppo_full", "mmppo_full_transformer"}
+    if HAS_RSL_RL:
+        expected.add("rsl_rl")
+    assert result["unavailable"] == {} if HAS_RSL_RL else set(result["unavailable"]) == {"rsl_rl"}
+    assert expected <= set(result["seconds_per_1k_frames"])
+    for name in expected:
+        value = result["seconds_per_1k_frames"][name]
+        assert math.isfinite(value) and value > 0, (name, value)
+        stats = result["update_seconds"][name]
+        assert stats["repeats"] == len(stats["times_s"]) >= 1
+
+
+def test_ratios_are_consistent(result):
+    seconds = result["seconds_per_1k_frames"]
+    ratios = result["ratios"]
+    assert ratios["mmppo_full_vs_clip_ppo"] == pytest.approx(seconds["mmppo_full"] / seconds["clip_ppo"])
+    if HAS_RSL_RL:
+        assert ratios["mmppo_full_vs_rsl_rl"] == pytest.approx(seconds["mmppo_full"] / seconds["rsl_rl"])
+        assert set(result["targets"]) == {"mmppo_full_vs_rsl_rl", "mmppo_full_vs_clip_ppo"}
+        assert result["targets"]["mmppo_full_vs_rsl_rl"]["max"] == 1.0
