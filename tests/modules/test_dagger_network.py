@@ -112,3 +112,16 @@ def test_rejects_actors_it_cannot_copy(synth):
     module = TensorDictModule(torch.nn.Linear(3, 2), in_keys=["x"], out_keys=["loc"])
     with pytest.raises(TypeError, match="ProbabilisticActor"):
         make_dagger_network(module)
+
+
+def test_returned_in_eval_mode_so_collection_is_deterministic(synth, spec, action_spec):
+    student = _actor("mlp", synth, spec, action_spec)
+    dagger = make_dagger_network(student, dropout=0.3)
+    with torch.no_grad():
+        for p in lora_parameters(dagger):
+            p.normal_(0.0, 0.1)
+    assert not any(m.training for m in dagger.modules())
+    td = synth.td(spec)
+    assert torch.equal(dagger(td.clone())["dagger", "loc"], dagger(td.clone())["dagger", "loc"])
+    dagger.train()  # the dropout is there: train mode makes the mean stochastic
+    assert not torch.equal(dagger(td.clone())["dagger", "loc"], dagger(td.clone())["dagger", "loc"])

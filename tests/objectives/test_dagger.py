@@ -284,3 +284,23 @@ def test_composes_with_mmppo_loss_and_a_collector_policy(backbone):
     DAggerLoRALoss(dagger, student)(td)["loss_dagger"].backward()
     assert all(p.grad is None for p in student.parameters())
     assert any(p.grad is not None and p.grad.abs().max() > 0 for p in lora)
+
+
+def test_loss_runs_the_dagger_network_in_train_mode_and_restores_it():
+    student = _student("mlp")
+    dagger = nets.make_dagger_network(student, dropout=0.3)
+    with torch.no_grad():
+        for p in nets.lora_parameters(dagger):
+            p.normal_(0.0, 0.1)
+    loss_fn = DAggerLoRALoss(dagger, student)
+    td = _batch()
+    first, second = loss_fn(td)["loss_dagger"], loss_fn(td)["loss_dagger"]
+    assert first.item() != second.item()  # LoRA dropout active inside the loss
+    assert not any(m.training for m in dagger.modules())  # ...and eval mode restored
+    no_dropout = nets.make_dagger_network(student, dropout=0.0)
+    with torch.no_grad():
+        for p in nets.lora_parameters(no_dropout):
+            p.normal_(0.0, 0.1)
+    loss_fn = DAggerLoRALoss(no_dropout, student)
+    value = loss_fn(td)["loss_dagger"].item()
+    assert value > 0 and value == loss_fn(td)["loss_dagger"].item()

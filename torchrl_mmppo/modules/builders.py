@@ -4,8 +4,8 @@ Both read the term names and shapes from the env's ``observation_spec`` (the gro
 docs/contract.md: ``"observation"``, ``"ref_observation"``, ``"privileged"``, ``"ref_mask"``), so
 adding a term to the env needs no change here. Two backbones behind one builder:
 
-- ``"mlp"``: the terms flattened and concatenated (reference terms multiplied by the mask, so a
-  masked reference is zero whatever the env stored, and the mask appended as a 0/1 input), then
+- ``"mlp"``: the terms flattened and concatenated (masked reference terms replaced by zeros,
+  whatever the env stored, and the mask appended as a 0/1 input), then
   a TorchRL :class:`~torchrl.modules.MLP` with ELU. Fast on CPU.
 - ``"transformer"``: :class:`~torchrl_mmppo.modules.MMTransformer`, sized by a preset of
   :data:`TRANSFORMER_PRESETS` or a dict of its kwargs. Tokenisation: ``tokens="term"`` gives one
@@ -96,7 +96,7 @@ class _TermInputs(nn.Module):
 
 
 class TermMLP(_TermInputs):
-    """MLP over concatenated terms: ``MLP([obs..., ref... * mask, mask])`` (ELU by default).
+    """MLP over concatenated terms: ``MLP([obs..., where(mask, ref, 0)..., mask])`` (ELU by default).
 
     Positional inputs: the observation terms in ``obs_shapes`` order, then the reference terms,
     then the bool ``ref_mask`` (when ``has_mask``). History terms ``[*B, H, d]`` are flattened.
@@ -135,8 +135,8 @@ class TermMLP(_TermInputs):
         parts = [x.flatten(x.ndim - nd) if nd > 1 else x for x, nd in zip(obs, self._obs_ndim)]
         ref = [x.flatten(x.ndim - nd) if nd > 1 else x for x, nd in zip(ref, self._ref_ndim)]
         if mask is not None:
-            m = mask.unsqueeze(-1).to(parts[0].dtype)
-            parts += [x * m for x in ref] + [m]
+            keep = mask.unsqueeze(-1)
+            parts += [torch.where(keep, x, 0.0) for x in ref] + [keep.to(parts[0].dtype)]
         else:
             parts += ref
         return self.mlp(torch.cat(parts, dim=-1))

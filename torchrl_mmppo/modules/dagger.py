@@ -58,6 +58,10 @@ def make_dagger_network(
     exploration type is RANDOM, as in a collector; the mean otherwise), and no log-prob. Run it
     after the student in a collector policy: ``TensorDictSequential(student, dagger)``.
 
+    It is returned in eval mode (LoRA dropout off), so the mean stored at collection is the
+    deterministic function that ``MMPPOLoss`` recomputes; ``DAggerLoRALoss`` switches it to train
+    mode (dropout on) for its own forward only.
+
     Args:
         actor: a ``ProbabilisticActor`` as built by :func:`~torchrl_mmppo.modules.make_actor`
             (one TensorDictModule writing the distribution parameters, then the distribution).
@@ -96,7 +100,7 @@ def make_dagger_network(
                 f"does not write (it writes {list(source.out_keys)})"
             )
         dist_in_keys[dist_key] = renamed[td_key]
-    return ProbabilisticActor(
+    dagger = ProbabilisticActor(
         params,
         in_keys=dist_in_keys,
         out_keys=[(DAGGER_GROUP, "action")],
@@ -105,3 +109,4 @@ def make_dagger_network(
         return_log_prob=False,
         default_interaction_type=dist_module.default_interaction_type,
     )
+    return dagger.eval()

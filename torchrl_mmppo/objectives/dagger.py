@@ -1,6 +1,7 @@
 """DAggerLoRALoss: pull the DAgger network's mean toward the student's (spec section 4)."""
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -35,6 +36,18 @@ def _dist_params(network: TensorDictModuleBase, tensordict: TensorDictBase) -> T
     return network(td)
 
 
+@contextlib.contextmanager
+def _train_mode(module: torch.nn.Module):
+    """Run ``module`` in train mode (LoRA dropout on) and restore every submodule's flag after."""
+    flags = [(m, m.training) for m in module.modules()]
+    module.train()
+    try:
+        yield
+    finally:
+        for m, flag in flags:
+            m.training = flag
+
+
 def _read(tensordict: TensorDictBase, key: NestedKey, network: TensorDictModuleBase) -> torch.Tensor:
     value = tensordict.get(key, default=None)
     if value is None:
@@ -58,8 +71,9 @@ class DAggerLoRALoss(LossModule):
     Rows whose ``is_mirrored`` entry is True (symmetry augmentation) are left out; TorchRL's
     validity masks (``loss_mask_key``) apply as in every TorchRL loss. Gradients reach only the
     DAgger network's trainable parameters (its LoRA adapters with
-    :func:`~torchrl_mmppo.modules.make_dagger_network`). The DAgger network runs in whatever
-    mode it is in (train mode: LoRA dropout active, as a regulariser of the adapters). The loss
+    :func:`~torchrl_mmppo.modules.make_dagger_network`). The DAgger network runs in train mode
+    here (LoRA dropout on, the adapters' regulariser; its modes are restored after), while
+    ``make_dagger_network`` hands it out in eval mode for collection. The loss
     owns no optimizer: give the caller's AdamW ``lora_parameters(dagger_network)`` (spec:
     ``teacher_lr`` 5e-4). The student is held for its forward only and is not a submodule, so
     ``loss.parameters()`` are the DAgger network's and ``loss.to(device)`` does not move the student.
@@ -161,7 +175,8 @@ class DAggerLoRALoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self._kept_rows(tensordict)
         keys = self.tensor_keys
-        mu_d = _read(_dist_params(self.dagger_network, tensordict), keys.dagger_loc, self.dagger_network)
+        with _train_mode(self.dagger_network):
+            mu_d = _read(_dist_params(self.dagger_network, tensordict), keys.dagger_loc, self.dagger_network)
         with torch.no_grad():
             mu_s = _read(_dist_params(self.actor_network, tensordict), keys.loc, self.actor_network)
         if mu_d.shape != mu_s.shape:
