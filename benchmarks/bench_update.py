@@ -2,12 +2,12 @@
 
 Every variant learns from the SAME synthetic rollout (``num_envs x num_steps`` frames with the
 humanoid's observation layout, see :func:`observation_layout`) with the same sizes: a 2x256 ELU MLP
-actor (state-independent Gaussian scale) and critic, ``epochs x mini_batches`` Adam steps, clip 0.2,
-clipped value loss, entropy 0.01, grad-norm clip 1.0, fixed learning rate. One "update" is what a
-trainer does between two collections and is timed as a whole:
+actor (state-independent Gaussian scale) and critic, ``epochs x mini_batches`` Adam steps and the
+trainer's PPO defaults (clip 0.2, clipped squared-error value loss, entropy coefficient 0, grad-norm
+clip 1.0, gamma 0.95, lambda 0.95) with a fixed learning rate. One "update" is what a trainer does
+between two collections and is timed as a whole:
 
-* GAE (gamma 0.99, lambda 0.95) over the rollout, with whole-batch advantage normalisation, is
-  INCLUDED in every variant (TorchRL's :class:`~torchrl.objectives.value.GAE`, which evaluates the
+* GAE over the rollout, with whole-batch advantage normalisation, is INCLUDED in every variant (TorchRL's :class:`~torchrl.objectives.value.GAE`, which evaluates the
   critic on the rollout; rsl_rl's ``PPO.compute_returns``, which reuses the values stored at
   collection and evaluates only the last observation);
 * then ``epochs`` passes over ``mini_batches`` shuffled mini-batches (TorchRL: a
@@ -49,6 +49,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.common import format_table, machine_info, median_time, set_threads, write_json  # noqa: E402
+from torchrl_mmppo.training.config import PPOConfig, TeacherConfig  # noqa: E402
 
 VARIANTS = (
     "clip_ppo",
@@ -69,27 +70,40 @@ RATIOS = {
 TARGETS = {"mmppo_full_vs_rsl_rl": 1.0, "mmppo_full_vs_clip_ppo": 1.3}
 
 
+_PPO = PPOConfig()
+_TEACHER = TeacherConfig()
+
+
 @dataclasses.dataclass
 class BenchConfig:
-    """Sizes and hyper-parameters shared by every variant."""
+    """Sizes and hyper-parameters shared by every variant.
+
+    The PPO and teacher hyper-parameters default to the trainer's (``PPOConfig`` and
+    ``TeacherConfig`` of :mod:`torchrl_mmppo.training.config`), except the learning-rate schedule,
+    fixed here in every variant (the TorchRL baseline has no adaptive rule).
+    """
 
     num_envs: int = 64
     num_steps: int = 64
-    epochs: int = 5
-    mini_batches: int = 4
+    epochs: int = _PPO.num_epochs
+    mini_batches: int = _PPO.num_minibatches
     hidden: tuple[int, ...] = (256, 256)
     action_dim: int = 56
-    lr: float = 1e-3
-    teacher_lr: float = 5e-4
-    teacher_coef: float = 0.9
-    teacher_loss_coef: float = 1.0
+    lr: float = _PPO.lr
+    teacher_lr: float = _TEACHER.teacher_lr
+    teacher_coef: float = _TEACHER.teacher_coef
+    teacher_loss_coef: float = _TEACHER.teacher_loss_coef
+    teacher_coef_mode: str = _TEACHER.teacher_coef_mode
+    lora_r: int = _TEACHER.lora_r
+    lora_alpha: float = _TEACHER.lora_alpha
+    lora_dropout: float = _TEACHER.lora_dropout
     transformer: str = "cpu"
-    clip_epsilon: float = 0.2
-    entropy_coef: float = 0.01
-    value_coef: float = 1.0
-    max_grad_norm: float = 1.0
-    gamma: float = 0.99
-    lam: float = 0.95
+    clip_epsilon: float = _PPO.clip_epsilon
+    entropy_coef: float = _PPO.entropy_coeff
+    value_coef: float = _PPO.critic_coeff
+    max_grad_norm: float = _PPO.max_grad_norm
+    gamma: float = _PPO.gamma
+    lam: float = _PPO.lmbda
     done_probability: float = 0.01
     no_ref_fraction: float = 0.1
     threads: int = 2
@@ -111,16 +125,16 @@ class BenchConfig:
                    warmup=0, repeats=1, transformer_warmup=0, transformer_repeats=1, layout="synthetic")
 
 
-# The humanoid's observation terms (HumanoidMimicEnv defaults: 56 joints, K=5 reference frames
-# flattened into the last dim). Used when the env is not importable or with ``--layout synthetic``.
+# HumanoidMimicEnv's default observation terms (56 joints, K=5 reference frames flattened into the
+# last dim, history 1): 190 observation, 390 reference and 279 privileged features. Used with
+# ``--layout synthetic`` or when the env cannot be built; ``--layout env`` reads the env's spec.
+_OBS_TERMS = {"joint_pos": 56, "joint_vel": 56, "root_height": 1, "gravity": 3, "root_lin_vel": 3,
+              "root_ang_vel": 3, "end_effectors": 12, "prev_action": 56}
 SYNTHETIC_LAYOUT = {
-    "observation": {
-        "joints_pos": 56, "joints_vel": 56, "root_height": 1, "gravity": 3, "root_linvel": 3,
-        "root_angvel": 3, "end_effectors": 12, "prev_action": 56,
-    },
-    "ref_observation": {"ref_joints": 5 * 56, "ref_root_pos": 5 * 3, "ref_root_rot": 5 * 6,
-                        "ref_appendages": 5 * 15},
-    "privileged": {"root_linvel_world": 3, "contacts": 4},
+    "observation": dict(_OBS_TERMS),
+    "ref_observation": {"joints": 5 * 56, "root_pos": 5 * 3, "root_quat": 5 * 4, "appendages": 5 * 15},
+    "privileged": {**_OBS_TERMS, "actuator_activation": 56, "body_heights": 31, "tracking_error": 1,
+                   "clip_phase": 1},
 }
 
 
@@ -189,19 +203,26 @@ def make_rollout(cfg: BenchConfig, layout: dict[str, dict[str, int]]):
     return td
 
 
+def _critic_groups(layout) -> tuple[str, ...]:
+    """The critic's observation groups, as ``make_critic`` chooses them by default."""
+    return ("privileged",) if "privileged" in layout else ("observation",)
+
+
 def flatten_rollout(rollout, layout):
     """The rollout with its observation groups replaced by two flat inputs (also under "next").
 
     ``("flat", "policy")``: observation and reference terms concatenated (the actor's input);
-    ``("flat", "critic")``: the same plus the privileged terms. The structured groups are dropped,
-    so a flat variant moves no more data through its mini-batches than it uses.
+    ``("flat", "critic")``: the critic's groups (privileged, as ``make_critic`` defaults) and the
+    reference terms. The structured groups are dropped, so a flat variant moves no more data
+    through its mini-batches than it uses.
     """
     groups = [g for g in ("observation", "ref_observation", "privileged") if g in layout]
+    ref = list(layout.get("ref_observation", {}))
 
     def flat(td):
-        policy = [td["observation", t] for t in layout["observation"]]
-        policy += [td["ref_observation", t] for t in layout.get("ref_observation", {})]
-        critic = policy + [td["privileged", t] for t in layout.get("privileged", {})]
+        policy = [td["observation", t] for t in layout["observation"]] + [td["ref_observation", t] for t in ref]
+        critic = [td[g, t] for g in _critic_groups(layout) for t in layout[g]]
+        critic += [td["ref_observation", t] for t in ref]
         out = td.exclude(*groups, "ref_mask", "next")
         out["flat", "policy"] = torch.cat(policy, -1)
         out["flat", "critic"] = torch.cat(critic, -1)
@@ -213,8 +234,10 @@ def flatten_rollout(rollout, layout):
 
 
 def flat_dims(layout) -> tuple[int, int]:
-    policy = sum(layout["observation"].values()) + sum(layout.get("ref_observation", {}).values())
-    return policy, policy + sum(layout.get("privileged", {}).values())
+    """Input sizes of the flat actor and critic."""
+    ref = sum(layout.get("ref_observation", {}).values())
+    critic = sum(sum(layout[g].values()) for g in _critic_groups(layout))
+    return sum(layout["observation"].values()) + ref, critic + ref
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,8 +340,8 @@ def build_clip_ppo(cfg: BenchConfig, layout, rollout):
 
 
 def _mm_networks(cfg: BenchConfig, rollout, backbone: str):
-    """make_actor / make_critic over the rollout's terms; the critic reads observation + privileged
-    terms (+ reference), i.e. the same inputs as the flat critic of the baselines."""
+    """make_actor / make_critic (defaults: the critic reads the privileged and reference terms) over
+    the rollout's terms; the same inputs as the flat networks of the baselines, plus the mask."""
     from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
     from torchrl_mmppo.modules import make_actor, make_critic
@@ -335,9 +358,8 @@ def _mm_networks(cfg: BenchConfig, rollout, backbone: str):
     kwargs = {"backbone": backbone, "hidden_sizes": cfg.hidden, "activation_class": nn.ELU}
     if backbone == "transformer":
         kwargs["transformer"] = cfg.transformer
-    critic_groups = tuple(g for g in ("observation", "privileged") if g in groups)
     actor = make_actor(obs_spec, action_spec, **kwargs)
-    critic = make_critic(obs_spec, obs_groups=critic_groups, **kwargs)
+    critic = make_critic(obs_spec, **kwargs)
     return actor, critic
 
 
@@ -358,12 +380,14 @@ def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool):
 
     torch.manual_seed(cfg.seed)
     actor, critic = _mm_networks(cfg, rollout, backbone)
-    dagger = make_dagger_network(actor) if imitation else None
+    dagger = None
+    if imitation:
+        dagger = make_dagger_network(actor, r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout)
     rollout = _collect(actor, rollout.clone(), extra=dagger)
     loss_module = MMPPOLoss(
         actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
         critic_coeff=cfg.value_coef, loss_critic_type="l2", clip_value=True, normalize_advantage=False,
-        teacher_coef_mode="kl", teacher_loss_coef=cfg.teacher_loss_coef if imitation else None,
+        teacher_coef_mode=cfg.teacher_coef_mode, teacher_loss_coef=cfg.teacher_loss_coef if imitation else None,
     )
     params = [p for p in loss_module.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=cfg.lr)
