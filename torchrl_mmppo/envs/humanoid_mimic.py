@@ -479,14 +479,17 @@ class MimicCore:
             "angular_velocity": qvel_root[:, 3:],
         }
 
-    def _ref_at(self, g: np.ndarray) -> dict:
-        """Reference features at global frames ``g`` (any shape), positions raised in fixed-base mode."""
-        f = self.reference.fields
-        out = {k: f[k][g] for k in _REFERENCE_FIELDS}
-        out["position"] = out["position"] + self._ref_offset
-        out["center_of_mass"] = out["center_of_mass"] + self._ref_offset
-        out["body_positions"] = out["body_positions"].reshape(*np.shape(g), -1, 3) + self._ref_offset
-        out["body_quaternions"] = out["body_quaternions"].reshape(*np.shape(g), -1, 4)
+    def _ref_at(self, g: np.ndarray, fields: Sequence[str] = _REFERENCE_FIELDS) -> dict:
+        """Reference ``fields`` at global frames ``g`` (any shape), positions raised in fixed-base mode."""
+        f, lead = self.reference.fields, np.shape(g)
+        out = {k: f[k][g] for k in fields}
+        for k in ("position", "center_of_mass"):
+            if k in out:
+                out[k] = out[k] + self._ref_offset
+        if "body_positions" in out:
+            out["body_positions"] = out["body_positions"].reshape(*lead, -1, 3) + self._ref_offset
+        if "body_quaternions" in out:
+            out["body_quaternions"] = out["body_quaternions"].reshape(*lead, -1, 4)
         return out
 
     def _evaluate(self) -> dict:
@@ -594,7 +597,7 @@ class MimicCore:
         wf, n, k = ev["walker"], self.num_envs, self.ref_steps
         last = self.reference.start[self.clip] + self.reference.length[self.clip] - 1
         g = np.minimum(ev["global_frame"][:, None] + np.arange(1, k + 1), last[:, None])
-        rf = self._ref_at(g)
+        rf = self._ref_at(g, ("position", "quaternion", "joints", "appendages"))
         rmat = wf["root_xmat"]
         root_pos = np.einsum("nkj,nji->nki", rf["position"] - wf["position"][:, None], rmat)
         quat = wf["quaternion"] / np.linalg.norm(wf["quaternion"], axis=-1, keepdims=True)
