@@ -192,3 +192,16 @@ def test_bad_configuration_raises(synth, spec, action_spec):
         make_actor(spec, action_spec, init_std=1e-4, min_std=1e-3)
     scale = make_actor(spec, action_spec, init_std=0.5, hidden_sizes=(4,))(synth.td(spec))["scale"]
     assert math.isclose(scale[0, 0].item(), 0.5, rel_tol=1e-6)
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_ref_mask_with_trailing_singleton_or_numeric_dtype(backbone, synth, spec, action_spec):
+    actor = make_actor(spec, action_spec, **_kwargs(backbone, synth))
+    td = synth.td(spec)
+    expected = actor(td.clone())["loc"]
+    other = td.clone()
+    other["ref_mask"] = td["ref_mask"].unsqueeze(-1).float()
+    torch.testing.assert_close(actor(other)["loc"], expected, rtol=0, atol=0)
+    other["ref_mask"] = td["ref_mask"].unsqueeze(-1).expand(6, 2)
+    with pytest.raises(ValueError, match=r"ref_mask has shape \(6, 2\)"):
+        actor(other)

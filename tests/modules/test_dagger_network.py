@@ -63,7 +63,7 @@ def test_base_frozen_and_default_lora_targets(backbone, synth, spec, action_spec
 def test_spec9_item9_std_storage_is_not_shared(backbone, synth, spec, action_spec, tmp_path):
     student = _actor(backbone, synth, spec, action_spec)
     dagger = make_dagger_network(student)
-    s_std, d_std = _log_std(student), dagger.module[0].module.scale.state_independent_scale
+    s_std, d_std = _log_std(student), dagger.module[0].body.module.scale.state_independent_scale
     assert s_std.data_ptr() != d_std.data_ptr()
     assert s_std.requires_grad and not d_std.requires_grad
     # load a checkpoint into both: still separate storage
@@ -125,3 +125,27 @@ def test_returned_in_eval_mode_so_collection_is_deterministic(synth, spec, actio
     assert torch.equal(dagger(td.clone())["dagger", "loc"], dagger(td.clone())["dagger", "loc"])
     dagger.train()  # the dropout is there: train mode makes the mean stochastic
     assert not torch.equal(dagger(td.clone())["dagger", "loc"], dagger(td.clone())["dagger", "loc"])
+
+
+def test_any_probabilistic_actor_works_and_intermediate_keys_do_not_leak():
+    from tensordict import TensorDict
+    from tensordict.nn import NormalParamExtractor
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+
+    torch.manual_seed(0)
+    encoder = TensorDictModule(torch.nn.Linear(3, 8), in_keys=["obs"], out_keys=["hidden"])
+    head = TensorDictModule(
+        torch.nn.Sequential(torch.nn.Tanh(), torch.nn.Linear(8, 4), NormalParamExtractor()),
+        in_keys=["hidden"], out_keys=["loc", "scale"],
+    )
+    student = ProbabilisticActor(TensorDictSequential(encoder, head), in_keys=["loc", "scale"],
+                                 distribution_class=TanhNormal, return_log_prob=True)
+    dagger = make_dagger_network(student, r=2)
+    assert [n for n, m in dagger.named_modules() if isinstance(m, LoRALinear)] == \
+        ["module.0.body.module.0.module", "module.0.body.module.1.module.1"]
+    td = TensorDict({"obs": torch.randn(5, 3)}, [5])
+    out = dagger(td.clone())
+    assert set(out.keys(True, True)) == {"obs", ("dagger", "loc"), ("dagger", "scale"), ("dagger", "action")}
+    ref = student(td.clone())
+    assert torch.equal(out["dagger", "loc"], ref["loc"]) and torch.equal(out["dagger", "scale"], ref["scale"])
+    assert isinstance(dagger.get_dist(td.clone()), TanhNormal)

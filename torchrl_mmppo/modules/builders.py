@@ -92,6 +92,15 @@ class _TermInputs(nn.Module):
         obs = tensors[:n_obs]
         ref = tensors[n_obs:n_obs + n_ref]
         mask = tensors[-1] if self.has_mask else None
+        if mask is not None:
+            first, shape = obs[0], next(iter(self.obs_shapes.values()))
+            batch = first.shape[: first.ndim - len(shape)]
+            if mask.shape == batch + (1,):
+                mask = mask.squeeze(-1)
+            if mask.shape != batch:
+                raise ValueError(f"ref_mask has shape {tuple(mask.shape)}, expected the batch shape {tuple(batch)}")
+            if mask.dtype != torch.bool:
+                mask = mask != 0
         return obs, ref, mask
 
 

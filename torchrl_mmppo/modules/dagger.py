@@ -2,16 +2,23 @@
 from __future__ import annotations
 
 import copy
-from typing import Iterable
+from typing import Iterable, Mapping
 
-from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from tensordict import TensorDictBase
+from tensordict.nn import (
+    ProbabilisticTensorDictModule,
+    ProbabilisticTensorDictSequential,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import ProbabilisticActor
 
 from torchrl_mmppo.modules.lora import ATTENTION_PROJECTIONS, inject_lora
 from torchrl_mmppo.modules.mm_transformer import MMTransformer
 
-__all__ = ["make_dagger_network", "default_lora_targets"]
+__all__ = ["make_dagger_network", "default_lora_targets", "DaggerParams"]
 
 DAGGER_GROUP = "dagger"
 
@@ -29,16 +36,49 @@ def default_lora_targets(net: nn.Module) -> tuple[str, ...]:
     return tuple(name for name, m in net.named_modules() if isinstance(m, nn.Linear))
 
 
-def _parameter_module(actor: ProbabilisticTensorDictSequential) -> TensorDictModule:
-    is_sequence = isinstance(actor, ProbabilisticTensorDictSequential)
-    modules = list(actor.module) if is_sequence else []
-    if len(modules) != 2 or not isinstance(modules[0], TensorDictModule):
+class DaggerParams(TensorDictModuleBase):
+    """Runs a (copied) parameter network and files its outputs under ``("dagger", ...)``.
+
+    The body runs on a shallow selection of the input, so nothing it writes (the student's
+    ``loc``/``scale``, intermediate keys) lands in the caller's tensordict except the renamed
+    distribution parameters.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> body = TensorDictModule(torch.nn.Linear(3, 2), in_keys=["x"], out_keys=["loc"])
+        >>> td = DaggerParams(body, {"loc": ("dagger", "loc")})(TensorDict(x=torch.randn(4, 3), batch_size=[4]))
+        >>> sorted(td.keys(True, True), key=str)
+        [('dagger', 'loc'), 'x']
+    """
+
+    def __init__(self, body: TensorDictModuleBase, keys: Mapping[NestedKey, NestedKey]):
+        super().__init__()
+        self.body = body
+        self.keys = dict(keys)
+        self.in_keys = list(body.in_keys)
+        self.out_keys = list(self.keys.values())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.body(tensordict.select(*self.in_keys, strict=False))
+        for source, target in self.keys.items():
+            tensordict.set(target, out.get(source))
+        return tensordict
+
+
+def _split_actor(actor) -> tuple[TensorDictModuleBase, ProbabilisticTensorDictModule]:
+    """(deep copy of the modules computing the distribution parameters, the distribution module)."""
+    modules = list(actor.module) if isinstance(actor, ProbabilisticTensorDictSequential) else []
+    if len(modules) < 2 or not isinstance(modules[-1], ProbabilisticTensorDictModule):
         raise TypeError(
-            "make_dagger_network expects a ProbabilisticActor made of one TensorDictModule that writes "
-            "the distribution parameters followed by the distribution module (as make_actor builds); "
-            f"got {type(actor).__name__} with modules {[type(m).__name__ for m in modules]}"
+            "make_dagger_network expects a ProbabilisticActor (modules computing the distribution "
+            "parameters, then the distribution module), as make_actor builds; got "
+            f"{type(actor).__name__} with modules {[type(m).__name__ for m in modules]}"
         )
-    return modules[0]
+    det = copy.deepcopy(modules[:-1])  # one deepcopy: parameters shared among them stay shared
+    body = det[0] if len(det) == 1 else TensorDictSequential(*det)
+    return body, modules[-1]
 
 
 def make_dagger_network(
@@ -51,20 +91,22 @@ def make_dagger_network(
 ) -> ProbabilisticActor:
     """The DAgger network pi_D of DAgger-MMPPO (spec sections 1 and 4) from a stage-1 actor.
 
-    A deep copy of ``actor``'s parameter network (so no storage is shared with the student: the
-    student may keep training from the same weights), with LoRA adapters injected and every other
-    parameter frozen, the copied log-std included. It reads the actor's in_keys and writes
-    ``("dagger", "loc")``, ``("dagger", "scale")`` and ``("dagger", "action")`` (sampled when the
-    exploration type is RANDOM, as in a collector; the mean otherwise), and no log-prob. Run it
-    after the student in a collector policy: ``TensorDictSequential(student, dagger)``.
+    A deep copy of the modules of ``actor`` that compute the distribution parameters (so no
+    storage is shared with the student, which keeps training from the same weights), with LoRA
+    adapters injected and every other parameter frozen, the copied log-std included. It reads the
+    actor's in_keys and writes ``("dagger", <distribution keyword>)``, i.e. ``("dagger", "loc")``
+    and ``("dagger", "scale")``, plus ``("dagger", "action")`` (sampled when the exploration type
+    is RANDOM, as in a collector; the mean otherwise), and no log-prob. Intermediate keys of the
+    copy never reach the caller's tensordict. Run it after the student in a collector policy:
+    ``TensorDictSequential(student, dagger)``.
 
     It is returned in eval mode (LoRA dropout off), so the mean stored at collection is the
     deterministic function that ``MMPPOLoss`` recomputes; ``DAggerLoRALoss`` switches it to train
     mode (dropout on) for its own forward only.
 
     Args:
-        actor: a ``ProbabilisticActor`` as built by :func:`~torchrl_mmppo.modules.make_actor`
-            (one TensorDictModule writing the distribution parameters, then the distribution).
+        actor: a ``ProbabilisticActor`` (e.g. from :func:`~torchrl_mmppo.modules.make_actor`):
+            modules writing the distribution parameters, then the distribution module.
         r, alpha, dropout: LoRA rank, alpha (scaling alpha / r) and adapter dropout.
         target_modules: names of the Linear layers to adapt; default
             :func:`default_lora_targets` (the attention projections of a transformer backbone,
@@ -83,25 +125,21 @@ def make_dagger_network(
         >>> all(p.requires_grad == any(p is q for q in lora_parameters(dagger)) for p in dagger.parameters())
         True
     """
-    source = _parameter_module(actor)
-    dist_module = actor.module[-1]
-    net = copy.deepcopy(source.module)
-    targets = default_lora_targets(net) if target_modules is None else tuple(target_modules)
-    inject_lora(net, r=r, alpha=alpha, dropout=dropout, target_modules=targets)
-
-    out_keys = [(DAGGER_GROUP, key if isinstance(key, str) else key[-1]) for key in source.out_keys]
-    params = TensorDictModule(net, in_keys=list(source.in_keys), out_keys=out_keys)
-    renamed = {key: out for key, out in zip(source.out_keys, out_keys)}
+    body, dist_module = _split_actor(actor)
+    targets = default_lora_targets(body) if target_modules is None else tuple(target_modules)
+    inject_lora(body, r=r, alpha=alpha, dropout=dropout, target_modules=targets)
+    renamed = {}
     dist_in_keys = {}
     for dist_key, td_key in zip(dist_module.dist_keys, dist_module.in_keys):
-        if td_key not in renamed:
+        if td_key not in body.out_keys:
             raise TypeError(
-                f"make_dagger_network: the distribution reads {td_key!r}, which the parameter module "
-                f"does not write (it writes {list(source.out_keys)})"
+                f"make_dagger_network: the distribution reads {td_key!r}, which the parameter modules "
+                f"do not write (they write {list(body.out_keys)})"
             )
+        renamed[td_key] = (DAGGER_GROUP, dist_key)
         dist_in_keys[dist_key] = renamed[td_key]
     dagger = ProbabilisticActor(
-        params,
+        DaggerParams(body, renamed),
         in_keys=dist_in_keys,
         out_keys=[(DAGGER_GROUP, "action")],
         distribution_class=dist_module.distribution_class,
