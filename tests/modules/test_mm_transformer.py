@@ -174,3 +174,13 @@ def test_bad_inputs_raise_clear_errors():
         MMTransformer({"q": 4}, 2, d_model=8, num_heads=2)({"q": torch.randn(2, 4)}, {"r": torch.randn(2, 3)})
     with pytest.raises(ValueError, match="divisible"):
         MMTransformer({"q": 4}, 2, d_model=10, num_heads=4)
+
+
+def test_terms_from_a_composite_spec():
+    from torchrl.data import Composite, Unbounded
+
+    obs = Composite(joints=Unbounded(shape=(4, 3, 10)), gravity=Unbounded(shape=(4, 3)), shape=(4,))
+    net = MMTransformer(obs, 2, ref_terms=Composite(ref=Unbounded(shape=(4, 7)), shape=(4,)),
+                        d_model=8, num_heads=2, num_layers=1)
+    assert net.obs_shapes == {"joints": (3, 10), "gravity": (3,)} and net.ref_shapes == {"ref": (7,)}
+    assert net(obs.rand(), {"ref": torch.randn(4, 7)}).shape == (4, 2)

@@ -6,6 +6,7 @@ from typing import Mapping, Sequence
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torchrl.data import Composite
 
 __all__ = ["MMTransformer"]
 
@@ -102,6 +103,14 @@ def _as_shape(name: str, shape) -> tuple[int, ...]:
     return shape
 
 
+def _term_shapes(terms) -> dict[str, tuple[int, ...]]:
+    """term -> per-sample shape, from a mapping of sizes or a Composite spec (batch dims removed)."""
+    if isinstance(terms, Composite):
+        nb = len(terms.shape)
+        return {k: _as_shape(k, terms[k].shape[nb:]) for k in terms.keys()}
+    return {k: _as_shape(k, v) for k, v in (terms or {}).items()}
+
+
 class _Tokenizer(nn.Module):
     """Turns a group of terms (same history length) into one ``d_model`` token."""
 
@@ -147,11 +156,12 @@ class MMTransformer(nn.Module):
     reference is dropped; all valid -> no mask is built (faster attention).
 
     Args:
-        obs_terms: term -> ``d`` or ``(H, d)``, in token order.
+        obs_terms: term -> ``d`` or ``(H, d)``, in token order (or a Composite spec of the terms).
         out_features: size of the head's output (A for an actor, 1 for a critic).
 
     Keyword Args:
-        ref_terms: reference term -> ``d`` (or ``(K, d)``); ``None``: the model takes no reference.
+        ref_terms: reference term -> ``d`` (or ``(K, d)``), or a Composite spec; ``None``: the model
+            takes no reference.
         obs_groups / ref_groups: token name -> list of terms, to put several terms in one token
             (terms in a group must share their history length); every term must appear exactly
             once. Default: one token per term.
@@ -189,10 +199,10 @@ class MMTransformer(nn.Module):
         dropout: float = 0.0,
     ):
         super().__init__()
-        if not obs_terms:
+        self.obs_shapes = _term_shapes(obs_terms)
+        self.ref_shapes = _term_shapes(ref_terms)
+        if not self.obs_shapes:
             raise ValueError("MMTransformer needs at least one observation term")
-        self.obs_shapes = {k: _as_shape(k, v) for k, v in obs_terms.items()}
-        self.ref_shapes = {k: _as_shape(k, v) for k, v in (ref_terms or {}).items()}
         self.out_features = out_features
         self.d_model = d_model
         self.obs_tokenizers = self._tokenizers(self.obs_shapes, obs_groups, d_model, "obs")

@@ -152,6 +152,11 @@ class DAggerLoRALoss(LossModule):
         self.reduction = reduction
 
     @property
+    def functional(self) -> bool:
+        """False: the networks are used as they are (no functional parameter copies)."""
+        return False
+
+    @property
     def in_keys(self) -> list[NestedKey]:
         return _unique(
             list(self.dagger_network.in_keys) + list(self.actor_network.in_keys) + [self.tensor_keys.is_mirrored]
