@@ -74,7 +74,7 @@ def _dm_reward(dm, core, i):
         _props=[],
     )
     tracking.ReferencePosesTask._compute_termination_error(task)
-    out = rewards_dm().comic_reward_fn(
+    out = _dm_rewards().comic_reward_fn(
         termination_error=task._termination_error,
         termination_error_threshold=0.3,
         walker_features={k: np.array(v) for k, v in walker_features.items()},
@@ -83,7 +83,7 @@ def _dm_reward(dm, core, i):
     return out, task._termination_error
 
 
-def rewards_dm():
+def _dm_rewards():
     from dm_control.locomotion.tasks.reference_pose import rewards as dm_rewards
 
     return dm_rewards
@@ -116,7 +116,7 @@ def test_reward_at_reference_initialisation_is_near_perfect():
 
 
 def test_pure_functions_match_dm_control_on_random_features():
-    dm_rewards = rewards_dm()
+    dm_rewards = _dm_rewards()
     rng = np.random.default_rng(0)
     n = 20
 
@@ -154,3 +154,80 @@ def test_tracking_error_by_hand():
     ref_bodies[1, :, 2] = 0.3  # mean |db| = 0.1 over the 93 coordinates
     np.testing.assert_allclose(rewards.tracking_error(joints, ref_joints, bodies, ref_bodies), [0.1, 0.05])
     np.testing.assert_allclose(rewards.tracking_error(joints, ref_joints, bodies, ref_bodies, 2.0), [0.1, 0.1])
+
+
+def _load_bench_env():
+    """benchmarks/bench_env.py as a module (it holds the dm_control HDF5 writer)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_env.py"
+    spec = importlib.util.spec_from_file_location("bench_env_for_tests", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def dm_task(tmp_path_factory):
+    """dm_control's own MultiClipMocapTracking (comic reward) on one clip, from an HDF5 written from the library."""
+    from dm_control import composer
+    from dm_control.locomotion.arenas import floors
+    from dm_control.locomotion.tasks.reference_pose import tracking, types
+    from dm_control.locomotion.walkers import cmu_humanoid
+
+    from torchrl_mmppo.envs.motions import MotionLibrary
+
+    clip_id = MotionLibrary().clip_ids[3]
+    library = MotionLibrary(clips=[clip_id])
+    path = str(tmp_path_factory.mktemp("dm") / "clip.h5")
+    _load_bench_env().write_dm_control_hdf5(library, path)
+    task = tracking.MultiClipMocapTracking(
+        walker=cmu_humanoid.CMUHumanoidPositionControlledV2020, arena=floors.Floor(), ref_path=path,
+        dataset=types.ClipCollection(ids=[clip_id]), ref_steps=(1, 2, 3, 4, 5), min_steps=10, reward_type="comic",
+    )
+    env = composer.Environment(task=task, random_state=np.random.RandomState(0), strip_singleton_obs_buffer_dim=True)
+    return env, task, library
+
+
+def test_trajectory_rewards_and_observations_equal_dm_control_task(dm_task):
+    """Same start state and actions: physics, frame bookkeeping, reward, termination and observations match dm_control."""
+    env, task, library = dm_task
+    ts = env.reset()
+    physics = env.physics
+    core = MimicCore(num_envs=1, motion_library=library, seed=0, nthread=1)
+    core.reset()
+    core.clip[:], core.frame[:] = 0, task._time_step  # dm_control's random start, and its exact state
+    core.set_state(physics.data.qpos[None], physics.data.qvel[None], physics.data.act[None])
+    core._warmstart[0] = physics.data.qacc_warmstart
+    w = core.walker
+    rng = np.random.default_rng(0)
+    ended = False
+    for step in range(40):
+        target = task._clip_reference_features["joints"][task._time_step + 1]
+        noise = 0.3 if step < 10 else 1.0  # then push it off the reference until dm_control terminates
+        action = np.clip(task._walker.cmu_pose_to_actuation(target) + noise * rng.standard_normal(56), -1, 1)
+        ts = env.step(action)
+        obs, reward, terminated, truncated, _ = core.step(action[None])
+        np.testing.assert_allclose(core._qpos[0], physics.data.qpos, rtol=0, atol=1e-9)
+        assert core.frame[0] == task._time_step
+        np.testing.assert_allclose(reward[0], ts.reward, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(obs["tracking_error"][0, 0], task._termination_error, rtol=0, atol=1e-6)
+        dm_obs = ts.observation
+        np.testing.assert_allclose(obs["ref_observation", "root_pos"][0], dm_obs["walker/reference_rel_root_pos_local"], atol=1e-5)
+        rel_quat = obs["ref_observation", "root_quat"][0].reshape(5, 4)
+        dm_quat = dm_obs["walker/reference_rel_root_quat"].reshape(5, 4)
+        np.testing.assert_allclose(rel_quat * np.sign(dm_quat[:, :1]), dm_quat, atol=1e-5)
+        appendages = np.tile(dm_obs["walker/appendages_pos"], 5)
+        np.testing.assert_allclose(obs["ref_observation", "appendages"][0] + appendages,
+                                   dm_obs["walker/reference_appendages_pos"], atol=1e-5)
+        np.testing.assert_allclose(obs["observation", "end_effectors"][0], dm_obs["walker/end_effectors_pos"], atol=1e-5)
+        np.testing.assert_allclose(obs["observation", "gravity"][0], -dm_obs["walker/world_zaxis"], atol=1e-6)
+        np.testing.assert_allclose(obs["observation", "root_height"][0, 0], dm_obs["walker/body_height"], atol=1e-6)
+        np.testing.assert_allclose(obs["observation", "joint_pos"][0][w.actuator_to_mocap], dm_obs["walker/joints_pos"], atol=1e-6)
+        assert bool(terminated[0]) == (ts.last() and ts.discount == 0.0)
+        assert bool(truncated[0]) == (ts.last() and ts.discount == 1.0)
+        if ts.last():
+            ended = True
+            break
+    assert ended and terminated[0], "the pushed humanoid should have been terminated by the tracking error"
