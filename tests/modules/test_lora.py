@@ -147,3 +147,17 @@ def test_lora_linear_rejects_bad_arguments(kwargs):
         LoRALinear(nn.Linear(2, 2), **kwargs)
     with pytest.raises(TypeError):
         LoRALinear(nn.Conv1d(2, 2, 1))
+
+
+def test_merged_state_travels_with_the_checkpoint():
+    net = _transformer()
+    obs, ref, mask = _inputs()
+    inject_lora(net, r=4, dropout=0.0)
+    _randomise_lora(net)
+    adapted = net(obs, ref, mask).detach()
+    merge_lora(net)
+    fresh = _transformer()
+    inject_lora(fresh, r=4, dropout=0.0)
+    fresh.load_state_dict(net.state_dict())
+    assert all(m.merged for m in fresh.modules() if isinstance(m, LoRALinear))
+    torch.testing.assert_close(fresh(obs, ref, mask), adapted, rtol=0, atol=1e-6)

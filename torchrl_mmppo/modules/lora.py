@@ -70,7 +70,12 @@ class LoRALinear(nn.Module):
         self.lora_B = nn.Parameter(torch.zeros(base.out_features, r, **factory))
         nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5))
         self.lora_dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
-        self.merged = False
+        # a buffer, so a checkpoint of a merged layer loads back as merged (weights and flag agree)
+        self.register_buffer("merge_state", torch.zeros((), dtype=torch.bool, device=base.weight.device))
+
+    @property
+    def merged(self) -> bool:
+        return bool(self.merge_state)
 
     @property
     def in_features(self) -> int:
@@ -95,14 +100,14 @@ class LoRALinear(nn.Module):
         """Fold the adapter into the base weight (no-op when already merged)."""
         if not self.merged:
             self.base.weight.add_(self.delta_weight())
-            self.merged = True
+            self.merge_state.fill_(True)
 
     @torch.no_grad()
     def unmerge(self) -> None:
         """Take the adapter back out of the base weight (no-op when not merged)."""
         if self.merged:
             self.base.weight.sub_(self.delta_weight())
-            self.merged = False
+            self.merge_state.fill_(False)
 
     def extra_repr(self) -> str:
         return f"r={self.r}, alpha={self.alpha}, merged={self.merged}"
