@@ -51,6 +51,42 @@ def test_check_env_specs(library, kwargs):
     assert env.control_dt == pytest.approx(0.03)
 
 
+def test_bad_arguments_raise(library):
+    with pytest.raises(TypeError, match="unknown arguments"):
+        _env(library, not_an_argument=1)
+    with pytest.raises(ValueError, match="no_ref_fraction"):
+        _env(library, no_ref_fraction=1.5)
+    core = MimicCore(num_envs=2, motion_library=library, nthread=1)
+    with pytest.raises(RuntimeError, match="reset"):
+        core.step(np.zeros((2, 56)))
+    core.reset()
+    with pytest.raises(ValueError, match=r"shape \(2, 56\)"):
+        core.step(np.zeros((3, 56)))
+
+
+def test_task_reward_terms(library):
+    from torchrl_mmppo.envs.humanoid_mimic import RewardWeights
+
+    weights = RewardWeights(comic=0.5, alive=0.2, energy=1e-3, action_rate=0.1)
+    core = MimicCore(num_envs=2, motion_library=library, seed=0, nthread=1, reward_weights=weights)
+    core.reset()
+    a0 = np.clip(core.prev_action + 0.1, -1, 1)
+    core.step(a0)
+    a1 = np.clip(a0 - 0.3, -1, 1)
+    _, reward, _, _, info = core.step(a1)
+    terms = info["reward_terms"]
+    force = core._actuator_force[:, core.walker.actuator_ids]
+    np.testing.assert_allclose(terms["alive"], 0.2)
+    np.testing.assert_allclose(terms["action_rate"], -0.1 * ((a1 - a0) ** 2).mean(1))
+    np.testing.assert_allclose(terms["energy"], -1e-3 * (force ** 2).mean(1))
+    from torchrl_mmppo.envs.rewards import comic_reward
+
+    ev = core.evaluate()
+    np.testing.assert_allclose(terms["comic"], 0.5 * comic_reward(ev["walker"], ev["reference"], ev["tracking_error"])[0])
+    np.testing.assert_allclose(reward, sum(terms.values()))
+    assert (np.abs(force) > 0).any()
+
+
 def test_seeded_rollouts_reproducible(library):
     def rollout(env):
         env.set_seed(7)
@@ -188,8 +224,9 @@ def test_history_stacks_oldest_first(library):
     torch.testing.assert_close(nxt["observation", "joint_pos"][:, -1], nxt["privileged", "joint_pos"])
 
 
-def test_amp_observation_at_reset_equals_library_features(library):
-    env = _env(library, num_envs=6)
+@pytest.mark.parametrize("fixed_base", [False, True])
+def test_amp_observation_at_reset_equals_library_features(library, fixed_base):
+    env = _env(library, num_envs=6, fixed_base=fixed_base)
     td = env.reset()
     expected = library.amp_features_at(td["clip_index"], td["frame_index"])
     # equal up to forward kinematics vs the stored end effectors (< 0.1 mm)

@@ -58,12 +58,13 @@ observation terms are ``[N, d]``, otherwise ``[N, H, d]`` (oldest first).
   ``clip_index``, ``frame_index`` ``[N]`` int64.
 
 Reward: ``RewardWeights.comic`` times dm_control's ``comic`` reward (:mod:`torchrl_mmppo.envs.rewards`),
-plus ``alive`` per step, minus ``energy`` times the mean squared actuator force (dm_control's
-``actuator_force`` channel) and ``action_rate`` times the mean squared action change.
+plus ``alive`` per step, minus ``energy`` times the mean squared actuator force of the last substep
+(dm_control's ``actuator_force`` channel) and ``action_rate`` times the mean squared action change.
 """
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from collections.abc import Sequence
 
 import mujoco
@@ -679,7 +680,7 @@ class HumanoidMimicEnv(GymLikeEnv):
 
     # ---- _EnvWrapper / GymLikeEnv hooks
     def _check_kwargs(self, kwargs: dict):
-        unknown = set(kwargs["core_kwargs"]) - set(MimicCore.__init__.__code__.co_varnames)
+        unknown = set(kwargs["core_kwargs"]) - set(inspect.signature(MimicCore).parameters)
         if unknown:
             raise TypeError(f"HumanoidMimicEnv got unknown arguments {sorted(unknown)}")
 
