@@ -70,8 +70,8 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 import torch
-from tensordict import TensorDict
 from mujoco import batch as mjbatch
+from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import GymLikeEnv
 
@@ -80,7 +80,7 @@ from torchrl_mmppo.envs.walker import PHYSICS_TIMESTEP, WalkerModel, build_walke
 
 __all__ = [
     "RewardWeights", "MimicCore", "HumanoidMimicEnv", "OBSERVATION_TERMS", "REFERENCE_TERMS",
-    "OBSERVATION_KINDS", "REFERENCE_KINDS",
+    "OBSERVATION_KINDS", "REFERENCE_KINDS", "BASE_TERMS",
 ]
 
 CONTROL_TIMESTEP = 0.03
@@ -95,6 +95,7 @@ OBSERVATION_TERMS = {
     "end_effectors": 12,
     "prev_action": 56,
 }
+# observation terms replaced by the reference's values in fixed-base mode (state substitution)
 BASE_TERMS = ("root_height", "gravity", "root_lin_vel", "root_ang_vel")
 REFERENCE_TERMS = {"joints": 56, "root_pos": 3, "root_quat": 4, "appendages": 15}
 EXTRA_PRIVILEGED_TERMS = {"actuator_activation": 56, "body_heights": 31, "tracking_error": 1, "clip_phase": 1}
@@ -274,7 +275,7 @@ class MimicCore:
         self._warmstart = b.bind("qacc_warmstart")
         self._xpos, self._xquat, self._xmat = b.bind("xpos"), b.bind("xquat"), b.bind("xmat")
         self._subtree_com, self._actuator_force = b.bind("subtree_com"), b.bind("actuator_force")
-        self._actuated_act = np.arange(w.model.na)  # one filter state per actuator, actuator order
+        self._actuated_act = w.model.actuator_actadr[w.actuator_ids].astype(np.int64)  # filter state per actuator
         n = self.num_envs
         self.clip = np.zeros(n, dtype=np.int64)
         self.frame = np.zeros(n, dtype=np.int64)
@@ -422,7 +423,7 @@ class MimicCore:
         hold = np.clip(w.pose_to_action(f["joints"][g]), -1.0, 1.0)
         self._qpos[np.ix_(ids, adr)] = qpos
         self._qvel[np.ix_(ids, vadr)] = qvel
-        self._act[ids] = hold
+        self._act[np.ix_(ids, self._actuated_act)] = hold
         self._ctrl[np.ix_(ids, w.actuator_ids)] = hold
         self._batch.forward(ids, stage=mujoco.mjtStage.mjSTAGE_VEL)
         self.prev_action[ids] = hold
