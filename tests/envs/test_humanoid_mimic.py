@@ -291,3 +291,19 @@ def test_mirrored_state_gives_mirrored_observation(library):
         got = torch.as_tensor(mirrored_obs["observation", term])
         torch.testing.assert_close(got, expected, atol=1e-2, rtol=0, msg=lambda m, t=term: f"{t}: {m}")
 
+
+
+def test_clip_selection_and_collector(library):
+    from torchrl.collectors import Collector
+
+    clip_id = library.clip_ids[5]
+    env = HumanoidMimicEnv(num_envs=2, clips=[clip_id], seed=0, nthread=1, termination_error_threshold=0.1)
+    assert env.motion_library.clip_ids == [clip_id]
+    collector = Collector(env, policy=None, frames_per_batch=20, total_frames=40)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and batches[0].batch_size == (2, 10)
+    for batch in batches:
+        assert (batch["clip_index"] == 0).all()
+        assert batch["next", "done"].any()  # random actions end episodes; the collector resets them
+        assert (batch["next", "frame_index"][~batch["next", "done"][..., 0]] > 0).all()
