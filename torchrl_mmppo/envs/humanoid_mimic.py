@@ -9,7 +9,13 @@ Simulation. Physics timestep 0.005 s, control timestep 0.03 s (the clips' frame 
 step is 6 physics steps with the control held. All humanoids advance together through one
 :class:`mujoco.batch.Batch` call (a C++ thread pool, ``nthread`` threads, no per-env Python), which also
 returns the kinematics (body positions, orientations, centre of mass) at the new state; observations,
-rewards and terminations are vectorised numpy over the batch.
+rewards and terminations are vectorised numpy over the batch. Why ``Batch`` rather than
+``mujoco.rollout``: rollout returns states, and its sensor data describe the state one substep before
+the last (as ``mj_step`` computes them), so body positions would need a second pass; ``Batch.step(6,
+stage=mjSTAGE_VEL)`` computes them at the new state in the same threaded call, and on 256 envs runs
+within a few percent of a bare ``mujoco.rollout`` of the same steps (``benchmarks/bench_env.py``).
+With the same start state and actions the simulation is bit-identical to dm_control's
+``MultiClipMocapTracking`` (``tests/envs/test_comic_reward.py``).
 
 Episodes follow dm_control's ``MultiClipMocapTracking``: reference state initialisation at a uniformly
 random (clip, frame) among the frames that leave ``ref_steps + min_steps`` frames to the clip's end
