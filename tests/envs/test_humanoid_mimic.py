@@ -102,6 +102,14 @@ def test_seeded_rollouts_reproducible(library):
     assert starts(other) != starts(a[:, 0])
 
 
+def test_results_do_not_depend_on_thread_count(library):
+    runs = []
+    for nthread in (1, 2):
+        env = HumanoidMimicEnv(num_envs=4, motion_library=library, nthread=nthread, seed=3)
+        runs.append(env.rollout(5, _hold_policy(env), break_when_any_done=False))
+    assert (runs[0] == runs[1]).all()
+
+
 def test_partial_reset_touches_only_masked_envs(library):
     env = _env(library, num_envs=4)
     td = env.reset()

@@ -354,7 +354,11 @@ class MimicCore:
         return ev
 
     def set_state(self, qpos: np.ndarray, qvel: np.ndarray, act: np.ndarray | None = None) -> None:
-        """Overwrite every env's physics state (``[N, 63]``, ``[N, 62]``, optional ``[N, 56]``) and recompute kinematics."""
+        """Overwrite every env's physics state and recompute its kinematics.
+
+        ``qpos`` [N, nq], ``qvel`` [N, nv] and ``act`` [N, na] are whole MuJoCo vectors of the walker model
+        (as ``MjData.qpos`` / ``qvel`` / ``act``); the episode bookkeeping (clip, frame) is unchanged.
+        """
         self._qpos[:] = qpos
         self._qvel[:] = qvel
         if act is not None:
