@@ -69,9 +69,7 @@ def write_dm_control_hdf5(library, path, clip_ids=None) -> list[str]:
 
 def _hold_actions(core, rng, noise):
     """Actions holding each env's next reference pose, plus Gaussian noise (clipped to [-1, 1])."""
-    ref = core.reference
-    g = ref.start[core.clip] + np.minimum(core.frame + 1, ref.length[core.clip] - 1)
-    action = core.walker.pose_to_action(ref.fields["joints"][g])
+    action = core.reference_action()
     return np.clip(action + noise * rng.standard_normal(action.shape), -1.0, 1.0)
 
 

@@ -27,9 +27,7 @@ def _hold_policy(env):
     core = env.core
 
     def policy(td):
-        g = core.reference.start[core.clip] + core.frame + 1
-        action = core.walker.pose_to_action(core.reference.fields["joints"][g])
-        td["action"] = torch.as_tensor(np.clip(action, -1, 1), dtype=torch.float32)
+        td["action"] = torch.as_tensor(core.reference_action(), dtype=torch.float32)
         return td
 
     return policy
@@ -251,6 +249,16 @@ def test_diagnostics_and_privileged_terms(library):
     assert (nxt["clip_index"] == td["clip_index"]).all()
     torch.testing.assert_close(nxt["privileged", "tracking_error"], nxt["tracking_error"])
     assert (nxt["mpjpe"] < 200).all()  # millimetres, after one step of a holding policy
+
+
+def test_reference_action_targets_the_next_reference_pose(library):
+    core = MimicCore(num_envs=3, motion_library=library, seed=0, nthread=1)
+    core.reset()
+    action = core.reference_action()
+    g = core.reference.start[core.clip] + core.frame + 1
+    lo, hi = core.walker.joint_range.T
+    target = np.clip(core.reference.fields["joints"][g], lo, hi)  # a target outside the joint range saturates
+    np.testing.assert_allclose(core.walker.action_to_pose(action), target, atol=1e-9)
 
 
 def test_recording_for_rendering(library):

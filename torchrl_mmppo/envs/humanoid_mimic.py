@@ -210,6 +210,15 @@ class MimicCore:
         nthread: threads of the physics thread pool.
         seed: seed of the start-state / reference-mask sampling.
 
+    Attributes (read them; the core owns them):
+        clip, frame: ``[N]`` int64, each env's clip index and current frame in it.
+        ref_mask: ``[N]`` bool, whether the episode carries a reference.
+        prev_action: ``[N, 56]`` the last (clipped) action.
+        reference: the clips as numpy arrays: ``reference.fields[name]`` float64 ``[total_frames, dim]``,
+            clip ``c`` at rows ``reference.start[c] : reference.start[c] + reference.length[c]``.
+        walker: the :class:`~torchrl_mmppo.envs.walker.WalkerModel` (index tables).
+        motion_library: the :class:`~torchrl_mmppo.envs.motions.MotionLibrary`.
+
     Example:
         >>> import numpy as np
         >>> core = MimicCore(num_envs=2, seed=0)
@@ -364,6 +373,16 @@ class MimicCore:
         if act is not None:
             self._act[:] = act
         self._batch.forward(stage=mujoco.mjtStage.mjSTAGE_VEL)
+
+    def reference_action(self, steps_ahead: int = 1) -> np.ndarray:
+        """``[N, 56]`` actions (in [-1, 1]) whose position targets are each env's reference pose ``steps_ahead`` frames on.
+
+        With ``steps_ahead=1`` (the frame the next step moves to) this is the action that tracks the
+        reference open-loop, up to the actuators' lag (dm_control's ``cmu_pose_to_actuation``).
+        """
+        ref = self.reference
+        g = ref.start[self.clip] + np.minimum(self.frame + steps_ahead, ref.length[self.clip] - 1)
+        return np.clip(self.walker.pose_to_action(ref.fields["joints"][g]), -1.0, 1.0)
 
     def reference_qpos(self, env_index: int) -> np.ndarray:
         """The reference pose of one env at its current frame, as a qpos of the walker ([63], raised in fixed-base mode)."""
