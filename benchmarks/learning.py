@@ -1,0 +1,296 @@
+"""Learning result: DAgger-MMPPO (stage 1 then stage 2) against PPO from scratch on the stage-2 task.
+
+Protocol (the defaults of :data:`PROTOCOL`):
+
+* Task: :class:`~torchrl_mmppo.envs.HumanoidMimicEnv`, full physics (stage 2), on a FIXED set of
+  four clips of the bundled walking set (:data:`CLIPS`, 2.5-4.5 s each). Reward, observation
+  normalisation, networks (2x256 MLP actor and critic) and PPO settings are the trainer's defaults
+  (preset ``quickstart``); 64 humanoids x 32 steps = 2048 frames per iteration.
+* Arm ``dagger_mmppo``: stage 1 (fixed base, state substitution, PPO) for ``stage1_iterations``,
+  then stage 2 (DAgger-MMPPO: student and LoRA DAgger network from the stage-1 actor) for
+  ``stage2_iterations``.
+* Arm ``ppo_scratch``: PPO from random initialisation directly on the stage-2 env (teacher off),
+  for ``stage1_iterations + stage2_iterations`` iterations: the SAME number of frames in total and
+  the same networks, so the comparison charges DAgger-MMPPO for its stage-1 frames.
+* Seeds: ``seeds`` (3), each arm run once per seed, one after the other.
+* Curves vs total frames (mean over seeds, band = min..max): the mean per-step tracking reward of
+  the training batches (``train/reward``: the comic reward), and, from a deterministic evaluation of
+  the latest checkpoint every ``eval_every`` iterations (``eval_episodes`` episodes per clip from
+  the clip's first frame, at most ``eval_max_steps`` steps), the episode length and the success rate
+  (episode reaches the clip's end without the tracking-error termination). Stage-1 points of the
+  DAgger-MMPPO arm are evaluated in the stage-1 (fixed-base) env and drawn dotted: they are not
+  comparable with full physics.
+* Final metrics: the final checkpoint of each (arm, seed) evaluated with ``final_eval_episodes``
+  episodes per clip: success rate, episode steps, mean joint error (rad), MPJPE global and
+  root-relative (mm), per clip and overall; mean and std over seeds.
+
+Budget: about 90 minutes on the 2-core development machine. The trainer runs at roughly 1.2k-1.5k
+frames/s there with the MLP networks (``bench_train.py``: collection about 0.4 s and learner about
+0.3 s per 1k frames), so 6 runs x 350 iterations x 2048 frames = 4.3M frames take about 55-60
+minutes, plus about 10 minutes of periodic evaluation; the rest is margin for a busier machine.
+350 iterations (717k frames per run) is enough for PPO to make visible progress on four clips
+while staying well inside the budget; scale both iteration counts with ``--scale`` for a longer run.
+
+Run ``python benchmarks/learning.py --out benchmarks/results/learning`` (writes
+``learning.json`` and ``learning.png`` there, plus the run folders under ``runs/``);
+``--quick`` is a couple-of-minutes check of the whole pipeline at toy sizes (numbers meaningless).
+It drives the trainer's public API only (``make_config``, ``StageTrainer``, ``evaluate_checkpoint``).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import shutil
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.common import machine_info, write_json  # noqa: E402
+
+CLIPS = ("CMU_016_22", "CMU_016_31", "CMU_069_01", "CMU_069_20")
+ARMS = ("dagger_mmppo", "ppo_scratch")
+FINAL_KEYS = ("success_rate", "episode_steps", "joint_error_rad", "mpjpe_mm", "mpjpe_local_mm")
+
+
+@dataclasses.dataclass
+class Protocol:
+    """Sizes of the comparison (see the module docstring)."""
+
+    clips: tuple[str, ...] = CLIPS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    num_envs: int = 64
+    steps_per_env: int = 32
+    stage1_iterations: int = 100
+    stage2_iterations: int = 250
+    eval_every: int = 25
+    eval_episodes: int = 2
+    final_eval_episodes: int = 4
+    eval_max_steps: int = 300
+    preset: str = "quickstart"
+    overrides: tuple[str, ...] = ()
+
+    @property
+    def frames_per_iteration(self) -> int:
+        return self.num_envs * self.steps_per_env
+
+    @property
+    def total_iterations(self) -> int:
+        return self.stage1_iterations + self.stage2_iterations
+
+    def validate(self) -> Protocol:
+        if len(self.seeds) < 1 or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds must be distinct and non-empty, got {self.seeds}")
+        for name in ("stage1_iterations", "stage2_iterations", "eval_every", "eval_episodes",
+                     "final_eval_episodes", "num_envs", "steps_per_env"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        return self
+
+
+PROTOCOL = Protocol()
+QUICK = Protocol(clips=CLIPS[:2], seeds=(0, 1), num_envs=8, steps_per_env=16, stage1_iterations=2,
+                 stage2_iterations=2, eval_every=2, eval_episodes=1, final_eval_episodes=1, eval_max_steps=20,
+                 overrides=("ppo.num_epochs=1", "ppo.num_minibatches=2"))
+
+
+def _config(proto: Protocol, seed: int, *, scratch: bool, eval_every: int):
+    from torchrl_mmppo.training import make_config
+
+    overrides = [
+        f"run.seed={seed}", "run.progress=false", "run.render=false", f"run.checkpoint_interval={eval_every}",
+        f"env.clips=[{','.join(proto.clips)}]", f"env.num_envs={proto.num_envs}",
+        f"ppo.steps_per_env={proto.steps_per_env}",
+        f"stage1.iterations={proto.stage1_iterations}", f"stage2.iterations={proto.stage2_iterations}",
+        *proto.overrides,
+    ]
+    if scratch:
+        overrides += ["stage2.teacher.enabled=false", f"stage2.iterations={proto.total_iterations}"]
+    return make_config(proto.preset, overrides=overrides)
+
+
+def _train_stage(cfg, stage: int, directory: Path, proto: Protocol, *, init_from=None, frame_offset: int = 0):
+    """Train one stage in chunks of ``eval_every`` iterations, evaluating the checkpoint after each."""
+    from torchrl_mmppo.training import CheckpointManager, StageTrainer, evaluate_checkpoint
+    from torchrl_mmppo.training.report import read_metrics
+
+    trainer = StageTrainer(cfg, stage, directory, init_from=init_from)
+    evals = []
+    try:
+        while trainer.iteration < cfg.stage(stage).iterations:
+            trainer.train(stop_after=proto.eval_every)
+            ckpt = CheckpointManager(directory / "checkpoints").latest()
+            ev = evaluate_checkpoint(ckpt, episodes=proto.eval_episodes, max_steps=proto.eval_max_steps)
+            evals.append({"frames": frame_offset + trainer.frames, "iteration": trainer.iteration,
+                          "stage": stage, **ev["summary"]})
+        frames = trainer.frames
+    finally:
+        trainer.close()
+    train = [{"frames": frame_offset + r["frames"], "stage": stage,
+              **{k: r[k] for k in ("train/reward", "train/tracking_error", "train/success_rate") if k in r}}
+             for r in read_metrics(directory / "metrics.csv")]
+    return train, evals, frames
+
+
+def run_arm(arm: str, seed: int, proto: Protocol, root: Path) -> dict:
+    """Train one (arm, seed) and evaluate its final checkpoint; return its curves and metrics."""
+    from torchrl_mmppo.training import CheckpointManager, evaluate_checkpoint
+
+    out = root / f"{arm}_seed{seed}"
+    if out.exists():
+        shutil.rmtree(out)
+    start = time.perf_counter()
+    if arm == "dagger_mmppo":
+        cfg = _config(proto, seed, scratch=False, eval_every=proto.eval_every)
+        train1, evals1, frames1 = _train_stage(cfg, 1, out / "stage1", proto)
+        train2, evals2, _ = _train_stage(cfg, 2, out / "stage2", proto, init_from=out / "stage1",
+                                         frame_offset=frames1)
+        train, evals, final_dir = train1 + train2, evals1 + evals2, out / "stage2"
+    elif arm == "ppo_scratch":
+        cfg = _config(proto, seed, scratch=True, eval_every=proto.eval_every)
+        train, evals, _ = _train_stage(cfg, 2, out / "stage2", proto)
+        final_dir = out / "stage2"
+    else:
+        raise ValueError(f"unknown arm {arm!r}; expected one of {ARMS}")
+    wall = time.perf_counter() - start
+    ckpt = CheckpointManager(final_dir / "checkpoints").latest()
+    final = evaluate_checkpoint(ckpt, episodes=proto.final_eval_episodes, max_steps=proto.eval_max_steps)
+    return {"arm": arm, "seed": seed, "wall_time_s": wall, "train_curve": train, "eval_curve": evals,
+            "final": final["summary"], "final_per_clip": final["per_clip"], "run_folder": str(out)}
+
+
+def _mean_std(values: list[float]) -> dict:
+    values = [v for v in values if v is not None and not math.isnan(v)]
+    if not values:
+        return {"mean": float("nan"), "std": float("nan"), "n": 0}
+    return {"mean": statistics.fmean(values), "std": statistics.pstdev(values) if len(values) > 1 else 0.0,
+            "n": len(values)}
+
+
+def summarize(results: list[dict]) -> dict:
+    """Final metrics per arm: per seed, and mean / std over seeds."""
+    arms = {}
+    for arm in ARMS:
+        runs = [r for r in results if r["arm"] == arm]
+        if not runs:
+            continue
+        arms[arm] = {
+            "per_seed": {str(r["seed"]): r["final"] for r in runs},
+            "over_seeds": {k: _mean_std([r["final"].get(k) for r in runs]) for k in FINAL_KEYS},
+            "wall_time_s": {str(r["seed"]): r["wall_time_s"] for r in runs},
+        }
+    return arms
+
+
+def _series(curves: list[list[dict]], key: str, stage: int | None):
+    """(frames, mean, min, max) of ``key`` over the seeds' curves, on the first seed's frame grid."""
+    picked = [[p for p in c if key in p and (stage is None or p["stage"] == stage)] for c in curves]
+    n = min((len(p) for p in picked), default=0)
+    if n == 0:
+        return [], [], [], []
+    frames = [picked[0][i]["frames"] for i in range(n)]
+    vals = [[p[i][key] for p in picked] for i in range(n)]
+    return frames, [statistics.fmean(v) for v in vals], [min(v) for v in vals], [max(v) for v in vals]
+
+
+def plot(results: list[dict], proto: Protocol, path: Path) -> Path:
+    """Tracking reward, episode length and success vs frames, mean over seeds with a min-max band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("train_curve", "train/reward", "tracking reward per step (train)"),
+              ("eval_curve", "episode_steps", "episode length (eval, steps)"),
+              ("eval_curve", "success_rate", "success rate (eval)")]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.8))
+    colours = {"dagger_mmppo": "tab:blue", "ppo_scratch": "tab:orange"}
+    labels = {"dagger_mmppo": "DAgger-MMPPO", "ppo_scratch": "PPO from scratch"}
+    stage1_frames = proto.stage1_iterations * proto.frames_per_iteration
+    for ax, (curve, key, title) in zip(axes, panels):
+        for arm in ARMS:
+            curves = [r[curve] for r in results if r["arm"] == arm]
+            if not curves:
+                continue
+            stages = (1, 2) if arm == "dagger_mmppo" else (2,)
+            for stage in stages:
+                x, mean, lo, hi = _series(curves, key, stage)
+                if not x:
+                    continue
+                dotted = arm == "dagger_mmppo" and stage == 1
+                ax.plot(x, mean, color=colours[arm], linestyle=":" if dotted else "-",
+                        label=labels[arm] + (" (stage 1, fixed base)" if dotted else ""))
+                ax.fill_between(x, lo, hi, color=colours[arm], alpha=0.15)
+        ax.axvline(stage1_frames, color="grey", linewidth=0.8, linestyle="--")
+        ax.set_title(title)
+        ax.set_xlabel("frames")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{len(proto.seeds)} seeds, clips {', '.join(proto.clips)}; dashed line: end of stage 1", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def format_summary(arms: dict) -> str:
+    from benchmarks.common import format_table
+
+    rows = []
+    for arm, s in arms.items():
+        o = s["over_seeds"]
+        rows.append([arm] + [f"{o[k]['mean']:.3f} +- {o[k]['std']:.3f}" for k in FINAL_KEYS])
+    return format_table(["arm", *FINAL_KEYS], rows)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for learning.json and learning.png (default benchmarks/results/learning, "
+                             "runs/learning_quick with --quick)")
+    parser.add_argument("--runs", type=Path, default=None,
+                        help="folder for the run folders (default runs/learning, runs/learning_quick with --quick)")
+    parser.add_argument("--quick", action="store_true", help="toy sizes, 2 seeds (checks the pipeline)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None)
+    parser.add_argument("--scale", type=float, default=1.0, help="multiply both stages' iteration counts")
+    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
+    args = parser.parse_args(argv)
+    proto = QUICK if args.quick else PROTOCOL
+    runs = args.runs or Path("runs/learning_quick" if args.quick else "runs/learning")
+    out = args.out or (Path("runs/learning_quick") if args.quick else Path("benchmarks/results/learning"))
+    if args.seeds is not None:
+        proto = dataclasses.replace(proto, seeds=tuple(args.seeds))
+    if args.scale != 1.0:
+        proto = dataclasses.replace(proto, stage1_iterations=max(1, round(proto.stage1_iterations * args.scale)),
+                                    stage2_iterations=max(1, round(proto.stage2_iterations * args.scale)))
+    proto.validate()
+    start = time.perf_counter()
+    results = []
+    for seed in proto.seeds:
+        for arm in args.arms:
+            results.append(run_arm(arm, seed, proto, runs))
+            print(f"{arm} seed {seed}: {results[-1]['wall_time_s']:.0f} s, final {results[-1]['final']}", flush=True)
+    arms = summarize(results)
+    payload = {
+        "protocol": {**dataclasses.asdict(proto), "frames_per_iteration": proto.frames_per_iteration,
+                     "frames_per_run": proto.total_iterations * proto.frames_per_iteration},
+        "final_metrics": arms,
+        "curves": {f"{r['arm']}_seed{r['seed']}": {"train": r["train_curve"], "eval": r["eval_curve"]}
+                   for r in results},
+        "final_per_clip": {f"{r['arm']}_seed{r['seed']}": r["final_per_clip"] for r in results},
+        "wall_time_s": time.perf_counter() - start,
+        "machine": machine_info(),
+    }
+    png = plot(results, proto, out / "learning.png")
+    write_json(out / "learning.json", payload)
+    print(format_summary(arms))
+    print(f"wrote {out / 'learning.json'} and {png}; total {payload['wall_time_s'] / 60:.1f} min")
+    return payload
+
+
+if __name__ == "__main__":
+    main()
