@@ -21,19 +21,22 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict
-from torchrl.envs import RewardSum, TransformedEnv, VecNormV2
+import numpy as np
+from torchrl.envs import RewardSum, Transform, TransformedEnv, VecNormV2
 
 from torchrl_mmppo.training.config import NetworkConfig, StageConfig
 
 __all__ = [
     "NORMALIZED_GROUPS",
     "ObservationNormalizer",
+    "ReferenceResidualAction",
     "make_env",
     "make_networks",
     "normalized_keys",
     "get_vecnorm",
     "sync_vecnorm",
     "symmetrize_vecnorm",
+    "normalized_mirror",
 ]
 
 NORMALIZED_GROUPS = ("observation", "ref_observation", "privileged")
@@ -65,6 +68,35 @@ def normalized_keys(observation_spec) -> list[tuple[str, str]]:
     if not keys:
         raise KeyError(f"the env's observation spec has none of the groups {NORMALIZED_GROUPS}")
     return keys
+
+
+class ReferenceResidualAction(Transform):
+    """The policy's action is a residual around the action that holds the reference pose.
+
+    ``env_action = residual_scale * action + pose_to_action(q_ref[t + 1])``, where ``q_ref[t + 1]`` is
+    the reference joint angles of the frame the step moves to (``pose_to_action`` is dm_control's
+    ``cmu_pose_to_actuation``), clipped to [-1, 1] by the env. A zero action therefore tracks the
+    reference with the actuators' own PD lag; the policy learns the corrections (balance, contacts,
+    lag). The reference pose is read from the simulator's current (clip, frame), so the transform
+    holds no state. Applied on the way in only (``inv``): the collected ``"action"`` is the residual.
+
+    The mirror of a residual is the LINEAR part of the action mirror (its offset cancels, because
+    the actuator mirror maps the reference-pose action of a pose to that of the mirrored pose).
+    """
+
+    def __init__(self, residual_scale: float = 1.0):
+        super().__init__(in_keys_inv=["action"], out_keys_inv=["action"])
+        self.residual_scale = float(residual_scale)
+
+    def reference_action(self) -> torch.Tensor:
+        core = self.parent.base_env.core
+        ref = core.reference
+        g = ref.start[core.clip] + np.minimum(core.frame + 1, ref.length[core.clip] - 1)
+        return torch.as_tensor(core.walker.pose_to_action(ref.fields["joints"][g]), dtype=torch.float32)
+
+    def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
+        ref = self.reference_action().to(device=action.device, dtype=action.dtype)
+        return self.residual_scale * action + ref
 
 
 def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, device: str | torch.device = "cpu",
@@ -100,6 +132,8 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
                                     reduce_batch_dims=True)
     env = TransformedEnv(base, vecnorm)
     env.append_transform(RewardSum())
+    if e.residual_actions:
+        env.append_transform(ReferenceResidualAction(e.residual_scale))
     if normalizer_state is not None:
         vecnorm.load_state_dict(normalizer_state)
     if freeze_normalizer:
@@ -140,17 +174,42 @@ def sync_vecnorm(vecnorm: VecNormV2, ctx) -> None:
 def symmetrize_vecnorm(vecnorm: VecNormV2, mirror) -> None:
     """Make the statistics mirror-symmetric, so that normalising commutes with the mirror.
 
-    For a term mirror ``M x = sign * x[perm]``: mean <- (m + M m) / 2 and second moment
-    <- (s + s[perm]) / 2. Then ``M((x - m) / sd) = (M x - m) / sd`` exactly, and the mirror operators
-    of the env apply unchanged to normalised data (SymmetryAugment, the mirror loss).
+    For a term mirror ``M x = sign * x[perm] + offset`` (an involution), with mean ``m`` and variance
+    ``v = E[x^2] - m^2``: ``m <- (m + M m) / 2`` and ``v <- (v + v[perm]) / 2`` (the stored second
+    moment becomes ``v + m^2``). Then ``M m = m`` and ``v[perm] = v``, so for normalised data
+    ``z = (x - m) / sd`` the mirror is LINEAR: ``(M x - m) / sd = sign * z[perm]``. Use
+    :func:`normalized_mirror` for that operator (SymmetryAugment, the mirror loss).
     """
     loc, var, _ = _stats(vecnorm)
     for group, term in loc.keys(True, True):
         m = mirror.terms[group][term]
         mean = loc.get((group, term))
         second = var.get((group, term))
-        mean.copy_(0.5 * (mean + m(mean)))
-        second.copy_(0.5 * (second + second[..., m.perm.to(second.device)]))
+        variance = (second - mean * mean).clamp_min(0.0)
+        perm = m.perm.to(mean.device)
+        new_mean = 0.5 * (mean + m(mean))
+        new_var = 0.5 * (variance + variance[..., perm])
+        mean.copy_(new_mean)
+        second.copy_(new_var + new_mean * new_mean)
+
+
+def normalized_mirror(mirror, residual_actions: bool = False):
+    """The env's mirror operator acting on normalised observation groups (offsets dropped there).
+
+    With statistics made symmetric by :func:`symmetrize_vecnorm`, the mirror of a normalised term is
+    ``sign * z[perm]``: the affine offset of a raw-space term mirror (e.g. the CMU actuator mirror,
+    whose joint ranges are not centred) cancels. Actions and AMP features stay raw, so their mirrors
+    are kept as they are, unless ``residual_actions`` (:class:`ReferenceResidualAction`): a residual
+    mirrors with the linear part of the action mirror.
+    """
+    from torchrl_mmppo.envs.mirror import MirrorOperator, TermMirror
+
+    def linear(group):
+        return {t: TermMirror(m.perm, m.sign) for t, m in mirror.terms[group].items()}
+
+    action = TermMirror(mirror.action.perm, mirror.action.sign) if residual_actions else mirror.action
+    return MirrorOperator(linear("observation"), action, ref_observation=linear("ref_observation"),
+                          privileged=linear("privileged"), amp=mirror.amp)
 
 
 def make_networks(env, network: NetworkConfig) -> tuple[Any, Any]:

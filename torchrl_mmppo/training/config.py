@@ -78,6 +78,11 @@ class EnvConfig:
     """Fraction of episodes without a reference (``ref_mask`` False)."""
     termination_error_threshold: float = 0.3
     """Episode terminates when the comic tracking error exceeds this (dm_control: 0.3)."""
+    residual_actions: bool = True
+    """The policy outputs a residual around the action holding the next reference pose
+    (``ReferenceResidualAction``); False: absolute joint targets, the env's raw action."""
+    residual_scale: float = 1.0
+    """Scale of the residual action."""
     reward_weights: dict[str, float] = field(default_factory=dict)
     """``RewardWeights`` fields (``comic``, ``alive``, ``energy``, ``action_rate``); unset ones keep the env's defaults."""
     nthread: int = 2
@@ -93,6 +98,7 @@ class EnvConfig:
         _check(self.termination_error_threshold > 0, f"{path}.termination_error_threshold",
                self.termination_error_threshold, "must be > 0")
         _check(self.nthread >= 1, f"{path}.nthread", self.nthread, "must be >= 1")
+        _check(self.residual_scale > 0, f"{path}.residual_scale", self.residual_scale, "must be > 0")
         known = ("comic", "alive", "energy", "action_rate")
         for name in self.reward_weights:
             _check(name in known, f"{path}.reward_weights", self.reward_weights, f"unknown term {name!r}; known: {list(known)}")

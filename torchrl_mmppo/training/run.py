@@ -160,7 +160,9 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
         if note:
             notes.append(note)
         notes += [f"clip: [{f.name}]({os.path.relpath(f, root)})" for f in files if f.suffix != ".png"]
+    asked = json.loads((root / "run.json").read_text()) if (root / "run.json").is_file() else {}
     summary = {"preset": cfg.preset, "stages": ", ".join(str(s) for s in stages), "seed": cfg.run.seed,
+               "processes": asked.get("world_size", 1),
                "precision": cfg.run.precision, "backbone": cfg.network.backbone,
                "training wall time (s)": round(wall, 1)}
     return write_report(root / "report.md", title="DAgger-MMPPO run report", summary=summary,

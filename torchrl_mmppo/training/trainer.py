@@ -53,6 +53,7 @@ from torchrl_mmppo.training.components import (
     make_env,
     make_networks,
     normalized_keys,
+    normalized_mirror,
     symmetrize_vecnorm,
     sync_vecnorm,
 )
@@ -157,12 +158,15 @@ class StageTrainer:
             autocast_forward(nets, self.device.type)
 
         sym = self.scfg.symmetry
-        self.mirror = self.base_env.mirror if (sym.augment or sym.mirror_loss_coeff > 0) else None
+        self.mirror = self.mirror_normalized = None
+        if sym.augment or sym.mirror_loss_coeff > 0:
+            self.mirror = self.base_env.mirror
+            self.mirror_normalized = normalized_mirror(self.mirror, residual_actions=self.scfg.env.residual_actions)
         self.augment = None
         if sym.augment:
             from torchrl_mmppo.transforms import SymmetryAugment
 
-            self.augment = SymmetryAugment(self.mirror)
+            self.augment = SymmetryAugment(self.mirror_normalized)
         self._build_loss()
 
         self.frames_per_batch = self.scfg.env.num_envs * p.steps_per_env
@@ -281,7 +285,7 @@ class StageTrainer:
         p, t, sym = self.scfg.ppo, self.scfg.teacher, self.scfg.symmetry
         mirror_kwargs = {}
         if sym.mirror_loss_coeff > 0:
-            mirror_kwargs = dict(mirror_loss_coeff=sym.mirror_loss_coeff, mirror=self.mirror)
+            mirror_kwargs = dict(mirror_loss_coeff=sym.mirror_loss_coeff, mirror=self.mirror_normalized)
         self.loss = MMPPOLoss(
             self.actor,
             self.critic,
@@ -414,7 +418,7 @@ class StageTrainer:
 
     def _episode_metrics(self, batch: TensorDictBase) -> dict[str, float]:
         nxt = batch.get("next")
-        m = {"train/reward": float(nxt.get("reward").mean())}
+        m = {"train/reward": float(nxt.get("reward").mean())}  # the env's reward, before RND / AMP terms
         for key in ("tracking_error", "joint_error", "mpjpe", "mpjpe_local"):
             if key in nxt.keys():
                 m[f"train/{key}"] = float(nxt.get(key).float().mean())
@@ -424,9 +428,6 @@ class StageTrainer:
             m["train/success_rate"] = float((~terminated).float().mean())
             m["train/episode_return"] = float(nxt.get("episode_reward").squeeze(-1)[done].mean())
             m["train/episodes"] = float(done.sum())
-        for key in ("style_reward", "intrinsic_reward"):
-            if key in nxt.keys():
-                m[f"train/{key}"] = float(nxt.get(key).mean())
         return m
 
     @torch.no_grad()
@@ -522,6 +523,9 @@ class StageTrainer:
             if self.amp_replay is not None:
                 self.amp_replay.extend(batch)
                 batch = self.style(batch)
+            for key in ("style_reward", "intrinsic_reward"):
+                if ("next", key) in batch.keys(True):
+                    metrics[f"train/{key}"] = float(batch.get(("next", key)).mean())
             self.gae(batch)
             if self.scfg.ppo.normalize_advantage:
                 adv = batch.get("advantage")
@@ -568,6 +572,8 @@ class StageTrainer:
                 self.iteration = k + 1
                 done_here += 1
                 self.wall_time += time.perf_counter() - t0
+                if self.iteration == total:
+                    last["dist/max_param_divergence"] = self.check_ranks_in_sync()
                 if logger is not None:
                     logger.log(last, step=k)
                 if bar is not None:
@@ -576,8 +582,6 @@ class StageTrainer:
                                     err=f"{last.get('train/tracking_error', float('nan')):.3f}")
                 if self.iteration % run.checkpoint_interval == 0 or self.iteration == total:
                     self._save()
-            if self.iteration == total:
-                last["dist/max_param_divergence"] = self.check_ranks_in_sync()
         finally:
             if bar is not None:
                 bar.close()

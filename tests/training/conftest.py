@@ -1,0 +1,48 @@
+"""Shared fixtures of the training tests: tiny configs and one smoke run folder reused by several tests."""
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+# Tiny stages: a few envs, a handful of steps, two iterations; one thread (2 shared cores).
+TINY = [
+    "run.progress=false",
+    "run.num_threads=1",
+    "iterations=2",
+    "env.num_envs=4",
+    "ppo.steps_per_env=8",
+    "ppo.num_epochs=2",
+    "ppo.num_minibatches=2",
+    "network.actor_kwargs={hidden_sizes: [32, 32]}",
+    "network.critic_kwargs={hidden_sizes: [32, 32]}",
+]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def tiny_config(*extra: str):
+    from torchrl_mmppo.training import make_config
+
+    return make_config("smoke", overrides=TINY + list(extra))
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """Both stages of a tiny run through ``train_run`` (the CLI's code path); returns the run folder."""
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    import torchrl_mmppo.envs.render  # noqa: F401  (GL backend before mujoco is used)
+    from torchrl_mmppo.training import train_run
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("runs") / "smoke"
+    report = train_run(preset="smoke", out=root, overrides=TINY + ["run.render_steps=6", "run.eval_max_steps=20"])
+    assert report == root / "report.md"
+    return root

@@ -1,0 +1,94 @@
+import pytest
+import yaml
+
+from torchrl_mmppo.training.config import (
+    PRESETS,
+    ConfigError,
+    TrainConfig,
+    apply_overrides,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    make_config,
+    save_config,
+)
+
+
+def test_presets_validate_and_differ():
+    smoke, quick = make_config("smoke"), make_config("quickstart")
+    assert set(PRESETS) == {"smoke", "quickstart"}
+    assert smoke.stage1.fixed_base and not smoke.stage2.fixed_base
+    assert not smoke.stage1.teacher.enabled and smoke.stage2.teacher.enabled
+    frames = lambda c: sum(s.iterations * s.env.num_envs * s.ppo.steps_per_env for s in (c.stage1, c.stage2))  # noqa: E731
+    assert frames(smoke) * 20 < frames(quick)
+
+
+def test_dotted_overrides_typed_and_stage_shorthand():
+    cfg = make_config("smoke", overrides=["ppo.lr=3e-4", "stage2.ppo.num_epochs=7", "run.seed=3",
+                                          "env.clips=[CMU_016_22, CMU_016_25]", "run.num_threads=none",
+                                          "stage2.teacher.teacher_coef_range=[0.2, 0.9]",
+                                          "env.reward_weights={alive: 0.1}"])
+    assert cfg.stage1.ppo.lr == cfg.stage2.ppo.lr == 3e-4 and isinstance(cfg.stage1.ppo.lr, float)
+    assert cfg.stage2.ppo.num_epochs == 7 and cfg.stage1.ppo.num_epochs != 7
+    assert cfg.run.seed == 3 and cfg.run.num_threads is None
+    assert cfg.stage1.env.clips == ["CMU_016_22", "CMU_016_25"]
+    assert cfg.stage2.teacher.teacher_coef_range == (0.2, 0.9)
+    assert cfg.stage2.env.reward_weights == {"alive": 0.1}
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("ppo.clip_epsilon=1.5", "stage1.ppo.clip_epsilon=1.5: must be in (0, 1)"),
+        ("ppo.num_epochs=2.5", "stage1.ppo.num_epochs=2.5: expected an integer"),
+        ("run.seed=abc", "run.seed='abc': expected an integer"),
+        ("run.render=maybe", "run.render='maybe': expected a boolean"),
+        ("run.precision=fp16", "run.precision='fp16': must be one of ['fp32', 'bf16']"),
+        ("ppo.foo=1", "unknown key 'foo' in stage1.ppo"),
+        ("stage3.iterations=1", "unknown key 'stage3' in the top level"),
+        ("stage2.teacher.teacher_coef_mode=l1", "stage2.teacher.teacher_coef_mode='l1': must be one of"),
+        ("ppo.schedule=step", "stage1.ppo.schedule='step': must be one of"),
+        ("stage2.teacher.teacher_coef=0.95", "stage2.teacher.teacher_coef=0.95: must be in teacher_coef_range"),
+        ("env.reward_weights={speed: 1}", "unknown term 'speed'"),
+        ("ppo.lr", "expected key=value"),
+        ("ppo=3", "is a section"),
+    ],
+)
+def test_bad_values_name_the_key_and_value(override, message):
+    with pytest.raises(ConfigError) as err:
+        make_config("smoke", overrides=[override])
+    assert message in str(err.value)
+
+
+def test_unknown_preset():
+    with pytest.raises(ConfigError, match="preset='big': must be one of"):
+        make_config("big")
+
+
+def test_yaml_file_then_cli_overrides(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump({"run": {"seed": 7}, "stage1": {"iterations": 9}, "ppo": {"lr": 0.002}}))
+    cfg = make_config("smoke", yaml_path=path, overrides=["stage1.iterations=4"])
+    assert cfg.run.seed == 7 and cfg.stage1.iterations == 4 and cfg.stage2.ppo.lr == 0.002
+    (tmp_path / "bad.yaml").write_text("run:\n  sed: 1\n")
+    with pytest.raises(ConfigError, match="unknown key 'sed' in run"):
+        make_config("smoke", yaml_path=tmp_path / "bad.yaml")
+    with pytest.raises(ConfigError, match="does not exist"):
+        make_config("smoke", yaml_path=tmp_path / "missing.yaml")
+
+
+def test_round_trip_through_yaml(tmp_path):
+    cfg = make_config("quickstart", overrides=["stage2.amp.enabled=true", "network.actor_kwargs={hidden_sizes: [64]}"])
+    save_config(cfg, tmp_path / "config.yaml")
+    assert load_config(tmp_path / "config.yaml") == cfg
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+
+
+def test_validate_catches_direct_edits():
+    cfg = TrainConfig()
+    cfg.stage1.env.num_envs = 0
+    with pytest.raises(ConfigError, match="stage1.env.num_envs=0: must be >= 1"):
+        cfg.validate()
+    cfg = make_config("smoke")
+    with pytest.raises(ConfigError, match="must be <= frames per batch"):
+        apply_overrides(cfg, ["env.num_envs=1", "ppo.steps_per_env=1", "ppo.num_minibatches=4"])

@@ -1,0 +1,155 @@
+"""The stage trainer: exact resume, stage-2 initialisation, auxiliary modules wired in, bf16."""
+import copy
+import random
+
+import pytest
+import torch
+
+from tests.training.conftest import tiny_config
+from torchrl_mmppo.training import RunError, StageTrainer
+
+
+def _params(trainer):
+    mods = {"actor": trainer.actor, "critic": trainer.critic}
+    if trainer.dagger is not None:
+        mods["dagger"] = trainer.dagger
+    return {f"{n}.{k}": v.clone() for n, m in mods.items() for k, v in m.state_dict().items()}
+
+
+def _run(cfg, stage, folder, init_from=None, stop_after=None, resume=False):
+    trainer = StageTrainer(cfg, stage, folder, init_from=init_from, resume=resume)
+    try:
+        trainer.train(stop_after=stop_after)
+    finally:
+        trainer.close()
+    return trainer
+
+
+@pytest.fixture(scope="module")
+def stage1_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stage1")
+    cfg = tiny_config("run.checkpoint_interval=1", "iterations=3")
+    return root, _run(cfg, 1, root / "stage1")
+
+
+def test_resume_matches_uninterrupted_run_exactly(stage1_run, tmp_path):
+    """Stage 1: 3 iterations straight == 1 iteration, a fresh process state, resume, 2 more.
+
+    Exact equality (not a tolerance): the resumed run replays the same floating-point operations in
+    the same order on one thread, from restored weights, optimiser, normaliser and RNG states.
+    """
+    _, straight = stage1_run
+    cfg = tiny_config("run.checkpoint_interval=1", "iterations=3")
+    first = _run(cfg, 1, tmp_path / "stage1", stop_after=1)
+    assert first.iteration == 1 and [p.name for p in first.checkpoints.list()] == ["ckpt_00000001.pt"]
+    after_one = _params(first)
+    torch.manual_seed(1234), random.seed(1234)  # the resumed process starts from other RNG states
+    resumed = _run(cfg, 1, tmp_path / "stage1", resume=True)
+    assert resumed.iteration == 3
+    a, b = _params(straight), _params(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])]
+    assert any(not torch.equal(after_one[k], b[k]) for k in a), "the resumed run must have trained"
+    rows = (tmp_path / "stage1" / "metrics.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2"]
+
+
+def test_stage2_resume_matches_including_dagger(stage1_run, tmp_path):
+    root, _ = stage1_run
+    cfg = tiny_config("run.checkpoint_interval=1", "iterations=3", "stage2.teacher.teacher_apply_interval=1")
+    straight = _run(cfg, 2, tmp_path / "a" / "stage2", init_from=root)
+    _run(cfg, 2, tmp_path / "b" / "stage2", init_from=root, stop_after=2)
+    torch.manual_seed(99)
+    resumed = _run(cfg, 2, tmp_path / "b" / "stage2", init_from=root, resume=True)
+    a, b = _params(straight), _params(resumed)
+    assert any(k.startswith("dagger.") and "lora" in k for k in a)
+    assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])]
+
+
+def test_stage2_starts_from_stage1_and_keeps_its_normaliser(stage1_run, tmp_path):
+    root, s1 = stage1_run
+    cfg = tiny_config()
+    trainer = StageTrainer(cfg, 2, tmp_path / "stage2", init_from=root)
+    try:
+        for (k, v), (k1, v1) in zip(trainer.actor.state_dict().items(), s1.actor.state_dict().items()):
+            assert torch.equal(v, v1), k
+        assert all(torch.equal(v, s1.critic.state_dict()[k]) for k, v in trainer.critic.state_dict().items())
+        base = {k: v for k, v in trainer.dagger.state_dict().items() if "lora" not in k}
+        assert base and all(p.data_ptr() not in {q.data_ptr() for q in trainer.actor.parameters()}
+                            for p in trainer.dagger.parameters())
+        # stage 1's statistics, plus the one reset the collector made at construction (4 envs)
+        grown = trainer.vecnorm._count - s1.vecnorm._count
+        assert all(int(c) == 4 for c in grown.values(True, True))
+        assert trainer.env.base_env.core.fixed_base is False and s1.env.base_env.core.fixed_base is True
+        trainable = [n for n, p in trainer.dagger.named_parameters() if p.requires_grad]
+        assert trainable and all("lora" in n for n in trainable)
+    finally:
+        trainer.close()
+
+
+def test_stage2_without_init_from_is_a_clear_error(tmp_path):
+    with pytest.raises(RunError, match="pass --init-from RUN"):
+        StageTrainer(tiny_config(), 2, tmp_path / "stage2")
+    with pytest.raises(RunError, match="does not exist"):
+        StageTrainer(tiny_config(), 2, tmp_path / "stage2", init_from=tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RunError, match="no stage-1 checkpoint found"):
+        StageTrainer(tiny_config(), 2, tmp_path / "stage2", init_from=tmp_path / "empty")
+
+
+def test_incompatible_init_from_is_a_clear_error(stage1_run, tmp_path):
+    root, _ = stage1_run
+    cfg = tiny_config("network.actor_kwargs={hidden_sizes: [16]}")
+    with pytest.raises(RunError, match="its actor does not fit this stage's networks"):
+        StageTrainer(cfg, 2, tmp_path / "stage2", init_from=root)
+
+
+def test_amp_rnd_symmetry_and_bf16_wired_in(stage1_run, tmp_path):
+    root, _ = stage1_run
+    cfg = tiny_config("iterations=1", "amp.enabled=true", "amp.hidden_sizes=[16]", "rnd.enabled=true",
+                      "symmetry.augment=true", "symmetry.mirror_loss_coeff=0.1", "run.precision=bf16",
+                      "stage2.teacher.teacher_apply_interval=1")
+    trainer = StageTrainer(cfg, 2, tmp_path / "stage2", init_from=root)
+    try:
+        disc_before = [p.clone() for p in trainer.discriminator.parameters()]
+        rnd_before = [p.clone() for p in trainer.rnd.predictor_network.parameters()]
+        target_before = [p.clone() for p in trainer.rnd.target_network.parameters()]
+        metrics = trainer.train()
+        for key in ("loss/discriminator", "loss/gradient_penalty", "loss/rnd", "loss/mirror", "loss/imitation",
+                    "loss/dagger", "train/style_reward", "train/intrinsic_reward"):
+            assert key in metrics and metrics[key] == metrics[key], key  # present and not NaN
+        assert any(not torch.equal(a, b) for a, b in zip(disc_before, trainer.discriminator.parameters()))
+        assert any(not torch.equal(a, b) for a, b in zip(rnd_before, trainer.rnd.predictor_network.parameters()))
+        assert all(torch.equal(a, b) for a, b in zip(target_before, trainer.rnd.target_network.parameters()))
+        assert trainer.state_dict()["actor"][next(iter(trainer.actor.state_dict()))].dtype == torch.float32
+    finally:
+        trainer.close()
+
+
+def test_symmetric_normaliser_commutes_with_the_mirror(stage1_run):
+    """normalise(mirror(x)) == linear_mirror(normalise(x)) once the statistics are symmetrised.
+
+    The CMU actuator mirror is affine (offset), so the check also covers the offset cancelling.
+    """
+    from torchrl_mmppo.training.components import get_vecnorm, make_env, normalized_mirror, symmetrize_vecnorm
+
+    _, s1 = stage1_run
+    env = make_env(tiny_config().stage1, seed=3, normalizer_state=s1.vecnorm.state_dict())
+    mirror, vecnorm = env.base_env.mirror, get_vecnorm(env)
+    raw = env.base_env.reset()
+    before = copy.deepcopy(vecnorm.state_dict())
+    symmetrize_vecnorm(vecnorm, mirror)
+    vecnorm.freeze()
+    try:
+        norm_then_mirror = normalized_mirror(mirror).mirror_tensordict(vecnorm._stateful_norm(raw.select(*vecnorm.in_keys)))
+        mirror_then_norm = vecnorm._stateful_norm(mirror.mirror_tensordict(raw).select(*vecnorm.in_keys))
+    finally:
+        vecnorm.unfreeze()
+    for key in vecnorm.in_keys:
+        torch.testing.assert_close(norm_then_mirror[key], mirror_then_norm[key], rtol=0, atol=1e-5)
+    # the raw statistics were not symmetric: without symmetrising the two orders disagree
+    vecnorm.load_state_dict(before)
+    vecnorm.freeze()
+    plain = normalized_mirror(mirror).mirror_tensordict(vecnorm._stateful_norm(raw.select(*vecnorm.in_keys)))
+    other = vecnorm._stateful_norm(mirror.mirror_tensordict(raw).select(*vecnorm.in_keys))
+    assert max(float((plain[k] - other[k]).abs().max()) for k in vecnorm.in_keys) > 1e-2
+    env.close()
