@@ -323,3 +323,13 @@ def test_clip_selection_and_collector(library):
         assert (batch["clip_index"] == 0).all()
         assert batch["next", "done"].any()  # random actions end episodes; the collector resets them
         assert (batch["next", "frame_index"][~batch["next", "done"][..., 0]] > 0).all()
+
+
+def test_diverged_simulation_terminates_only_that_env(library):
+    core = MimicCore(num_envs=3, motion_library=library, seed=0, nthread=1)
+    core.reset()
+    qpos, qvel = np.array(core._qpos), np.array(core._qvel)
+    qvel[1] = 1e12  # an exploding state in env 1 only
+    core.set_state(qpos, qvel)
+    _, _, terminated, _, _ = core.step(core.reference_action())
+    assert terminated.tolist() == [False, True, False]

@@ -459,32 +459,39 @@ class MimicCore:
         self._last_action[ids] = hold
 
     def _simulate(self) -> np.ndarray:
-        """Run the physics substeps of one control step; return a mask of envs whose simulation failed."""
+        """Run the physics substeps of one control step; return a mask of envs whose simulation failed.
+
+        A simulation MuJoCo raises on keeps its previous state (``mujoco.batch.SimulationError``) while
+        the others go on; such envs, and any with a non-finite state, are reported as terminated.
+        """
+        failed = np.zeros(self.num_envs, dtype=bool)
+
+        def call(fn, **kwargs):
+            try:
+                fn(**kwargs)
+            except mjbatch.SimulationError as err:
+                failed[err.ids] = True
+
         stage_vel = mujoco.mjtStage.mjSTAGE_VEL
-        try:
-            if not self.fixed_base:
-                self._batch.step(nstep=self.n_substeps, stage=stage_vel)
-            else:
-                f = self.reference.fields
-                g = self.reference.start[self.clip] + self.frame
-                g1 = np.minimum(g + 1, self.reference.start[self.clip] + self.reference.length[self.clip] - 1)
-                p0, p1 = f["position"][g] + self._ref_offset, f["position"][g1] + self._ref_offset
-                q0, q1 = f["quaternion"][g], f["quaternion"][g1]
-                q1 = np.where((q0 * q1).sum(-1, keepdims=True) < 0, -q1, q1)
-                for k in range(self.n_substeps + 1):
-                    alpha = k / self.n_substeps
-                    q = (1 - alpha) * q0 + alpha * q1
-                    self._qpos[:, self._root_qpos[:3]] = (1 - alpha) * p0 + alpha * p1
-                    self._qpos[:, self._root_qpos[3:]] = q / np.linalg.norm(q, axis=-1, keepdims=True)
-                    self._qvel[:, self._root_qvel] = 0.0
-                    if k < self.n_substeps:
-                        self._batch.step(nstep=1)
-                self._batch.forward(stage=stage_vel)
-        except mjbatch.SimulationError as err:
-            failed = np.zeros(self.num_envs, dtype=bool)
-            failed[err.ids] = True
-            return failed
-        return ~np.isfinite(self._qpos).all(axis=1)
+        if not self.fixed_base:
+            call(self._batch.step, nstep=self.n_substeps, stage=stage_vel)
+        else:
+            f = self.reference.fields
+            g = self.reference.start[self.clip] + self.frame
+            g1 = np.minimum(g + 1, self.reference.start[self.clip] + self.reference.length[self.clip] - 1)
+            p0, p1 = f["position"][g] + self._ref_offset, f["position"][g1] + self._ref_offset
+            q0, q1 = f["quaternion"][g], f["quaternion"][g1]
+            q1 = np.where((q0 * q1).sum(-1, keepdims=True) < 0, -q1, q1)
+            for k in range(self.n_substeps + 1):
+                alpha = k / self.n_substeps
+                q = (1 - alpha) * q0 + alpha * q1
+                self._qpos[:, self._root_qpos[:3]] = (1 - alpha) * p0 + alpha * p1
+                self._qpos[:, self._root_qpos[3:]] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+                self._qvel[:, self._root_qvel] = 0.0
+                if k < self.n_substeps:
+                    call(self._batch.step, nstep=1)
+            call(self._batch.forward, stage=stage_vel)
+        return failed | ~np.isfinite(self._qpos).all(axis=1) | ~np.isfinite(self._qvel).all(axis=1)
 
     # ------------------------------------------------------------------ features
     def _walker_features(self) -> dict:
