@@ -30,7 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import format_table, machine_info, write_json  # noqa: E402
+from benchmarks.common import format_table, load_average, machine_info, write_json  # noqa: E402
 
 LEARNER_TARGET = 0.30
 PHASES = ("collect", "update", "learner_other", "other")
@@ -86,6 +86,7 @@ def run(preset: str, iterations: int, overrides: list[str], skip: int, out: Path
     from torchrl_mmppo.training import StageTrainer, make_config
     from torchrl_mmppo.training.report import read_metrics
 
+    load_start = load_average()
     cfg = make_config(preset, overrides=[f"iterations={iterations}", "run.progress=false",
                                          f"run.checkpoint_interval={iterations}", *overrides])
     stages = {}
@@ -114,7 +115,7 @@ def run(preset: str, iterations: int, overrides: list[str], skip: int, out: Path
             "learner_fraction_max": LEARNER_TARGET,
             "met": {name: s["learner_fraction"] <= LEARNER_TARGET for name, s in stages.items()},
         },
-        "machine": machine_info(),
+        "machine": machine_info(load_start),
         "config": {
             "preset": preset, "iterations_per_stage": iterations, "overrides": overrides,
             "backbone": cfg.network.backbone, "precision": cfg.run.precision,

@@ -28,7 +28,9 @@ Variants:
   (own AdamW) on every mini-batch, DAgger network = ``make_dagger_network`` of the MLP actor;
 * ``mmppo_full_transformer`` (d): (c) with the MMTransformer CPU preset for actor, critic and DAgger;
 * ``rsl_rl`` (e): rsl_rl 5.5.1 ``PPO.compute_returns`` + ``PPO.update`` with ``MLPModel`` actor and
-  critic and a ``RolloutStorage``.
+  critic and a ``RolloutStorage``;
+* ``mmppo_full_bf16`` / ``rsl_rl_bf16``: (c) and (e) with bf16 autocast (the trainer's
+  ``run.precision=bf16`` path; rsl_rl's ``use_mixed_precision=True``), compared with each other.
 
 Run ``python benchmarks/bench_update.py --json benchmarks/results/bench_update.json``; ``--quick``
 shrinks everything for a seconds-long smoke run. Timings: ``warmup`` untimed updates, then the
@@ -48,7 +50,14 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import format_table, machine_info, median_time, set_threads, write_json  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    format_table,
+    load_average,
+    machine_info,
+    median_time,
+    set_threads,
+    write_json,
+)
 from torchrl_mmppo.training.config import PPOConfig, TeacherConfig  # noqa: E402
 
 VARIANTS = (
@@ -58,6 +67,8 @@ VARIANTS = (
     "mmppo_full",
     "mmppo_full_transformer",
     "rsl_rl",
+    "mmppo_full_bf16",
+    "rsl_rl_bf16",
 )
 RATIOS = {
     "mmppo_full_vs_rsl_rl": ("mmppo_full", "rsl_rl"),
@@ -66,6 +77,8 @@ RATIOS = {
     "clip_ppo_vs_rsl_rl": ("clip_ppo", "rsl_rl"),
     "clip_ppo_mm_nets_vs_clip_ppo": ("clip_ppo_mm_nets", "clip_ppo"),
     "mmppo_full_transformer_vs_mmppo_full": ("mmppo_full_transformer", "mmppo_full"),
+    "mmppo_full_bf16_vs_rsl_rl_bf16": ("mmppo_full_bf16", "rsl_rl_bf16"),
+    "mmppo_full_bf16_vs_mmppo_full": ("mmppo_full_bf16", "mmppo_full"),
 }
 TARGETS = {"mmppo_full_vs_rsl_rl": 1.0, "mmppo_full_vs_clip_ppo": 1.3}
 
@@ -374,15 +387,18 @@ def build_clip_ppo_mm_nets(cfg: BenchConfig, layout, rollout):
     return _torchrl_update_fn(cfg, rollout, _gae(cfg, critic), _ppo_step(loss_module, optimizer, params, cfg))
 
 
-def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool):
+def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False):
     from torchrl_mmppo.modules import lora_parameters, make_dagger_network
     from torchrl_mmppo.objectives import MMPPOLoss
+    from torchrl_mmppo.training.precision import autocast_forward
 
     torch.manual_seed(cfg.seed)
     actor, critic = _mm_networks(cfg, rollout, backbone)
     dagger = None
     if imitation:
         dagger = make_dagger_network(actor, r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout)
+    if bf16:  # the trainer's run.precision=bf16 path: network forwards under bf16 autocast
+        autocast_forward([m for m in (actor, critic, dagger) if m is not None], "cpu")
     rollout = _collect(actor, rollout.clone(), extra=dagger)
     loss_module = MMPPOLoss(
         actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
@@ -427,11 +443,16 @@ def build_mmppo_full_transformer(cfg, layout, rollout):
     return _build_mmppo(cfg, rollout, backbone="transformer", imitation=True)
 
 
+def build_mmppo_full_bf16(cfg, layout, rollout):
+    """(c) with bf16 autocast on the network forwards (the trainer's ``run.precision=bf16``)."""
+    return _build_mmppo(cfg, rollout, backbone="mlp", imitation=True, bf16=True)
+
+
 # ---------------------------------------------------------------------------------------------
 # rsl_rl
 
 
-def build_rsl_rl(cfg: BenchConfig, layout, rollout):
+def build_rsl_rl(cfg: BenchConfig, layout, rollout, bf16: bool = False):
     """(e) rsl_rl 5.5.1: MLPModel actor/critic, RolloutStorage, PPO.compute_returns + PPO.update."""
     from tensordict import TensorDict
     from rsl_rl.algorithms import PPO
@@ -455,7 +476,8 @@ def build_rsl_rl(cfg: BenchConfig, layout, rollout):
     alg = PPO(actor, critic, storage, num_learning_epochs=cfg.epochs, num_mini_batches=cfg.mini_batches,
               clip_param=cfg.clip_epsilon, gamma=cfg.gamma, lam=cfg.lam, value_loss_coef=cfg.value_coef,
               entropy_coef=cfg.entropy_coef, learning_rate=cfg.lr, max_grad_norm=cfg.max_grad_norm,
-              use_clipped_value_loss=True, schedule="fixed", normalize_advantage_per_mini_batch=False)
+              use_clipped_value_loss=True, schedule="fixed", normalize_advantage_per_mini_batch=False,
+              use_mixed_precision=bf16)
     alg.train_mode()
     with torch.no_grad():
         for t in range(cfg.num_steps):
@@ -473,6 +495,11 @@ def build_rsl_rl(cfg: BenchConfig, layout, rollout):
     return update
 
 
+def build_rsl_rl_bf16(cfg, layout, rollout):
+    """(e) with rsl_rl's ``use_mixed_precision=True`` (bf16 autocast around its forward and losses)."""
+    return build_rsl_rl(cfg, layout, rollout, bf16=True)
+
+
 BUILDERS = {
     "clip_ppo": build_clip_ppo,
     "clip_ppo_mm_nets": build_clip_ppo_mm_nets,
@@ -480,6 +507,8 @@ BUILDERS = {
     "mmppo_full": build_mmppo_full,
     "mmppo_full_transformer": build_mmppo_full_transformer,
     "rsl_rl": build_rsl_rl,
+    "mmppo_full_bf16": build_mmppo_full_bf16,
+    "rsl_rl_bf16": build_rsl_rl_bf16,
 }
 
 
@@ -488,6 +517,7 @@ def run(cfg: BenchConfig, variants=VARIANTS) -> dict:
     unknown = set(variants) - set(BUILDERS)
     if unknown:
         raise ValueError(f"unknown variants {sorted(unknown)}; valid: {list(BUILDERS)}")
+    load_start = load_average()
     threads = set_threads(cfg.threads)
     layout, layout_source = observation_layout(cfg.layout)
     rollout = make_rollout(cfg, layout)
@@ -515,7 +545,7 @@ def run(cfg: BenchConfig, variants=VARIANTS) -> dict:
         "targets": {k: {"max": v, "met": ratios[k] <= v} for k, v in TARGETS.items() if k in ratios},
         "update_seconds": raw,
         "unavailable": errors,
-        "machine": machine_info(),
+        "machine": machine_info(load_start),
         "config": config,
     }
 

@@ -26,6 +26,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 __all__ = [
+    "load_average",
     "median_time",
     "machine_info",
     "format_table",
@@ -98,8 +99,20 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def machine_info() -> dict:
-    """Describe the machine and software stack the numbers were measured on."""
+def load_average() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (``None`` where the OS does not provide them)."""
+    try:
+        return list(os.getloadavg())
+    except OSError:
+        return None
+
+
+def machine_info(load_at_start: list[float] | None = None) -> dict:
+    """Describe the machine and software stack the numbers were measured on.
+
+    ``load_average_1_5_15`` is taken now (the end of a run); pass ``load_at_start`` (from
+    :func:`load_average`) to record the load when the measurement began as well.
+    """
     import tensordict
     import torch
     import torchrl
@@ -116,10 +129,8 @@ def machine_info() -> dict:
         "tensordict": tensordict.__version__,
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    try:
-        info["load_average_1_5_15"] = list(os.getloadavg())
-    except OSError:
-        info["load_average_1_5_15"] = None
+    info["load_average_1_5_15"] = load_average()
+    info["load_average_at_start"] = load_at_start
     try:
         from importlib.metadata import version
 

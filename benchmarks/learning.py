@@ -49,7 +49,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import machine_info, write_json  # noqa: E402
+from benchmarks.common import load_average, machine_info, write_json  # noqa: E402
 
 CLIPS = ("CMU_016_22", "CMU_016_31", "CMU_069_01", "CMU_069_20")
 ARMS = ("dagger_mmppo", "ppo_scratch")
@@ -269,6 +269,7 @@ def main(argv=None) -> dict:
                                     stage2_iterations=max(1, round(proto.stage2_iterations * args.scale)))
     proto.validate()
     start = time.perf_counter()
+    load_start = load_average()
     results = []
     for seed in proto.seeds:
         for arm in args.arms:
@@ -283,7 +284,7 @@ def main(argv=None) -> dict:
                    for r in results},
         "final_per_clip": {f"{r['arm']}_seed{r['seed']}": r["final_per_clip"] for r in results},
         "wall_time_s": time.perf_counter() - start,
-        "machine": machine_info(),
+        "machine": machine_info(load_start),
     }
     png = plot(results, proto, out / "learning.png")
     write_json(out / "learning.json", payload)
