@@ -21,7 +21,6 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict
-import numpy as np
 from torchrl.envs import RewardSum, Transform, TransformedEnv, VecNormV2
 
 from torchrl_mmppo.training.config import NetworkConfig, StageConfig
@@ -89,10 +88,7 @@ class ReferenceResidualAction(Transform):
         self.residual_scale = float(residual_scale)
 
     def reference_action(self) -> torch.Tensor:
-        core = self.parent.base_env.core
-        ref = core.reference
-        g = ref.start[core.clip] + np.minimum(core.frame + 1, ref.length[core.clip] - 1)
-        return torch.as_tensor(core.walker.pose_to_action(ref.fields["joints"][g]), dtype=torch.float32)
+        return torch.as_tensor(self.parent.base_env.core.reference_action(1), dtype=torch.float32)
 
     def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
         ref = self.reference_action().to(device=action.device, dtype=action.dtype)

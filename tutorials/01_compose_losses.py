@@ -1,0 +1,109 @@
+"""01 - Compose MMPPOLoss and DAggerLoRALoss in a hand-written TorchRL loop.
+
+The whole DAgger-MMPPO update, visible in one file (no trainer): a batched humanoid env, a TorchRL
+Collector whose policy is the student followed by the DAgger network, GAE, a replay buffer of
+mini-batches, then per mini-batch ONE backward through PPO + imitation (one optimizer) and a
+separate LoRA update of the DAgger network (its own AdamW). The teacher schedule writes rho and
+lambda_I into the two losses every iteration.
+
+Here the "stage-1 policy" is just a freshly initialised actor (tutorial 02 trains a real one); the
+point is the wiring. Run:  python tutorials/01_compose_losses.py --frames 2048
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.objectives.value import GAE
+
+from torchrl_mmppo.envs import HumanoidMimicEnv
+from torchrl_mmppo.modules import lora_parameters, make_actor, make_critic, make_dagger_network
+from torchrl_mmppo.objectives import DAggerLoRALoss, MMPPOLoss
+from torchrl_mmppo.schedules import TeacherSchedule
+
+
+@dataclasses.dataclass
+class Args:
+    frames: int = 8192
+    """total environment frames to collect"""
+    num_envs: int = 16
+    """humanoids simulated together"""
+    steps_per_env: int = 32
+    """rollout length per iteration"""
+    epochs: int = 2
+    minibatches: int = 4
+    lr: float = 3e-4
+    teacher_lr: float = 5e-4
+    seed: int = 0
+
+
+def parse_args() -> Args:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(Args):
+        parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+    return Args(**vars(parser.parse_args()))
+
+
+def main(args: Args) -> None:
+    torch.manual_seed(args.seed)
+    env = HumanoidMimicEnv(num_envs=args.num_envs, seed=args.seed)
+
+    # student and critic built from the env's specs; the DAgger network is a LoRA copy of a "stage-1" actor
+    actor = make_actor(env.observation_spec, env.action_spec, hidden_sizes=(128, 128))
+    critic = make_critic(env.observation_spec, hidden_sizes=(128, 128))
+    dagger = make_dagger_network(actor, r=4, alpha=8, dropout=0.0)
+    print(f"DAgger network: {sum(p.numel() for p in lora_parameters(dagger))} trainable LoRA parameters, "
+          f"{sum(p.numel() for p in dagger.parameters() if not p.requires_grad)} frozen")
+
+    # the env always executes the student's action; the DAgger network writes ("dagger", loc|scale|action)
+    policy = TensorDictSequential(actor, dagger)
+    frames_per_batch = args.num_envs * args.steps_per_env
+    collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=args.frames,
+                          auto_register_policy_transforms=False)
+
+    loss = MMPPOLoss(actor, critic, teacher_coef_mode="kl", teacher_loss_coef=1.0)
+    dagger_loss = DAggerLoRALoss(dagger, actor, teacher_coef=0.9)
+    schedule = TeacherSchedule(0.9, 1.0, teacher_coef_range=(0.1, 0.9), teacher_coef_decay=0.9,
+                               teacher_coef_decay_interval=1, teacher_apply_interval=2)
+    gae = GAE(gamma=0.95, lmbda=0.95, value_network=critic, vectorized=True)
+    optim = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=args.lr)
+    dagger_optim = torch.optim.AdamW(lora_parameters(dagger), lr=args.teacher_lr)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(frames_per_batch),
+                                    sampler=SamplerWithoutReplacement(drop_last=True),
+                                    batch_size=frames_per_batch // args.minibatches)
+
+    for k, batch in enumerate(collector):
+        flags = schedule.apply(k, loss, dagger_loss)  # rho -> dagger_loss, lambda_I (or 0) -> loss
+        with torch.no_grad():
+            gae(batch)  # advantage and value_target, bootstrapping through truncations
+        buffer.empty()
+        buffer.extend(batch.reshape(-1))
+        for _ in range(args.epochs):
+            for _ in range(args.minibatches):
+                mb = buffer.sample()
+                out = loss(mb)
+                total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"] + out["loss_imitation"]
+                optim.zero_grad()
+                total.backward()  # ONE backward: PPO and imitation share the student's gradient
+                torch.nn.utils.clip_grad_norm_(list(actor.parameters()) + list(critic.parameters()), 1.0)
+                optim.step()
+                if flags["dagger_update"]:
+                    d = dagger_loss(mb)  # the DAgger network's mean follows the student's (LoRA only)
+                    dagger_optim.zero_grad()
+                    d["loss_dagger"].backward()
+                    dagger_optim.step()
+        collector.update_policy_weights_()
+        print(f"iter {k}: reward {batch['next', 'reward'].mean():.3f}  tracking error "
+              f"{batch['next', 'tracking_error'].mean():.3f}  imitation {float(out['imitation']):.2f} "
+              f"(applied: {flags['imitation_applies']})  rho {flags['teacher_coef']:.2f}  "
+              f"loss_dagger {float(d['loss_dagger'].detach()) if flags['dagger_update'] else float('nan'):.2e}")
+    collector.shutdown()
+
+
+if __name__ == "__main__":
+    main(parse_args())

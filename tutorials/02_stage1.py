@@ -1,0 +1,68 @@
+"""02 - Stage 1: train the DAgger policy pi_D on a fixed base with state substitution (plain PPO).
+
+In stage 1 the humanoid's root is driven along the (raised) reference, so it cannot fall, and
+every base-state observation term (root height, gravity, root velocities) is the reference's value:
+only joint-level tracking is left to learn. The recipe's `StageTrainer` wires the TorchRL pieces
+(env + VecNormV2 -> Collector -> GAE -> replay buffer -> MMPPOLoss with the teacher off -> Adam with
+the adaptive-KL learning rate) and writes a stage folder with checkpoints and metrics; then we
+evaluate the final policy per clip with deterministic actions.
+
+The policy's action is a residual around the action that holds the next reference pose
+(`env.residual_actions`, on by default): a zero action already tracks the reference open loop.
+
+Run:  python tutorials/02_stage1.py --iterations 10        (the folder is reused by tutorial 03)
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import torch
+
+from torchrl_mmppo.training import StageTrainer, evaluate_checkpoint, make_config
+
+
+@dataclasses.dataclass
+class Args:
+    iterations: int = 25
+    """learning iterations (each collects num_envs * steps_per_env frames)"""
+    num_envs: int = 32
+    steps_per_env: int = 32
+    out: str = "runs/tutorial"
+    """run folder; stage 1 goes to <out>/stage1"""
+    seed: int = 0
+
+
+def parse_args() -> Args:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(Args):
+        parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+    return Args(**vars(parser.parse_args()))
+
+
+def main(args: Args) -> None:
+    torch.set_num_threads(1)
+    cfg = make_config("quickstart", overrides=[
+        f"stage1.iterations={args.iterations}", f"env.num_envs={args.num_envs}",
+        f"ppo.steps_per_env={args.steps_per_env}", f"run.seed={args.seed}", "run.progress=false",
+        f"run.checkpoint_interval={args.iterations}",
+    ])
+    s1 = cfg.stage1
+    print(f"stage 1: fixed_base={s1.fixed_base}, teacher enabled={s1.teacher.enabled}, "
+          f"{s1.env.num_envs * s1.ppo.steps_per_env} frames per iteration, schedule={s1.ppo.schedule}")
+    trainer = StageTrainer(cfg, 1, f"{args.out}/stage1")
+    try:
+        for k in range(args.iterations):
+            m = trainer.train(stop_after=1)
+            print(f"iter {k:3d}: step reward {m['train/reward']:.3f}  tracking error {m['train/tracking_error']:.3f}  "
+                  f"action std {float(trainer.actor.module[0].module.scale.state_independent_scale.detach().exp().mean()):.3f}  "
+                  f"lr {m['schedule/lr']:.1e}  {m['perf/fps']:.0f} frames/s")
+    finally:
+        trainer.close()
+    ckpt = trainer.checkpoints.latest()
+    ev = evaluate_checkpoint(ckpt, episodes=1, max_steps=60)
+    print(f"eval of {ckpt}: " + ", ".join(f"{k} {v:.3f}" for k, v in ev["summary"].items()))
+
+
+if __name__ == "__main__":
+    main(parse_args())
