@@ -33,8 +33,10 @@ Variants:
   ``run.precision=bf16`` path; rsl_rl's ``use_mixed_precision=True``), compared with each other.
 
 Run ``python benchmarks/bench_update.py --json benchmarks/results/bench_update.json``; ``--quick``
-shrinks everything for a seconds-long smoke run. Timings: ``warmup`` untimed updates, then the
-median of ``repeats`` timed ones, all under the same ``torch.set_num_threads(threads)``.
+shrinks everything for a seconds-long smoke run. Timings: ``warmup`` untimed updates per variant,
+then ``repeats`` timed rounds in which every variant runs one update in turn (so a change of machine
+load hits all variants alike); reported is the median per variant, all under the same
+``torch.set_num_threads(threads)``.
 """
 from __future__ import annotations
 
@@ -52,9 +54,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.common import (  # noqa: E402
     format_table,
+    interleaved_times,
     load_average,
     machine_info,
-    median_time,
     set_threads,
     write_json,
 )
@@ -521,18 +523,22 @@ def run(cfg: BenchConfig, variants=VARIANTS) -> dict:
     threads = set_threads(cfg.threads)
     layout, layout_source = observation_layout(cfg.layout)
     rollout = make_rollout(cfg, layout)
-    seconds, raw, errors = {}, {}, {}
+    updates, errors = {}, {}
     for name in variants:
         try:
-            update = BUILDERS[name](cfg, layout, rollout)
+            updates[name] = BUILDERS[name](cfg, layout, rollout)
         except ImportError as err:  # an optional dependency (rsl_rl) or a module not built yet
             errors[name] = f"{type(err).__name__}: {err}"
-            continue
-        transformer = name.endswith("transformer")
-        stats = median_time(update, warmup=cfg.transformer_warmup if transformer else cfg.warmup,
-                            repeats=cfg.transformer_repeats if transformer else cfg.repeats)
-        raw[name] = stats
-        seconds[name] = stats["median_s"] / cfg.frames * 1000.0
+
+    def pick(name, regular, transformer):
+        return transformer if name.endswith("transformer") else regular
+
+    raw = interleaved_times(
+        updates,
+        warmup={n: pick(n, cfg.warmup, cfg.transformer_warmup) for n in updates},
+        repeats={n: pick(n, cfg.repeats, cfg.transformer_repeats) for n in updates},
+    )
+    seconds = {name: stats["median_s"] / cfg.frames * 1000.0 for name, stats in raw.items()}
     ratios = {key: seconds[a] / seconds[b] for key, (a, b) in RATIOS.items() if a in seconds and b in seconds}
     d_policy, d_critic = flat_dims(layout)
     config = dataclasses.asdict(cfg)

@@ -28,6 +28,7 @@ from pathlib import Path
 __all__ = [
     "load_average",
     "median_time",
+    "interleaved_times",
     "machine_info",
     "format_table",
     "write_json",
@@ -79,13 +80,38 @@ def median_time(fn: Callable[[], object], *, warmup: int, repeats: int,
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
+    return _stats(times)
+
+
+def _stats(times: list[float]) -> dict:
     return {
         "median_s": statistics.median(times),
         "min_s": min(times),
         "max_s": max(times),
-        "repeats": repeats,
+        "repeats": len(times),
         "times_s": times,
     }
+
+
+def interleaved_times(fns: dict[str, Callable[[], object]], *, warmup: dict[str, int],
+                      repeats: dict[str, int]) -> dict[str, dict]:
+    """Time several functions round-robin: round ``r`` runs each function that still needs a repeat once.
+
+    A change of machine load during the measurement then hits every function alike instead of
+    whichever happened to run at that moment. Each function first gets its ``warmup`` untimed
+    calls. Returns, per name, the same statistics as :func:`median_time`.
+    """
+    for name, fn in fns.items():
+        for _ in range(warmup.get(name, 0)):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for r in range(max(repeats.get(name, 1) for name in fns)):
+        for name, fn in fns.items():
+            if r < repeats.get(name, 1):
+                start = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - start)
+    return {name: _stats(t) for name, t in times.items()}
 
 
 def _cpu_model() -> str:
