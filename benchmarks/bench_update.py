@@ -389,9 +389,10 @@ def build_clip_ppo_mm_nets(cfg: BenchConfig, layout, rollout):
     return _torchrl_update_fn(cfg, rollout, _gae(cfg, critic), _ppo_step(loss_module, optimizer, params, cfg))
 
 
-def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False):
+def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False) -> dict:
+    """Networks, losses, optimisers, collected rollout and GAE of an MMPPO variant."""
     from torchrl_mmppo.modules import lora_parameters, make_dagger_network
-    from torchrl_mmppo.objectives import MMPPOLoss
+    from torchrl_mmppo.objectives import DAggerLoRALoss, MMPPOLoss
     from torchrl_mmppo.training.precision import autocast_forward
 
     torch.manual_seed(cfg.seed)
@@ -401,33 +402,103 @@ def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
         dagger = make_dagger_network(actor, r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout)
     if bf16:  # the trainer's run.precision=bf16 path: network forwards under bf16 autocast
         autocast_forward([m for m in (actor, critic, dagger) if m is not None], "cpu")
-    rollout = _collect(actor, rollout.clone(), extra=dagger)
     loss_module = MMPPOLoss(
         actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
         critic_coeff=cfg.value_coef, loss_critic_type="l2", clip_value=True, normalize_advantage=False,
         teacher_coef_mode=cfg.teacher_coef_mode, teacher_loss_coef=cfg.teacher_loss_coef if imitation else None,
     )
     params = [p for p in loss_module.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=cfg.lr)
-    ppo_step = _ppo_step(loss_module, optimizer, params, cfg)
+    parts = {
+        "actor": actor, "critic": critic, "dagger": dagger, "loss": loss_module,
+        "rollout": _collect(actor, rollout.clone(), extra=dagger), "gae": _gae(cfg, critic),
+        "ppo_step": _ppo_step(loss_module, torch.optim.Adam(params, lr=cfg.lr), params, cfg),
+    }
+    if imitation:
+        dagger_loss = DAggerLoRALoss(dagger, actor, teacher_coef=cfg.teacher_coef)
+        dagger_params = list(lora_parameters(dagger))
+        dagger_optimizer = torch.optim.AdamW(dagger_params, lr=cfg.teacher_lr)
+
+        def dagger_step(mini_batch):
+            out = dagger_loss(mini_batch)
+            dagger_optimizer.zero_grad(set_to_none=True)
+            out["loss_dagger"].backward()
+            nn.utils.clip_grad_norm_(dagger_params, cfg.max_grad_norm)
+            dagger_optimizer.step()
+
+        parts["dagger_step"] = dagger_step
+    return parts
+
+
+def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False):
+    parts = _mmppo_parts(cfg, rollout, backbone=backbone, imitation=imitation, bf16=bf16)
+    ppo_step = parts["ppo_step"]
     if not imitation:
-        return _torchrl_update_fn(cfg, rollout, _gae(cfg, critic), ppo_step)
-
-    from torchrl_mmppo.objectives import DAggerLoRALoss
-
-    dagger_loss = DAggerLoRALoss(dagger, actor, teacher_coef=cfg.teacher_coef)
-    dagger_params = list(lora_parameters(dagger))
-    dagger_optimizer = torch.optim.AdamW(dagger_params, lr=cfg.teacher_lr)
+        return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], ppo_step)
+    dagger_step = parts["dagger_step"]
 
     def step(mini_batch):
         ppo_step(mini_batch)
-        out = dagger_loss(mini_batch)
-        dagger_optimizer.zero_grad(set_to_none=True)
-        out["loss_dagger"].backward()
-        nn.utils.clip_grad_norm_(dagger_params, cfg.max_grad_norm)
-        dagger_optimizer.step()
+        dagger_step(mini_batch)
 
-    return _torchrl_update_fn(cfg, rollout, _gae(cfg, critic), step)
+    return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], step)
+
+
+def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
+    """Where the time of the full MMPPO update (c) goes: milliseconds per mini-batch of each piece.
+
+    Each piece is timed on one fixed mini-batch (best of ``repeats``): the mini-batch gather from
+    the replay buffer, the MMPPOLoss step (forward, backward, clip, Adam), the DAggerLoRALoss step
+    (forward, backward, clip, AdamW) and, inside it, the two forwards it runs (the DAgger network
+    with gradient, the student under ``no_grad``); and GAE once per update. ``share_of_update``
+    projects each piece onto one update (``epochs x mini_batches`` mini-batch pieces plus one GAE).
+    """
+    import time
+
+    from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
+
+    parts = _mmppo_parts(cfg, rollout, backbone="mlp", imitation=True)
+    actor, dagger = parts["actor"], parts["dagger"]
+    with torch.no_grad():
+        data = parts["gae"](parts["rollout"]).exclude("next").reshape(-1)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.frames), sampler=SamplerWithoutReplacement(),
+                                    batch_size=cfg.frames // cfg.mini_batches)
+    buffer.extend(data)
+    mini_batch = buffer.sample()
+
+    def no_grad(fn):
+        def run():
+            with torch.no_grad():
+                fn()
+        return run
+
+    pieces = {
+        "gather_mini_batch": lambda: buffer.sample(),
+        "mmppo_loss_step": lambda: parts["ppo_step"](mini_batch),
+        "dagger_loss_step": lambda: parts["dagger_step"](mini_batch),
+        "dagger_network_forward": lambda: dagger.get_dist_params(mini_batch.select(*dagger.in_keys)),
+        "student_forward_no_grad": no_grad(lambda: actor.get_dist_params(mini_batch.select(*actor.in_keys))),
+        "gae": no_grad(lambda: parts["gae"](parts["rollout"])),
+    }
+    ms = {}
+    for name, fn in pieces.items():
+        fn()
+        best = float("inf")
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - start)
+        ms[name] = best * 1000.0
+    steps = cfg.epochs * cfg.mini_batches
+    per_update = {name: (v if name == "gae" else v * steps) for name, v in ms.items()}
+    total = sum(per_update[k] for k in ("gather_mini_batch", "mmppo_loss_step", "dagger_loss_step", "gae"))
+    return {
+        "ms_per_mini_batch": {k: v for k, v in ms.items() if k != "gae"},
+        "gae_ms_per_update": ms["gae"],
+        "share_of_update": {k: v / total for k, v in per_update.items()},
+        "projected_update_s": total / 1000.0,
+        "mini_batch_size": cfg.frames // cfg.mini_batches,
+        "note": "dagger_network_forward and student_forward_no_grad are parts of dagger_loss_step",
+    }
 
 
 def build_mmppo_no_imitation(cfg, layout, rollout):
@@ -514,8 +585,8 @@ BUILDERS = {
 }
 
 
-def run(cfg: BenchConfig, variants=VARIANTS) -> dict:
-    """Build and time each variant; return the JSON payload (see the module docstring)."""
+def run(cfg: BenchConfig, variants=VARIANTS, *, with_breakdown: bool = False) -> dict:
+    """Build and time each variant (and optionally the :func:`breakdown`); return the JSON payload."""
     unknown = set(variants) - set(BUILDERS)
     if unknown:
         raise ValueError(f"unknown variants {sorted(unknown)}; valid: {list(BUILDERS)}")
@@ -539,6 +610,7 @@ def run(cfg: BenchConfig, variants=VARIANTS) -> dict:
         repeats={n: pick(n, cfg.repeats, cfg.transformer_repeats) for n in updates},
     )
     seconds = {name: stats["median_s"] / cfg.frames * 1000.0 for name, stats in raw.items()}
+    profile = breakdown(cfg, layout, rollout) if with_breakdown else None
     ratios = {key: seconds[a] / seconds[b] for key, (a, b) in RATIOS.items() if a in seconds and b in seconds}
     d_policy, d_critic = flat_dims(layout)
     config = dataclasses.asdict(cfg)
@@ -551,6 +623,7 @@ def run(cfg: BenchConfig, variants=VARIANTS) -> dict:
         "targets": {k: {"max": v, "met": ratios[k] <= v} for k, v in TARGETS.items() if k in ratios},
         "update_seconds": raw,
         "unavailable": errors,
+        "breakdown_mmppo_full": profile,
         "machine": machine_info(load_start),
         "config": config,
     }
@@ -568,6 +641,12 @@ def format_result(result: dict) -> str:
     lines = [format_table(["variant", "s / 1k frames", "update s (median)", "min", "max"], rows), ""]
     ratio_rows = [[k, v, TARGETS.get(k, "")] for k, v in result["ratios"].items()]
     lines.append(format_table(["ratio", "value", "target <="], ratio_rows))
+    profile = result.get("breakdown_mmppo_full")
+    if profile:
+        rows = [[k, v, profile["share_of_update"].get(k, "")] for k, v in profile["ms_per_mini_batch"].items()]
+        rows.append(["gae (once per update)", profile["gae_ms_per_update"], profile["share_of_update"]["gae"]])
+        lines += ["", format_table(["mmppo_full piece", "ms", "share of update"], rows),
+                  f"(projected update {profile['projected_update_s']:.3f} s; {profile['note']})"]
     m = result["machine"]
     lines.append(f"\n{m['cpu']}, {m['cpu_count']} cores, torch threads {m['torch_threads']}, "
                  f"load {m['load_average_1_5_15']}, frames/update {result['config']['frames']}")
@@ -583,12 +662,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--warmup", type=int, default=None)
     parser.add_argument("--layout", choices=("auto", "env", "synthetic"), default=None)
+    parser.add_argument("--breakdown", action="store_true",
+                        help="also time the pieces of the full MMPPO update per mini-batch")
     args = parser.parse_args(argv)
     cfg = BenchConfig.quick() if args.quick else BenchConfig()
     for field in ("threads", "repeats", "warmup", "layout"):
         if getattr(args, field) is not None:
             setattr(cfg, field, getattr(args, field))
-    result = run(cfg, args.variants)
+    result = run(cfg, args.variants, with_breakdown=args.breakdown)
     print(format_result(result))
     if args.json is not None:
         write_json(args.json, result)

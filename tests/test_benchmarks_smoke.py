@@ -21,7 +21,7 @@ HAS_RSL_RL = importlib.util.find_spec("rsl_rl") is not None
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "bench_update.json"
     proc = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--json", str(out)],
+        [sys.executable, str(SCRIPT), "--quick", "--breakdown", "--json", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
@@ -30,8 +30,8 @@ def result(tmp_path_factory):
 
 
 def test_json_has_documented_sections(result):
-    assert {"seconds_per_1k_frames", "ratios", "targets", "update_seconds", "unavailable", "machine",
-            "config"} <= set(result)
+    assert {"seconds_per_1k_frames", "ratios", "targets", "update_seconds", "unavailable",
+            "breakdown_mmppo_full", "machine", "config"} <= set(result)
     assert {"cpu", "cpu_count", "torch_threads", "load_average_1_5_15", "torch", "torchrl"} <= set(result["machine"])
     assert result["config"]["frames"] == result["config"]["num_envs"] * result["config"]["num_steps"]
     assert result["config"]["threads_used"] == result["machine"]["torch_threads"]
@@ -58,3 +58,14 @@ def test_ratios_are_consistent(result):
         assert ratios["mmppo_full_vs_rsl_rl"] == pytest.approx(seconds["mmppo_full"] / seconds["rsl_rl"])
         assert set(result["targets"]) == {"mmppo_full_vs_rsl_rl", "mmppo_full_vs_clip_ppo"}
         assert result["targets"]["mmppo_full_vs_rsl_rl"]["max"] == 1.0
+
+
+def test_breakdown_pieces(result):
+    profile = result["breakdown_mmppo_full"]
+    pieces = {"gather_mini_batch", "mmppo_loss_step", "dagger_loss_step", "dagger_network_forward",
+              "student_forward_no_grad"}
+    assert set(profile["ms_per_mini_batch"]) == pieces
+    assert all(v > 0 for v in profile["ms_per_mini_batch"].values())
+    shares = profile["share_of_update"]
+    top = ("gather_mini_batch", "mmppo_loss_step", "dagger_loss_step", "gae")
+    assert sum(shares[k] for k in top) == pytest.approx(1.0)
