@@ -3,8 +3,13 @@ from __future__ import annotations
 
 import os
 
-import pytest
-import torch
+# before anything imports mujoco: an off-screen GL backend for the film-strip test (the Makefile sets it too)
+if not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 # Tiny stages: a few envs, a handful of steps, two iterations; one thread (2 shared cores).
 TINY = [
@@ -37,7 +42,6 @@ def tiny_config(*extra: str):
 @pytest.fixture(scope="session")
 def smoke_run(tmp_path_factory):
     """Both stages of a tiny run through ``train_run`` (the CLI's code path); returns the run folder."""
-    os.environ.setdefault("MUJOCO_GL", "osmesa")
     import torchrl_mmppo.envs.render  # noqa: F401  (GL backend before mujoco is used)
     from torchrl_mmppo.training import train_run
 

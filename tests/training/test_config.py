@@ -92,3 +92,17 @@ def test_validate_catches_direct_edits():
     cfg = make_config("smoke")
     with pytest.raises(ConfigError, match="must be <= frames per batch"):
         apply_overrides(cfg, ["env.num_envs=1", "ppo.steps_per_env=1", "ppo.num_minibatches=4"])
+
+
+def test_example_configs_load():
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[2] / "configs"
+    files = sorted(folder.glob("*.yaml"))
+    assert files
+    for path in files:
+        cfg = make_config("quickstart", yaml_path=path)
+        assert cfg.validate() is cfg
+    cfg = make_config("quickstart", yaml_path=folder / "amp_rnd_symmetry.yaml")
+    assert cfg.stage2.amp.enabled and cfg.stage2.rnd.enabled and cfg.stage2.symmetry.augment
+    assert not cfg.stage1.amp.enabled

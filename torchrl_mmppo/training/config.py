@@ -134,6 +134,10 @@ class PPOConfig:
     """Discount."""
     lmbda: float = 0.95
     """GAE lambda."""
+    reward_scale: float = 0.1
+    """Rewards are multiplied by this before GAE (after RND / AMP mixing) so value targets are O(1):
+    with per-step rewards ~0.5 and gamma 0.95 unscaled targets are ~10, which the critic's Adam
+    steps need thousands of updates to reach. Logged rewards are unscaled."""
     clip_epsilon: float = 0.2
     """PPO ratio clip (and value clip)."""
     clip_value: bool = True
@@ -162,6 +166,7 @@ class PPOConfig:
             _check(getattr(self, name) >= 1, f"{path}.{name}", getattr(self, name), "must be >= 1")
         _check(0.0 < self.gamma <= 1.0, f"{path}.gamma", self.gamma, "must be in (0, 1]")
         _check(0.0 <= self.lmbda <= 1.0, f"{path}.lmbda", self.lmbda, "must be in [0, 1]")
+        _check(self.reward_scale > 0, f"{path}.reward_scale", self.reward_scale, "must be > 0")
         _check(0.0 < self.clip_epsilon < 1.0, f"{path}.clip_epsilon", self.clip_epsilon, "must be in (0, 1)")
         _check(self.entropy_coeff >= 0, f"{path}.entropy_coeff", self.entropy_coeff, "must be >= 0")
         _check(self.critic_coeff >= 0, f"{path}.critic_coeff", self.critic_coeff, "must be >= 0")
@@ -417,11 +422,14 @@ class TrainConfig:
 def _quickstart() -> TrainConfig:
     """Both stages on the bundled walking clips in ~10-15 min on 2 CPU cores (MLP backbone)."""
     cfg = TrainConfig(preset="quickstart")
-    cfg.stage1.iterations = 60
-    cfg.stage2.iterations = 60
+    cfg.run.checkpoint_interval = 25
+    cfg.stage1.iterations = 150
+    cfg.stage2.iterations = 150
     for stage in (cfg.stage1, cfg.stage2):
         stage.env.num_envs = 64
         stage.ppo.steps_per_env = 32
+        stage.ppo.lr = 3e-4
+        stage.ppo.min_lr = 5e-5
     return cfg
 
 

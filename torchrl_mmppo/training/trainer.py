@@ -526,6 +526,8 @@ class StageTrainer:
             for key in ("style_reward", "intrinsic_reward"):
                 if ("next", key) in batch.keys(True):
                     metrics[f"train/{key}"] = float(batch.get(("next", key)).mean())
+            if self.scfg.ppo.reward_scale != 1.0:
+                batch.set(("next", "reward"), batch.get(("next", "reward")) * self.scfg.ppo.reward_scale)
             self.gae(batch)
             if self.scfg.ppo.normalize_advantage:
                 adv = batch.get("advantage")
