@@ -5,7 +5,8 @@ Protocol (the defaults of :data:`PROTOCOL`):
 * Task: :class:`~torchrl_mmppo.envs.HumanoidMimicEnv`, full physics (stage 2), on a FIXED set of
   four clips of the bundled walking set (:data:`CLIPS`, 2.5-4.5 s each). Reward, observation
   normalisation, networks (2x256 MLP actor and critic) and PPO settings are the trainer's defaults
-  (preset ``quickstart``); 64 humanoids x 32 steps = 2048 frames per iteration.
+  (preset ``quickstart``, reference-residual actions included); 64 humanoids x 32 steps = 2048
+  frames per iteration.
 * Arm ``dagger_mmppo``: stage 1 (fixed base, state substitution, PPO) for ``stage1_iterations``,
   then stage 2 (DAgger-MMPPO: student and LoRA DAgger network from the stage-1 actor) for
   ``stage2_iterations``.
@@ -24,12 +25,13 @@ Protocol (the defaults of :data:`PROTOCOL`):
   episodes per clip: success rate, episode steps, mean joint error (rad), MPJPE global and
   root-relative (mm), per clip and overall; mean and std over seeds.
 
-Budget: about 90 minutes on the 2-core development machine. The trainer runs at roughly 1.2k-1.5k
-frames/s there with the MLP networks (``bench_train.py``: collection about 0.4 s and learner about
-0.3 s per 1k frames), so 6 runs x 350 iterations x 2048 frames = 4.3M frames take about 55-60
-minutes, plus about 10 minutes of periodic evaluation; the rest is margin for a busier machine.
-350 iterations (717k frames per run) is enough for PPO to make visible progress on four clips
-while staying well inside the budget; scale both iteration counts with ``--scale`` for a longer run.
+Budget: about 90 minutes on the 2-core development machine. The stage lengths are the
+quick-start recipe's (150 + 150 iterations, so the result is about the recipe users run), 614k
+frames per run, 3.7M frames for the 6 runs. The trainer measured ~1.6k frames/s in stage 1 and
+~1k frames/s in stage 2 on a quiet machine (``bench_train.py``), so training takes about 50
+minutes and the periodic evaluations (12-13 per run, a few seconds each) about 10 more; the rest
+of the 90 minutes is margin for a machine that is not quiet (other processes on 2 cores slow
+multi-threaded torch down far more than proportionally). ``--scale`` multiplies both stage lengths.
 
 Run ``python benchmarks/learning.py --out benchmarks/results/learning`` (writes
 ``learning.json`` and ``learning.png`` there, plus the run folders under ``runs/``);
@@ -64,8 +66,8 @@ class Protocol:
     seeds: tuple[int, ...] = (0, 1, 2)
     num_envs: int = 64
     steps_per_env: int = 32
-    stage1_iterations: int = 100
-    stage2_iterations: int = 250
+    stage1_iterations: int = 150
+    stage2_iterations: int = 150
     eval_every: int = 25
     eval_episodes: int = 2
     final_eval_episodes: int = 4
