@@ -45,7 +45,7 @@ def test_both_stages_write_every_artefact(smoke_run):
         assert set(ev["summary"]) == {"success_rate", "joint_error_rad", "mpjpe_mm", "mpjpe_local_mm", "episode_steps"}
     rows2 = read_metrics(root / "stage2" / "metrics.csv")
     assert all("schedule/rho" in r and "schedule/lambda_I" in r and "loss/dagger" in r for r in rows2)
-    for panel in ("return", "tracking_error", "success", "losses", "lr", "teacher"):
+    for panel in ("reward", "return", "tracking_error", "success", "losses", "lr", "teacher"):
         assert (root / "plots" / f"{panel}.png").stat().st_size > 1000, panel
     report = (root / "report.md").read_text()
     assert "## Final numbers" in report and "eval success_rate" in report and "plots/teacher.png" in report

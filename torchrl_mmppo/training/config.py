@@ -342,8 +342,10 @@ class RunConfig:
     """``"fp32"`` or ``"bf16"`` (autocast on forward passes; losses and AMP gradient penalty in fp32)."""
     device: str = "cpu"
     """``"cpu"``, ``"cuda"`` or ``"auto"``."""
-    num_threads: Optional[int] = None
-    """torch intra-op threads (``None``: torch's default)."""
+    num_threads: Optional[int] = 1
+    """torch intra-op threads (``None``: torch's default). 1 by default: the env's physics runs its
+    own thread pool (``env.nthread``), and on a small machine two pools oversubscribe the cores
+    (measured on 2 cores: ~1.5 s per quick-start iteration with 1 thread, >10 s with torch's 2)."""
     checkpoint_interval: int = 10
     """Iterations between checkpoints (the last iteration is always saved). Also an episode boundary:
     the collector restarts its episodes after every checkpoint, so a resumed run continues exactly."""

@@ -149,13 +149,17 @@ def render_checkpoint(ckpt: str | Path, out_dir: str | Path, *, steps: int = 90,
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = _reset_at_clip_starts(env, np.array([clip]))
         env.base_env.start_recording(0)
+        ended = False
         for _ in range(steps):
             td = actor(td)
             td, td_next = env.step_and_maybe_reset(td)
             if bool(td.get(("next", "done")).any()):
+                ended = True
                 break
             td = td_next
         agent, reference = env.base_env.stop_recording()
+    if ended:  # the recorder also saw the automatic reset that followed the last step
+        agent, reference = agent[:-1], reference[:-1]
     env.close()
     out_dir.mkdir(parents=True, exist_ok=True)
     stage = int(state["stage"])

@@ -6,7 +6,7 @@
 ``metrics.csv`` (one row per iteration, one column per metric) that the plots and the report read.
 On resume, rows after the checkpoint's iteration (written by the interrupted run) are dropped.
 
-:func:`make_plots` draws return, tracking error, success, losses, learning rate, rho and lambda_I
+:func:`make_plots` draws reward, return, tracking error, success, losses, learning rate, rho and lambda_I
 for both stages on one iteration axis; :func:`write_report` writes ``report.md`` with the final
 numbers, the plots and the film strip.
 
@@ -90,7 +90,7 @@ class MetricsLogger:
             _write_text_atomic(path, "".join(line + "\n" for line in kept))
 
     def log(self, metrics: Mapping[str, float], step: int) -> None:
-        """Log one iteration's scalars (non-finite values are logged to TB/CSVLogger and left blank nowhere)."""
+        """Log one iteration's scalars to every sink and rewrite ``metrics.csv``."""
         row = {"iteration": int(step)}
         for name, value in metrics.items():
             value = float(value)
@@ -120,7 +120,8 @@ class MetricsLogger:
 
 
 PLOT_PANELS: dict[str, tuple[str, Sequence[str]]] = {
-    "return": ("Mean step reward (training)", ["train/reward", "train/episode_return"]),
+    "reward": ("Mean step reward (training, env reward)", ["train/reward"]),
+    "return": ("Episode return (episodes finished in the batch)", ["train/episode_return"]),
     "tracking_error": ("Tracking error (comic)", ["train/tracking_error"]),
     "success": ("Episode success (reached clip end)", ["train/success_rate", "eval/success_rate"]),
     "losses": ("Losses", ["loss/objective", "loss/critic", "loss/imitation", "loss/dagger",

@@ -141,9 +141,13 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
                 vals = [r[key] for r in tail if key in r]
                 if vals:
                     res[label] = sum(vals) / len(vals)
-            first = [r["train/reward"] for r in rows[: max(1, len(rows) // 10)] if "train/reward" in r]
-            if first:
-                res["train mean step reward (first 10%)"] = sum(first) / len(first)
+            head = rows[: max(1, len(rows) // 10)]
+            for key, label in (("train/reward", "train mean step reward (first 10%)"),
+                               ("train/tracking_error", "train tracking error (first 10%)"),
+                               ("train/episode_return", "train episode return (first 10%)")):
+                vals = [r[key] for r in head if key in r]
+                if vals:
+                    res[label] = sum(vals) / len(vals)
         if cfg.run.eval_episodes > 0:
             ev = evaluate_checkpoint(ckpt, episodes=cfg.run.eval_episodes, max_steps=cfg.run.eval_max_steps)
             (stage_dir / "eval.json").write_text(json.dumps(ev, indent=2))

@@ -32,7 +32,6 @@ Example:
 """
 from __future__ import annotations
 
-import math
 import random
 import time
 from pathlib import Path
@@ -40,7 +39,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -581,6 +580,7 @@ class StageTrainer:
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(fps=f"{last['perf/fps']:.0f}", reward=f"{last['train/reward']:.3f}",
+                                    ret=f"{last.get('train/episode_return', float('nan')):.2f}",
                                     err=f"{last.get('train/tracking_error', float('nan')):.3f}")
                 if self.iteration % run.checkpoint_interval == 0 or self.iteration == total:
                     self._save()
