@@ -50,6 +50,7 @@ __all__ = [
     "config_from_dict",
     "save_config",
     "load_config",
+    "read_yaml",
 ]
 
 
@@ -597,13 +598,14 @@ def make_config(preset: str = "quickstart", *, yaml_path: str | Path | None = No
         raise ConfigError(f"preset={preset!r}: must be one of {sorted(PRESETS)}")
     cfg = PRESETS[preset]()
     if yaml_path is not None:
-        apply_overrides(cfg, _read_yaml(yaml_path))
+        apply_overrides(cfg, read_yaml(yaml_path))
     if overrides:
         apply_overrides(cfg, overrides)
     return cfg.validate()
 
 
-def _read_yaml(path: str | Path) -> dict:
+def read_yaml(path: str | Path) -> dict:
+    """The mapping of a YAML config file (clear errors for a missing file or a non-mapping)."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist")
@@ -626,4 +628,4 @@ def save_config(cfg: TrainConfig, path: str | Path) -> None:
 
 def load_config(path: str | Path) -> TrainConfig:
     """Load a resolved ``config.yaml`` written by :func:`save_config`."""
-    return config_from_dict(_read_yaml(path))
+    return config_from_dict(read_yaml(path))

@@ -26,6 +26,7 @@ from torchrl_mmppo.training.config import (
     apply_overrides,
     load_config,
     make_config,
+    read_yaml,
     save_config,
 )
 from torchrl_mmppo.training.distributed import DistContext
@@ -51,10 +52,8 @@ def _resolve_config(preset, yaml_path, overrides, precision, resume: Path | None
             raise RunError(f"--resume {str(resume)!r}: no config.yaml there (is it a run folder?)")
         cfg = load_config(path)
         if yaml_path is not None or overrides:
-            from torchrl_mmppo.training.config import _read_yaml
-
             if yaml_path is not None:
-                apply_overrides(cfg, _read_yaml(yaml_path))
+                apply_overrides(cfg, read_yaml(yaml_path))
             if overrides:
                 apply_overrides(cfg, overrides)
     else:
@@ -188,7 +187,7 @@ def evaluate_run(run, *, stage: int | None = None, episodes: int | None = None, 
 
     run = Path(run)
     s = _last_stage(run, stage)
-    ckpt = find_stage_checkpoint(run / f"stage{s}", stage=s)
+    ckpt = find_stage_checkpoint(run / f"stage{s}", stage=s, what="eval")
     cfg = load_config(run / "config.yaml") if (run / "config.yaml").is_file() else None
     episodes = episodes or (cfg.run.eval_episodes if cfg else 2) or 1
     max_steps = max_steps or (cfg.run.eval_max_steps if cfg else 300)
@@ -204,5 +203,5 @@ def render_run(run, *, stage: int | None = None, steps: int = 90):
 
     run = Path(run)
     s = _last_stage(run, stage)
-    ckpt = find_stage_checkpoint(run / f"stage{s}", stage=s)
+    ckpt = find_stage_checkpoint(run / f"stage{s}", stage=s, what="render")
     return render_checkpoint(ckpt, run / "media", steps=steps)

@@ -74,8 +74,11 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def find_stage_checkpoint(path: str | Path, stage: int = 1) -> Path:
-    """The latest checkpoint of ``stage`` under ``path`` (a run folder, a stage folder or a checkpoint file)."""
+def find_stage_checkpoint(path: str | Path, stage: int = 1, what: str = "--init-from") -> Path:
+    """The latest checkpoint of ``stage`` under ``path`` (a run folder, a stage folder or a checkpoint file).
+
+    ``what`` names the argument in the error message.
+    """
     path = Path(path)
     if path.is_file():
         return path
@@ -85,9 +88,9 @@ def find_stage_checkpoint(path: str | Path, stage: int = 1) -> Path:
         if latest is not None:
             return latest
     if not path.exists():
-        raise RunError(f"--init-from {str(path)!r} does not exist")
+        raise RunError(f"{what} {str(path)!r} does not exist")
     raise RunError(
-        f"--init-from {str(path)!r}: no stage-{stage} checkpoint found (looked for ckpt_*.pt in "
+        f"{what} {str(path)!r}: no stage-{stage} checkpoint found (looked for ckpt_*.pt in "
         + " and ".join(repr(str(c)) for c in candidates) + ")"
     )
 
