@@ -120,7 +120,13 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
     """Evaluate each stage's final policy, render the last one, plot and write ``report.md``."""
     from torchrl_mmppo.training.evaluate import evaluate_checkpoint, render_checkpoint
 
-    notes: list[str] = []
+    notes: list[str] = [
+        f"Every {cfg.run.checkpoint_interval} iterations (run.checkpoint_interval) the collector restarts all "
+        "episodes at fresh reference states so that a resumed run continues exactly; the short bumps in the "
+        "curves at those iterations are these restarts.",
+        "Training reward and tracking error are averages over the collected steps with the exploration noise; "
+        "eval numbers use deterministic actions from the first frame of every clip.",
+    ]
     results: dict[str, dict[str, Any]] = {}
     wall = 0.0
     for s in stages:
