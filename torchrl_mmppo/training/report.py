@@ -215,8 +215,7 @@ def write_report(path: str | Path, *, title: str, summary: Mapping[str, Any], st
         lines += ["## Agent (solid) beside the reference (ghost)", ""]
         for caption, p in media.items():
             if p is not None:
-                lines.append(f"![{caption}]({os.path.relpath(p, root)})")
-                lines.append("")
+                lines += [f"**{caption}**", "", f"![{caption}]({os.path.relpath(p, root)})", ""]
     if notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     _write_text_atomic(path, "\n".join(lines))

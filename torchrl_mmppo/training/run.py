@@ -162,13 +162,16 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
     plots = make_plots({f"stage {s}": root / f"stage{s}" for s in stages}, root / "plots")
     media: dict[str, Path | None] = {}
     if cfg.run.render:
-        last = CheckpointManager(root / f"stage{stages[-1]}" / "checkpoints").latest()
-        files, note = render_checkpoint(last, root / "media", steps=cfg.run.render_steps)
-        for f in files:
-            media[f.name] = f if f.suffix == ".png" else None
-        if note:
-            notes.append(note)
-        notes += [f"clip: [{f.name}]({os.path.relpath(f, root)})" for f in files if f.suffix != ".png"]
+        for s in stages:
+            ckpt = CheckpointManager(root / f"stage{s}" / "checkpoints").latest()
+            files, note = render_checkpoint(ckpt, root / "media", steps=cfg.run.render_steps)
+            for f in files:
+                if f.suffix == ".png":
+                    media[f"stage {s} (first clip, deterministic actions)"] = f
+            if note:
+                notes.append(note)
+                break
+            notes += [f"stage {s} clip: [{f.name}]({os.path.relpath(f, root)})" for f in files if f.suffix != ".png"]
     asked = json.loads((root / "run.json").read_text()) if (root / "run.json").is_file() else {}
     summary = {"preset": cfg.preset, "stages": ", ".join(str(s) for s in stages), "seed": cfg.run.seed,
                "processes": asked.get("world_size", 1),
