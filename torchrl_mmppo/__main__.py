@@ -88,7 +88,7 @@ def _render(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.command in ("train", "render"):
+    if args.command in ("train", "eval", "render"):
         import torchrl_mmppo.envs.render  # noqa: F401  (picks an off-screen GL backend before mujoco loads)
     if args.command == "bench":
         print("Benchmarks are scripts in benchmarks/ (bench_env.py, bench_update.py, bench_train.py); run `make bench`.")
