@@ -60,7 +60,7 @@ from benchmarks.common import (  # noqa: E402
     set_threads,
     write_json,
 )
-from torchrl_mmppo.training.config import PPOConfig, TeacherConfig  # noqa: E402
+from torchrl_mmppo.training.config import PPOConfig, RunConfig, TeacherConfig  # noqa: E402
 
 VARIANTS = (
     "clip_ppo",
@@ -95,7 +95,10 @@ class BenchConfig:
 
     The PPO and teacher hyper-parameters default to the trainer's (``PPOConfig`` and
     ``TeacherConfig`` of :mod:`torchrl_mmppo.training.config`), except the learning-rate schedule,
-    fixed here in every variant (the TorchRL baseline has no adaptive rule).
+    fixed here in every variant (the TorchRL baseline has no adaptive rule). ``threads`` defaults to
+    the trainer's ``run.num_threads`` (1: on 2 cores a second torch thread competes with the physics
+    pool and with any other process, and a single stalled thread holds up every parallel region;
+    measured, the worst of 7 updates took 40x the median with 2 threads on a lightly loaded machine).
     """
 
     num_envs: int = 64
@@ -121,7 +124,7 @@ class BenchConfig:
     lam: float = _PPO.lmbda
     done_probability: float = 0.01
     no_ref_fraction: float = 0.1
-    threads: int = 2
+    threads: int = RunConfig().num_threads or 1
     warmup: int = 2
     repeats: int = 7
     transformer_warmup: int = 1
