@@ -131,20 +131,27 @@ def test_kill_9_then_resume_matches_uninterrupted(tmp_path):
 
 @pytest.mark.skipif(not (Path(sys.executable).parent / "torchrun").exists(), reason="torchrun not installed")
 def test_torchrun_two_ranks_keep_parameters_identical(tmp_path):
-    """torchrun --nproc_per_node=2 (gloo): both ranks train, parameters stay bit-identical, rank 0 writes."""
+    """torchrun --nproc_per_node=2 (gloo): both stages, with the DAgger, AMP and RND optimisers in stage 2;
+    every trained parameter (actor, critic, LoRA, discriminator, RND predictor) stays bit-identical across
+    ranks although each rank collects its own data, and only rank 0 writes."""
     import socket
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     cmd = [str(Path(sys.executable).parent / "torchrun"), "--nproc_per_node=2", f"--master_port={port}",
-           "-m", "torchrl_mmppo", "train", "--stage", "1", "--preset", "smoke", *TINY_CLI,
+           "-m", "torchrl_mmppo", "train", "--preset", "smoke", *TINY_CLI, "--set", "iterations=2",
+           "--set", "stage2.amp.enabled=true", "--set", "stage2.amp.hidden_sizes=[16]",
+           "--set", "stage2.rnd.enabled=true", "--set", "stage2.teacher.teacher_apply_interval=1",
            "--set", "run.eval_episodes=0", "--set", "run.render=false", "--out", str(tmp_path / "dist")]
     proc = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, OMP_NUM_THREADS="1"), capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = read_metrics(tmp_path / "dist" / "stage1" / "metrics.csv")
-    assert rows[-1]["dist/max_param_divergence"] == 0.0
+    for stage in (1, 2):
+        rows = read_metrics(tmp_path / "dist" / f"stage{stage}" / "metrics.csv")
+        assert rows[-1]["dist/max_param_divergence"] == 0.0
+    assert all("loss/discriminator" in r and "loss/rnd" in r and "loss/dagger" in r for r in rows)
     assert json.loads((tmp_path / "dist" / "run.json").read_text())["world_size"] == 2
-    ckpt = CheckpointManager(tmp_path / "dist" / "stage1" / "checkpoints").load_latest()
-    assert len(ckpt["rng"]) == 2 and ckpt["frames"] == 3 * 2 * 4 * 8  # iterations * ranks * envs * steps
+    ckpt = CheckpointManager(tmp_path / "dist" / "stage2" / "checkpoints").load_latest()
+    assert len(ckpt["rng"]) == 2 and ckpt["rng"][0]["torch"].ne(ckpt["rng"][1]["torch"]).any()  # per-rank seeds
+    assert ckpt["frames"] == 2 * 2 * 4 * 8  # iterations * ranks * envs * steps

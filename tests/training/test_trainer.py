@@ -120,7 +120,12 @@ def test_amp_rnd_symmetry_and_bf16_wired_in(stage1_run, tmp_path):
         assert any(not torch.equal(a, b) for a, b in zip(disc_before, trainer.discriminator.parameters()))
         assert any(not torch.equal(a, b) for a, b in zip(rnd_before, trainer.rnd.predictor_network.parameters()))
         assert all(torch.equal(a, b) for a, b in zip(target_before, trainer.rnd.target_network.parameters()))
-        assert trainer.state_dict()["actor"][next(iter(trainer.actor.state_dict()))].dtype == torch.float32
+        state = trainer.state_dict()
+        assert state["actor"][next(iter(trainer.actor.state_dict()))].dtype == torch.float32
+        for key in ("actor", "critic", "normalizer", "optim", "loss", "lr_schedule", "dagger", "dagger_optim",
+                    "dagger_loss", "teacher_schedule", "discriminator", "amp_optim", "amp_loss", "style",
+                    "amp_generator", "rnd", "rnd_optim", "iteration", "frames", "wall_time", "config"):
+            assert key in state, key
     finally:
         trainer.close()
 
