@@ -27,11 +27,12 @@ Protocol (the defaults of :data:`PROTOCOL`):
 
 Budget: about 90 minutes on the 2-core development machine. The stage lengths are the
 quick-start recipe's (150 + 150 iterations, so the result is about the recipe users run), 614k
-frames per run, 3.7M frames for the 6 runs. The trainer measured ~1.6k frames/s in stage 1 and
-~1k frames/s in stage 2 on a quiet machine (``bench_train.py``), so training takes about 50
-minutes and the periodic evaluations (12-13 per run, a few seconds each) about 10 more; the rest
-of the 90 minutes is margin for a machine that is not quiet (other processes on 2 cores slow
-multi-threaded torch down far more than proportionally). ``--scale`` multiplies both stage lengths.
+frames per run, 3.7M frames for the 6 runs. ``bench_train.py`` measured the trainer (its default
+single torch thread) at ~985 frames/s in stage 1 and ~770 frames/s in stage 2
+(``benchmarks/results/bench_train.json``), so one seed costs ~12 min for DAgger-MMPPO and ~11-12 min
+for PPO from scratch: ~70 minutes of training for 3 seeds, plus ~4 minutes of periodic and final
+evaluations, leaving ~15 minutes of margin for a machine that is not quiet. ``--scale`` multiplies
+both stage lengths; ``--seeds`` and ``--arms`` run a subset.
 
 Run ``python benchmarks/learning.py --out benchmarks/results/learning`` (writes
 ``learning.json`` and ``learning.png`` there, plus the run folders under ``runs/``);
