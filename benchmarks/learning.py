@@ -27,12 +27,12 @@ Protocol (the defaults of :data:`PROTOCOL`):
 
 Budget: about 90 minutes on the 2-core development machine. The stage lengths are the
 quick-start recipe's (150 + 150 iterations, so the result is about the recipe users run), 614k
-frames per run, 3.7M frames for the 6 runs. ``bench_train.py`` measured the trainer (its default
-single torch thread) at ~985 frames/s in stage 1 and ~770 frames/s in stage 2
-(``benchmarks/results/bench_train.json``), so one seed costs ~12 min for DAgger-MMPPO and ~11-12 min
-for PPO from scratch: ~70 minutes of training for 3 seeds, plus ~4 minutes of periodic and final
-evaluations, leaving ~15 minutes of margin for a machine that is not quiet. ``--scale`` multiplies
-both stage lengths; ``--seeds`` and ``--arms`` run a subset.
+frames per run, 3.7M frames for the 6 runs. Measured: a one-seed run at ``--scale 0.2`` (30 + 30
+iterations, evaluations included) took 142 s for DAgger-MMPPO and 169 s for PPO from scratch
+(the trainer's default single torch thread; ~985 / ~770 frames/s in stage 1 / 2 in
+``benchmarks/results/bench_train.json``), so the full protocol needs about 3 x 5 x 5.2 = 78
+minutes, with ~10 minutes of margin for a machine that is not quiet. ``--scale`` multiplies both
+stage lengths; ``--seeds`` and ``--arms`` run a subset.
 
 Run ``python benchmarks/learning.py --out benchmarks/results/learning`` (writes
 ``learning.json`` and ``learning.png`` there, plus the run folders under ``runs/``);
