@@ -32,7 +32,7 @@ sysdeps:
 	fi
 
 test: install
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests torchrl_mmppo
 
 demo: install
 	$(PY) -m torchrl_mmppo train

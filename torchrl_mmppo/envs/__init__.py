@@ -1,5 +1,5 @@
 """Environment: HumanoidMimicEnv (batched CMU humanoid), MotionLibrary, mirror operators."""
-import importlib
+from torchrl_mmppo._lazy import lazy_exports
 
 _EXPORTS = {
     "HumanoidMimicEnv": ".humanoid_mimic",
@@ -9,14 +9,4 @@ _EXPORTS = {
     "mirror_loss": ".mirror",
     "cmu_humanoid_mirror": ".cmu_mirror",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return __all__
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -1,5 +1,5 @@
 """Networks: MMTransformer, actor/critic builders, LoRA, the DAgger network, the AMP discriminator."""
-import importlib
+from torchrl_mmppo._lazy import lazy_exports
 
 _EXPORTS = {
     "MMTransformer": ".mm_transformer",
@@ -12,14 +12,4 @@ _EXPORTS = {
     "make_dagger_network": ".dagger",
     "Discriminator": ".discriminator",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return __all__
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

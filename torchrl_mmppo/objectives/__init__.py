@@ -1,5 +1,5 @@
 """Losses: MMPPOLoss (PPO + imitation), DAggerLoRALoss, AMPLoss, and the seed's SmoothL2Loss / L2Loss."""
-import importlib
+from torchrl_mmppo._lazy import lazy_exports
 
 _EXPORTS = {
     "MMPPOLoss": ".mmppo",
@@ -10,14 +10,4 @@ _EXPORTS = {
     "style_reward": ".amp",
     "gaussian_loc_scale": ".utils",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return __all__
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

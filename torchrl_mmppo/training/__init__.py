@@ -1,5 +1,5 @@
 """The two-stage training recipe: typed configs, the stage trainer, checkpoints, distributed helpers, reports."""
-import importlib
+from torchrl_mmppo._lazy import lazy_exports
 
 _EXPORTS = {
     "ConfigError": ".config",
@@ -27,14 +27,4 @@ _EXPORTS = {
     "evaluate_checkpoint": ".evaluate",
     "render_checkpoint": ".evaluate",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return __all__
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -96,6 +96,14 @@ class CheckpointManager:
     Args:
         directory: folder of the checkpoints (created when missing).
         keep: how many of the latest checkpoints to keep (>= 1).
+
+    Example:
+        >>> import tempfile
+        >>> manager = CheckpointManager(tempfile.mkdtemp(), keep=2)
+        >>> for k in range(3):
+        ...     _ = manager.save({"iteration": k}, iteration=k)
+        >>> [p.name for p in manager.list()]
+        ['ckpt_00000001.pt', 'ckpt_00000002.pt']
     """
 
     def __init__(self, directory: str | Path, keep: int = 3):

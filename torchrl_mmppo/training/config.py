@@ -400,7 +400,16 @@ class StageConfig:
 
 @dataclass
 class TrainConfig:
-    """The whole recipe: run settings, networks, stage 1 (fixed base, PPO) and stage 2 (DAgger-MMPPO)."""
+    """The whole recipe: run settings, networks, stage 1 (fixed base, PPO) and stage 2 (DAgger-MMPPO).
+
+    Build one with :func:`make_config` (preset, then YAML, then dotted overrides); a bad value raises
+    :class:`ConfigError` naming the field.
+
+    Example:
+        >>> cfg = make_config("smoke", overrides=["stage2.ppo.lr=3e-4"])
+        >>> cfg.stage2.ppo.lr, cfg.stage1.fixed_base
+        (0.0003, True)
+    """
 
     preset: str = "quickstart"
     """Name of the preset this config started from (informational)."""

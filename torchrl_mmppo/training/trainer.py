@@ -111,6 +111,16 @@ class StageTrainer:
         ctx: the process's :class:`~torchrl_mmppo.training.distributed.DistContext` (default: single process).
         init_from: stage 2: a stage-1 checkpoint, stage folder or run folder (required when the teacher is on).
         resume: continue from the latest checkpoint in ``directory/checkpoints``.
+
+    Example:
+        >>> import tempfile
+        >>> from torchrl_mmppo.training import make_config
+        >>> cfg = make_config("smoke", overrides=["stage1.iterations=1"])
+        >>> trainer = StageTrainer(cfg, stage=1, directory=tempfile.mkdtemp())
+        >>> metrics = trainer.train()
+        >>> trainer.close()
+        >>> (trainer.directory / "metrics.csv").exists()
+        True
     """
 
     def __init__(self, cfg: TrainConfig, stage: int, directory: str | Path, *, ctx: DistContext | None = None,
