@@ -39,9 +39,9 @@ demo: install
 
 bench: install
 	$(PY) -m pip install -c constraints.txt -e ".[test,bench]"
-	$(PY) benchmarks/bench_update.py --json benchmarks/results/update.json
+	$(PY) benchmarks/bench_update.py --json benchmarks/results/bench_update.json
 	$(PY) benchmarks/bench_env.py --json benchmarks/results/env.json
-	$(PY) benchmarks/bench_train.py --json benchmarks/results/train.json
+	$(PY) benchmarks/bench_train.py --json benchmarks/results/bench_train.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info
