@@ -1,4 +1,6 @@
-"""HumanoidMimicEnv / MimicCore: specs, episodes, fixed base, reference masking, actions, AMP, mirror."""
+"""HumanoidMimicEnv / MimicCore: specs, episodes, chosen starts, fixed base, reference masking, actions, AMP, mirror."""
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -333,3 +335,132 @@ def test_diverged_simulation_terminates_only_that_env(library):
     core.set_state(qpos, qvel)
     _, _, terminated, _, _ = core.step(core.reference_action())
     assert terminated.tolist() == [False, True, False]
+
+
+# ---------------------------------------------------------------- chosen starts: reset(clip_index=, frame_index=)
+def _library_pose(library, clip, frame, lift=0.0):
+    """``(root_pos, unit root_quat, joints)`` of the motion library at ``(clip, frame)``, float64."""
+    g = int(library.starts[clip]) + int(frame)
+    f = {k: library.fields[k][g].double().numpy() for k in ("position", "quaternion", "joints")}
+    return f["position"] + np.array([0.0, 0.0, lift]), f["quaternion"] / np.linalg.norm(f["quaternion"]), f["joints"]
+
+
+@pytest.mark.parametrize("fixed_base", [False, True])
+def test_reset_at_clip_and_frame_puts_the_agent_on_that_reference_frame(library, fixed_base):
+    env = _env(library, num_envs=3, fixed_base=fixed_base, no_ref_fraction=0.5)
+    core, w = env.core, env.core.walker
+    clips, frames = [4, 0, 31], [0, 17, int(core.num_start_frames[31]) - 1]
+    td = env.reset(clip_index=torch.tensor(clips), frame_index=frames, ref_mask=torch.tensor([True, False, True]))
+    assert td["clip_index"].tolist() == clips and td["frame_index"].tolist() == frames
+    assert td["ref_mask"].tolist() == [True, False, True]
+    assert (td["ref_observation", "joints"][1] == 0).all() and (td["ref_observation", "joints"][0] != 0).any()
+    for i, (c, f) in enumerate(zip(clips, frames)):
+        pos, quat, joints = _library_pose(library, c, f, lift=core.fixed_base_lift if fixed_base else 0.0)
+        np.testing.assert_allclose(core._qpos[i, w.root_qposadr[:3]], pos, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(core._qpos[i, w.root_qposadr[3:]], quat, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(core._qpos[i, w.joint_qposadr], joints, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(core._qpos[i], core.reference_qpos(i))
+    assert (td["joint_error"] == 0).all()
+    # the library's stored body positions sit ~0.11 mm from the walker's forward kinematics of its own pose
+    assert (td["mpjpe"] < 0.2).all() and (td["tracking_error"] < 1e-4).all()
+
+
+def test_reset_at_draws_nothing_and_later_resets_are_random_again(library):
+    env = _env(library, num_envs=4)
+    env.reset()
+    state = env.core.rng.bit_generator.state
+    td = env.reset(clip_index=7, ref_mask=True)  # scalars apply to every reset env; frame 0 by default
+    assert td["clip_index"].tolist() == [7] * 4 and td["frame_index"].tolist() == [0] * 4
+    assert env.core.rng.bit_generator.state == state
+    again = env.reset()
+    assert env.core.rng.bit_generator.state != state
+    assert set(zip(again["clip_index"].tolist(), again["frame_index"].tolist())) != {(7, 0)}
+
+
+def test_partial_reset_at_leaves_other_envs_untouched(library):
+    env = _env(library, num_envs=4)
+    td = env.reset()
+    for _ in range(3):
+        td = env.step(_hold_policy(env)(td))["next"]
+    core = env.core
+    qpos, qvel = np.array(core._qpos), np.array(core._qvel)
+    clip, frame = core.clip.copy(), core.frame.copy()
+    mask = torch.tensor([False, True, False, True])
+    td["_reset"] = mask.unsqueeze(-1)
+    out = env.reset(td.exclude("done", "terminated", "truncated"), clip_index=[2, 9], frame_index=[5, 0])
+    keep, m = (~mask).numpy(), mask.numpy()
+    np.testing.assert_array_equal(core._qpos[keep], qpos[keep])
+    np.testing.assert_array_equal(core._qvel[keep], qvel[keep])
+    assert core.clip[keep].tolist() == clip[keep].tolist() and core.frame[keep].tolist() == frame[keep].tolist()
+    assert out["clip_index"].tolist() == [clip[0], 2, clip[2], 9]
+    assert out["frame_index"].tolist() == [frame[0], 5, frame[2], 0]
+    for i, (c, f) in zip(np.flatnonzero(m), [(2, 5), (9, 0)]):
+        np.testing.assert_allclose(core._qpos[i, core.walker.joint_qposadr], _library_pose(library, c, f)[2], atol=1e-12)
+
+
+def test_reset_at_passes_through_transforms_and_keeps_env_specs(library):
+    from torchrl.envs import StepCounter, TransformedEnv
+
+    env = TransformedEnv(_env(library, num_envs=2), StepCounter())
+    td = env.reset(clip_index=[1, 2], frame_index=[3, 4])
+    assert td["clip_index"].tolist() == [1, 2] and td["frame_index"].tolist() == [3, 4]
+    assert "clip_index" in td.keys() and not any(k.startswith("_") for k in td.keys())
+    check_env_specs(env)
+    with pytest.raises(TypeError, match="unknown keyword arguments \\['clips'\\]"):
+        env.reset(clips=[1, 2])
+
+
+def test_start_frames_follow_the_min_steps_rule(library):
+    """The last valid start frame leaves exactly ``min_steps`` steps before truncation."""
+    core = MimicCore(num_envs=1, motion_library=library, seed=0, nthread=1, termination_error_threshold=1e9,
+                     ref_steps=3, min_steps=4)
+    np.testing.assert_array_equal(core.num_start_frames, library.lengths.numpy() - 3 - 4)
+    core.reset(clip_index=[6], frame_index=[core.num_start_frames[6] - 1])
+    truncated = [bool(core.step(core.prev_action)[3][0]) for _ in range(4)]
+    assert truncated == [False, False, False, True]
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"clip_index": [0, 36]}, r"clip_index \[36\] out of range: valid clip indices are 0\.\.35"),
+        ({"clip_index": [-1, 0]}, r"clip_index \[-1\] out of range"),
+        ({"clip_index": [0, 1, 2]}, r"clip_index must have one entry per reset env \(2\), got shape \(3,\)"),
+        ({"clip_index": [0, 1], "frame_index": [0]}, r"frame_index must have one entry per reset env \(2\)"),
+        ({"clip_index": [0.0, 1.0]}, r"clip_index must hold integers"),
+        ({"frame_index": [0, 1]}, r"frame_index needs clip_index"),
+        ({"ref_mask": [1, 0]}, r"ref_mask must be boolean"),
+        ({"clip_index": [0, 3], "frame_index": [0, -1]}, r"frame_index -1 of clip 3 .* valid start frames are 0\.\."),
+    ],
+)
+def test_reset_at_bad_inputs_raise(library, kwargs, message):
+    core = MimicCore(num_envs=2, motion_library=library, seed=0, nthread=1)
+    core.reset()
+    with pytest.raises(ValueError, match=message):
+        core.reset(**kwargs)
+
+
+def test_reset_at_frame_past_last_valid_start_raises_with_range(library):
+    core = MimicCore(num_envs=2, motion_library=library, seed=0, nthread=1)
+    last = int(core.num_start_frames[3]) - 1
+    core.reset(clip_index=[3, 3], frame_index=[0, last])  # the boundary itself is valid (first reset, too)
+    clip_id, length = library.clip_ids[3], int(library.lengths[3])
+    expected = (f"frame_index {last + 1} of clip 3 ('{clip_id}', {length} frames) is not a valid start: "
+                f"valid start frames are 0..{last}, leaving ref_steps=5 + min_steps=10 frames ahead")
+    with pytest.raises(ValueError, match=re.escape(expected)):
+        core.reset(np.array([False, True]), clip_index=[3], frame_index=[last + 1])
+    short = MimicCore(num_envs=1, motion_library=library, nthread=1, min_steps=int(library.lengths.min()) - 5)
+    c = int(library.lengths.argmin())
+    with pytest.raises(ValueError, match="valid start frames are none"):
+        short.reset(clip_index=[c])
+
+
+def test_first_reset_with_a_partial_mask_starts_the_other_envs_at_random(library):
+    core = MimicCore(num_envs=3, motion_library=library, seed=0, nthread=1)
+    obs = core.reset(np.array([False, True, False]), clip_index=[5], frame_index=[2])
+    assert (core.clip[1], core.frame[1]) == (5, 2)
+    assert {(core.clip[i], core.frame[i]) for i in (0, 2)} != {(5, 2)}  # drawn at random (seed 0)
+    assert (obs["joint_error"] == 0).all()  # every env, masked or not, starts on its reference pose
+    for i in (0, 2):
+        np.testing.assert_array_equal(core._qpos[i], core.reference_qpos(i))
+    np.testing.assert_array_equal(obs["clip_index"], core.clip)

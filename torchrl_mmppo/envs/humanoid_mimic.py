@@ -2,7 +2,8 @@
 
 :class:`MimicCore` simulates ``num_envs`` copies of dm_control's ``CMUHumanoidPositionControlledV2020``
 (:mod:`torchrl_mmppo.envs.walker`) that track clips of a :class:`~torchrl_mmppo.envs.motions.MotionLibrary`.
-It has a gym-like ``reset(mask)`` / ``step(actions)`` on numpy arrays and no TorchRL dependency.
+It has a gym-like ``reset(mask)`` / ``step(actions)`` on numpy arrays and no TorchRL dependency;
+``reset(mask, clip_index=..., frame_index=...)`` starts episodes at chosen frames (evaluation).
 :class:`HumanoidMimicEnv` is a :class:`torchrl.envs.GymLikeEnv` with ``batch_size=[num_envs]`` around it.
 
 Simulation. Physics timestep 0.005 s, control timestep 0.03 s (the clips' frame interval), so one env
@@ -18,7 +19,7 @@ With the same start state and actions the simulation is bit-identical to dm_cont
 ``MultiClipMocapTracking`` (``tests/envs/test_comic_reward.py``).
 
 Episodes follow dm_control's ``MultiClipMocapTracking``: reference state initialisation at a uniformly
-random (clip, frame) among the frames that leave ``ref_steps + min_steps`` frames to the clip's end
+random (clip, frame) (or a chosen one) among the frames that leave ``ref_steps + min_steps`` frames to the clip's end
 (position, orientation, joints and their velocities from the clip; the actuators' filter state is set
 to the action that holds the reference pose, where dm_control leaves it at zero); after each step the
 frame advances by one; termination when dm_control's tracking error (``0.5 * mean |body position error|
@@ -213,6 +214,7 @@ class MimicCore:
     Attributes (read them; the core owns them):
         clip, frame: ``[N]`` int64, each env's clip index and current frame in it.
         ref_mask: ``[N]`` bool, whether the episode carries a reference.
+        num_start_frames: ``[num_clips]`` the number of valid start frames of each clip.
         prev_action: ``[N, 56]`` the last (clipped) action.
         reference: the clips as numpy arrays: ``reference.fields[name]`` float64 ``[total_frames, dim]``,
             clip ``c`` at rows ``reference.start[c] : reference.start[c] + reference.length[c]``.
@@ -308,23 +310,72 @@ class MimicCore:
     def clip_ids(self) -> tuple[str, ...]:
         return self.reference.clip_ids
 
+    @property
+    def num_start_frames(self) -> np.ndarray:
+        """``[num_clips]`` int64: clip ``c``'s valid start frames are ``0 .. num_start_frames[c] - 1``.
+
+        A start leaves ``ref_steps + min_steps`` frames to the clip's end (``min_steps`` steps before
+        truncation); a clip shorter than that has none.
+        """
+        return self._num_starts.copy()
+
     def seed(self, seed: int | None) -> None:
         """Reseed the sampling of start states and reference masks (physics is deterministic)."""
         self.rng = np.random.default_rng(seed)
 
-    def reset(self, mask: np.ndarray | None = None) -> dict:
-        """Start new episodes where ``mask`` is True (all envs if ``None``); return every env's observation."""
-        if mask is None or not self._started:
-            ids = np.arange(self.num_envs)
-        else:
+    def reset(
+        self,
+        mask: np.ndarray | None = None,
+        *,
+        clip_index=None,
+        frame_index=None,
+        ref_mask=None,
+    ) -> dict:
+        """Start new episodes where ``mask`` is True (all envs if ``None``); return every env's observation.
+
+        By default each new episode starts at a random valid (clip, frame) and draws its reference coin
+        (module docstring). ``clip_index`` / ``frame_index`` / ``ref_mask`` choose them instead, one
+        entry per reset env (in env order; a scalar applies to all of them). The first reset of the
+        core always resets every env: envs outside ``mask`` then start at random.
+
+        Args:
+            mask: ``[N]`` bool, the envs to reset.
+            clip_index: clip indices (into :attr:`clip_ids`); ``None`` draws (clip, frame) at random.
+            frame_index: start frames in those clips, each in ``[0, length - ref_steps - min_steps)``
+                (so that ``min_steps`` steps remain before truncation); default 0, the clip's first frame.
+                Needs ``clip_index``.
+            ref_mask: whether each new episode carries a reference; ``None`` draws it
+                (``no_ref_fraction``). With ``clip_index`` and ``ref_mask`` given nothing is drawn from ``rng``.
+
+        Raises:
+            ValueError: a wrong mask shape, a wrong number of entries, a clip index out of range, a
+                frame past the clip's last valid start (the message names the valid range), or
+                ``frame_index`` without ``clip_index``.
+
+        Example:
+            >>> core = MimicCore(num_envs=3, seed=0)
+            >>> _ = core.reset()
+            >>> _ = core.reset(np.array([True, False, True]), clip_index=[4, 7], frame_index=[0, 12])
+            >>> core.clip[[0, 2]].tolist(), core.frame[[0, 2]].tolist()
+            ([4, 7], [0, 12])
+        """
+        ids = np.arange(self.num_envs)
+        if mask is not None:
             mask = np.asarray(mask, dtype=bool).reshape(-1)
             if mask.shape != (self.num_envs,):
                 raise ValueError(f"reset mask must have {self.num_envs} entries, got shape {mask.shape}")
             ids = np.flatnonzero(mask)
-        self._started = True
+        clip, frame, coin = self._check_starts(len(ids), clip_index, frame_index, ref_mask)
+        if not self._started:
+            if clip is None and coin is None:
+                ids = np.arange(self.num_envs)
+            elif len(ids) < self.num_envs:
+                self._start_episodes(np.setdiff1d(np.arange(self.num_envs), ids))
         if len(ids):
-            self._start_episodes(ids)
-        obs, _ = self._observe(reset_ids=ids)
+            self._start_episodes(ids, clip, frame, coin)
+        reset_ids = ids if self._started else np.arange(self.num_envs)
+        self._started = True
+        obs, _ = self._observe(reset_ids=reset_ids)
         return obs
 
     def step(self, actions: np.ndarray):
@@ -435,12 +486,61 @@ class MimicCore:
     def _last_frame(self, clip: np.ndarray) -> np.ndarray:
         return self.reference.length[clip] - 1 - self.ref_steps
 
-    def _start_episodes(self, ids: np.ndarray) -> None:
-        u = self.rng.integers(int(self._start_cdf[-1]), size=len(ids))
-        clip = np.searchsorted(self._start_cdf, u, side="right")
-        frame = u - (self._start_cdf[clip] - self._num_starts[clip])
+    def _check_starts(self, n: int, clip_index, frame_index, ref_mask):
+        """Validated ``(clip, frame, ref_mask)`` arrays of ``n`` entries (``None`` where not given)."""
+
+        def entries(name, value, dtype):
+            arr = np.asarray(value)
+            if arr.ndim == 0:
+                arr = np.full(n, arr.item())
+            if arr.ndim != 1 or len(arr) != n:
+                raise ValueError(f"{name} must have one entry per reset env ({n}), got shape {np.shape(value)}")
+            if dtype is bool:
+                if arr.dtype != bool:
+                    raise ValueError(f"{name} must be boolean, got dtype {arr.dtype}")
+                return arr
+            if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
+                raise ValueError(f"{name} must hold integers, got {arr.tolist()} (dtype {arr.dtype})")
+            return arr.astype(np.int64)
+
+        if frame_index is not None and clip_index is None:
+            raise ValueError("frame_index needs clip_index (the clips the frames belong to)")
+        clip = frame = None
+        if clip_index is not None:
+            clip = entries("clip_index", clip_index, np.int64)
+            n_clips = len(self.reference.length)
+            bad = (clip < 0) | (clip >= n_clips)
+            if bad.any():
+                raise ValueError(
+                    f"clip_index {clip[bad].tolist()} out of range: valid clip indices are 0..{n_clips - 1}"
+                )
+            frame = np.zeros(n, dtype=np.int64)
+            if frame_index is not None:
+                frame = entries("frame_index", frame_index, np.int64)
+            starts = self._num_starts[clip]
+            bad = (frame < 0) | (frame >= starts)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                c = int(clip[i])
+                valid = f"0..{starts[i] - 1}" if starts[i] > 0 else "none (the clip is too short)"
+                raise ValueError(
+                    f"frame_index {int(frame[i])} of clip {c} ({self.clip_ids[c]!r}, {self.reference.length[c]} "
+                    f"frames) is not a valid start: valid start frames are {valid}, leaving ref_steps="
+                    f"{self.ref_steps} + min_steps={self.min_steps} frames ahead"
+                )
+        coin = None if ref_mask is None else entries("ref_mask", ref_mask, bool)
+        return clip, frame, coin
+
+    def _start_episodes(self, ids: np.ndarray, clip=None, frame=None, ref_mask=None) -> None:
+        """Reference state initialisation of envs ``ids``: random (clip, frame) and coin unless given."""
+        if clip is None:
+            u = self.rng.integers(int(self._start_cdf[-1]), size=len(ids))
+            clip = np.searchsorted(self._start_cdf, u, side="right")
+            frame = u - (self._start_cdf[clip] - self._num_starts[clip])
+        if ref_mask is None:
+            ref_mask = self.rng.random(len(ids)) >= self.no_ref_fraction
         self.clip[ids], self.frame[ids] = clip, frame
-        self.ref_mask[ids] = self.rng.random(len(ids)) >= self.no_ref_fraction
+        self.ref_mask[ids] = ref_mask
         g = self.reference.start[clip] + frame
         f = self.reference.fields
         w = self.walker
@@ -663,6 +763,16 @@ class HumanoidMimicEnv(GymLikeEnv):
     there and the module docstring for keys, episodes, the fixed-base mode and the reward). Partial
     resets follow TorchRL's ``"_reset"`` mask: only the masked envs start new episodes.
 
+    Chosen starts. ``env.reset(td=None, *, clip_index=None, frame_index=None, ref_mask=None)``: the
+    keyword arguments go to :meth:`MimicCore.reset` (like :class:`~torchrl.envs.GymLikeEnv`'s other
+    reset arguments, which reach the native ``reset``) and start the reset envs at the given clip
+    indices (into ``env.core.clip_ids``) and frames (default 0, the clip's first frame), with the given
+    reference flags (default: drawn); one entry per reset env, i.e. per True entry of ``"_reset"``
+    (all envs without a mask), or a scalar for all. A frame must leave ``min_steps`` steps before
+    truncation (``env.core.num_start_frames``); bad values raise ``ValueError`` naming the valid range.
+    Keyword arguments pass through a :class:`~torchrl.envs.TransformedEnv` unchanged, and they never
+    reach the TensorDict, so the automatic resets of ``step_and_maybe_reset`` / collectors stay random.
+
     Args:
         num_envs: number of humanoids.
         clips: clip ids of the motion library (``None``: the 36 WALK_TINY clips).
@@ -688,6 +798,12 @@ class HumanoidMimicEnv(GymLikeEnv):
         >>> td = env.rollout(3)
         >>> td["next", "observation", "joint_pos"].shape, td["next", "ref_observation", "joints"].shape
         (torch.Size([2, 3, 56]), torch.Size([2, 3, 280]))
+        >>> td = env.reset(clip_index=[3, 5], frame_index=[0, 20], ref_mask=True)
+        >>> td["clip_index"].tolist(), td["frame_index"].tolist()
+        ([3, 5], [0, 20])
+        >>> td["_reset"] = torch.tensor([[False], [True]])  # partial: env 0 keeps its episode
+        >>> env.reset(td, clip_index=[1])["clip_index"].tolist()
+        [3, 1]
     """
 
     libname = "torchrl_mmppo"
@@ -775,11 +891,19 @@ class HumanoidMimicEnv(GymLikeEnv):
     def _reset_output_transform(self, reset_outputs_tuple):
         return self._nest(reset_outputs_tuple), None
 
-    def _reset(self, tensordict=None, **kwargs):
+    def _reset(self, tensordict=None, *, clip_index=None, frame_index=None, ref_mask=None, **kwargs):
+        if kwargs:
+            raise TypeError(
+                f"HumanoidMimicEnv.reset got unknown keyword arguments {sorted(kwargs)}; "
+                "it takes clip_index, frame_index and ref_mask"
+            )
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(self.batch_size).cpu().numpy()
-        obs, _ = self._reset_output_transform(self._env.reset(mask))
+        starts = {name: value.cpu().numpy() if isinstance(value, torch.Tensor) else value
+                  for name, value in (("clip_index", clip_index), ("frame_index", frame_index),
+                                      ("ref_mask", ref_mask))}
+        obs, _ = self._reset_output_transform(self._env.reset(mask, **starts))
         out = TensorDict(obs, batch_size=self.batch_size)
         return out.to(self.device) if self.device is not None else out
 

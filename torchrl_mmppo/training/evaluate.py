@@ -30,27 +30,6 @@ from torchrl_mmppo.training.config import config_from_dict
 __all__ = ["evaluate_checkpoint", "render_checkpoint", "load_policy"]
 
 
-class _ClipStarts:
-    """Stands in for ``MimicCore.rng`` during one full reset: env ``i`` starts at the first frame of ``clips[i]``.
-
-    The core draws a start index ``u`` uniformly over the concatenated valid start frames of all
-    clips (its cumulative table ``_start_cdf``) and a reference-mask coin; this returns, for each env,
-    the ``u`` of its clip's first valid frame and a coin that keeps the reference.
-    """
-
-    def __init__(self, core, clips: np.ndarray):
-        first = core._start_cdf - core._num_starts
-        if (core._num_starts[clips] <= 0).any():
-            raise ValueError("a clip is too short to start an evaluation episode")
-        self.u = first[clips]
-
-    def integers(self, high, size=None):
-        return self.u[:size].copy()
-
-    def random(self, size=None):
-        return np.ones(size)
-
-
 def load_policy(ckpt: str | Path, *, num_envs: int, seed: int = 12345):
     """``(env, actor, state, stage_config)`` for a checkpoint: env with the frozen normaliser, actor in eval mode."""
     state = CheckpointManager.load(ckpt)
@@ -64,14 +43,8 @@ def load_policy(ckpt: str | Path, *, num_envs: int, seed: int = 12345):
 
 
 def _reset_at_clip_starts(env, clips: np.ndarray):
-    core = env.base_env.core
-    saved = core.rng
-    core.rng = _ClipStarts(core, clips)
-    try:
-        td = env.reset()
-    finally:
-        core.rng = saved
-    return td
+    """Reset every env of ``env`` (transforms included) at the first frame of its clip, reference kept."""
+    return env.reset(clip_index=clips, frame_index=0, ref_mask=True)
 
 
 @torch.no_grad()
