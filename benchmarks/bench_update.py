@@ -665,8 +665,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--warmup", type=int, default=None)
     parser.add_argument("--layout", choices=("auto", "env", "synthetic"), default=None)
-    parser.add_argument("--breakdown", action="store_true",
-                        help="also time the pieces of the full MMPPO update per mini-batch")
+    parser.add_argument("--breakdown", action=argparse.BooleanOptionalAction, default=True,
+                        help="also time the pieces of the full MMPPO update per mini-batch (default on)")
     args = parser.parse_args(argv)
     cfg = BenchConfig.quick() if args.quick else BenchConfig()
     for field in ("threads", "repeats", "warmup", "layout"):
