@@ -41,7 +41,11 @@ def test_every_variant_ran(result):
     expected = {"clip_ppo", "clip_ppo_mm_nets", "mmppo_no_imitation", "mmppo_full", "mmppo_full_transformer"}
     if HAS_RSL_RL:
         expected.add("rsl_rl")
-    assert result["unavailable"] == {} if HAS_RSL_RL else set(result["unavailable"]) == {"rsl_rl"}
+    if HAS_RSL_RL:
+        assert result["unavailable"] == {}
+    else:  # only the rsl_rl baselines may be missing (the `bench` extra is not installed)
+        assert "rsl_rl" in result["unavailable"]
+        assert all(name.startswith("rsl_rl") for name in result["unavailable"]), result["unavailable"]
     assert expected <= set(result["seconds_per_1k_frames"])
     for name in expected:
         value = result["seconds_per_1k_frames"][name]
