@@ -442,15 +442,6 @@ class StageTrainer:
             m["train/episodes"] = float(done.sum())
         return m
 
-    @torch.no_grad()
-    def _kl(self, mb: TensorDictBase) -> float:
-        """Mean Gaussian KL(behaviour || current policy) on a mini-batch (the adaptive-LR signal)."""
-        from torchrl_mmppo.objectives.utils import gaussian_loc_scale
-        from torchrl_mmppo.schedules import gaussian_kl
-
-        loc, scale = gaussian_loc_scale(self.actor.get_dist(mb.clone(False)))
-        return float(gaussian_kl(mb.get("loc"), mb.get("scale"), loc, scale))
-
     def _step(self, optim, params, loss: torch.Tensor, max_norm: float) -> float:
         optim.zero_grad(set_to_none=True)
         loss.backward()
@@ -491,7 +482,8 @@ class StageTrainer:
                 add("loss/objective", out["loss_objective"].detach())
                 add("loss/critic", out["loss_critic"].detach())
                 if self.lr_schedule.needs_kl:
-                    kl = self.ctx.mean(self._kl(mb))
+                    # KL(behaviour || current) from the loss's own forward pass: no extra actor pass
+                    kl = self.ctx.mean(float(out["kl_gaussian"]))
                     add("train/kl", kl)
                     self.lr_schedule.step_minibatch(kl)
                 add("grad_norm/actor_critic", self._step(self.optim, self.params, total, p.max_grad_norm))
