@@ -568,3 +568,13 @@ def test_forward_with_td_keyword(nets):
     loss = MMPPOLoss(actor, critic, teacher_coef_mode="mse", teacher_loss_coef=1.0)
     torch.testing.assert_close(loss(tensordict=batch)["imitation"], loss(batch)["imitation"])
     assert isinstance(loss(batch), TensorDict)
+
+
+def test_mirror_loss_with_a_given_target_equals_the_recomputed_one(nets, mirror_op):
+    actor, _, batch = nets
+    from torchrl_mmppo.objectives.utils import gaussian_loc_scale
+
+    loc = gaussian_loc_scale(actor.get_dist(batch.clone(False)))[0]
+    torch.testing.assert_close(mirror_loss(actor, batch, mirror_op, target_loc=loc), mirror_loss(actor, batch, mirror_op))
+    # a wrong target changes the value: the argument is really used
+    assert not torch.allclose(mirror_loss(actor, batch, mirror_op, target_loc=loc + 1.0), mirror_loss(actor, batch, mirror_op))

@@ -168,12 +168,13 @@ class MirrorOperator:
         return out
 
 
-def mirror_loss(actor, td: TensorDictBase, mirror: MirrorOperator, loc_key="loc") -> torch.Tensor:
+def mirror_loss(actor, td: TensorDictBase, mirror: MirrorOperator, target_loc: torch.Tensor | None = None) -> torch.Tensor:
     """Equivariance loss ``mean_b || mu(M_o o_b) - sg(M_a mu(o_b)) ||^2`` (spec section 8).
 
     ``actor`` is a TorchRL probabilistic actor (its ``get_dist`` gives the Gaussian); the target side
     is detached, the gradient flows through the mirrored forward pass. An exactly equivariant actor
     (``mu(M_o o) = M_a mu(o)``) has zero loss; an invariant one (``mu(M_o o) = mu(o)``) does not.
+    ``target_loc``: the actor's mean ``mu(o)`` on ``td`` if the caller already has it (saves a pass).
 
     Example:
         >>> import torch
@@ -194,7 +195,9 @@ def mirror_loss(actor, td: TensorDictBase, mirror: MirrorOperator, loc_key="loc"
 
     obs_only = td.select(*[g for g in MirrorOperator.groups if g in td.keys()], "ref_mask", strict=False)
     with torch.no_grad():
-        target = mirror.mirror_action(gaussian_loc_scale(actor.get_dist(obs_only.clone(False)))[0])
+        if target_loc is None:
+            target_loc = gaussian_loc_scale(actor.get_dist(obs_only.clone(False)))[0]
+        target = mirror.mirror_action(target_loc.detach())
     mirrored = mirror.mirror_tensordict(obs_only, action_keys=(), amp_keys=())
     loc_m = gaussian_loc_scale(actor.get_dist(mirrored))[0]
     return (loc_m - target).pow(2).sum(-1).mean()

@@ -334,7 +334,7 @@ class MMPPOLoss(ClipPPOLoss):
             td_out.set("loss_imitation", self.teacher_loss_coef * term)
             td_out.set("imitation", l_imit.detach())
         if self.mirror is not None:
-            td_out.set("loss_mirror", self.mirror_loss_coeff * self._mirror_loss(tensordict, rows))
+            td_out.set("loss_mirror", self.mirror_loss_coeff * self._mirror_loss(tensordict, rows, dist))
         return td_out
 
     def _used_rows(self, tensordict: TensorDictBase) -> torch.Tensor | None:
@@ -434,13 +434,16 @@ class MMPPOLoss(ClipPPOLoss):
             return (loc_s - loc_d).pow(2).mean(-1)
         return self.huber(loc_s, loc_d).mean(-1)
 
-    def _mirror_loss(self, tensordict: TensorDictBase, rows: torch.Tensor | None) -> torch.Tensor:
+    def _mirror_loss(self, tensordict: TensorDictBase, rows: torch.Tensor | None, dist) -> torch.Tensor:
         sub = tensordict if rows is None else tensordict[rows]
         if sub.numel() == 0:
             return self.mirror_loss_coeff.new_zeros(())
+        # the target M_a mu(o) comes from the ratio's forward pass: only the mirrored pass is new
+        loc = gaussian_loc_scale(dist)[0]
+        target_loc = loc if rows is None else loc[rows]
         with (
             self.actor_network_params.to_module(self.actor_network, preserve_module_state=False)
             if self.functional
             else contextlib.nullcontext()
         ):
-            return mirror_loss(self.actor_network, sub, self.mirror)
+            return mirror_loss(self.actor_network, sub, self.mirror, target_loc=target_loc)
