@@ -38,9 +38,10 @@ def test_json_has_documented_sections(result):
 
 
 def test_every_variant_ran(result):
-    expected = {"clip_ppo", "clip_ppo_mm_nets", "mmppo_no_imitation", "mmppo_full", "mmppo_full_transformer"}
+    expected = {"clip_ppo", "clip_ppo_mm_nets", "mmppo_no_imitation", "mmppo_full", "mmppo_full_transformer",
+                "mmppo_full_bf16"}
     if HAS_RSL_RL:
-        expected.add("rsl_rl")
+        expected |= {"rsl_rl", "rsl_rl_bf16"}
     if HAS_RSL_RL:
         assert result["unavailable"] == {}
     else:  # only the rsl_rl baselines may be missing (the `bench` extra is not installed)
