@@ -184,3 +184,35 @@ def test_terms_from_a_composite_spec():
                         d_model=8, num_heads=2, num_layers=1)
     assert net.obs_shapes == {"joints": (3, 10), "gravity": (3,)} and net.ref_shapes == {"ref": (7,)}
     assert net(obs.rand(), {"ref": torch.randn(4, 7)}).shape == (4, 2)
+
+
+def test_transformer_critic_runs_under_torchrl_vmapped_gae():
+    """TorchRL's GAE runs the critic under vmap: the all-valid / none-valid shortcuts must not break it."""
+    from tensordict import TensorDict
+    from torchrl.data import Bounded, Composite, Unbounded
+    from torchrl.objectives.value import GAE
+
+    from torchrl_mmppo.modules import make_critic
+
+    torch.manual_seed(0)
+    spec = Composite(
+        observation=Composite(q=Unbounded(shape=(4,))),
+        ref_observation=Composite(r=Unbounded(shape=(6,))),
+        ref_mask=Bounded(low=0, high=1, shape=(), dtype=torch.bool),
+    )
+    critic = make_critic(spec, backbone="transformer", transformer="cpu")
+    n, t = 3, 5
+
+    def obs():
+        return {("observation", "q"): torch.randn(n, t, 4), ("ref_observation", "r"): torch.randn(n, t, 6),
+                "ref_mask": torch.rand(n, t) > 0.5}
+
+    td = TensorDict(obs(), [n, t])
+    nxt = TensorDict(obs(), [n, t])
+    nxt.update({"reward": torch.randn(n, t, 1), "done": torch.zeros(n, t, 1, dtype=torch.bool),
+                "terminated": torch.zeros(n, t, 1, dtype=torch.bool)})
+    td.set("next", nxt)
+    with torch.no_grad():
+        vmapped = GAE(gamma=0.9, lmbda=0.9, value_network=critic, vectorized=True)(td.clone())
+        looped = GAE(gamma=0.9, lmbda=0.9, value_network=critic, vectorized=True, deactivate_vmap=True)(td.clone())
+    torch.testing.assert_close(vmapped["advantage"], looped["advantage"], atol=1e-5, rtol=1e-5)

@@ -137,6 +137,24 @@ class _Tokenizer(nn.Module):
         return self.encoder(x)
 
 
+def _all_or_none(valid: torch.Tensor) -> bool | None:
+    """``True`` if every sample has a reference, ``False`` if none has, ``None`` if mixed or unknown.
+
+    The answer only picks a cheaper but equivalent path. Under ``torch.vmap`` (TorchRL's GAE runs the
+    critic vmapped) or ``torch.compile`` the values cannot be read, so the general masked path runs.
+    """
+    if torch.compiler.is_compiling():
+        return None
+    try:
+        if bool(valid.all()):
+            return True
+        if not bool(valid.any()):
+            return False
+    except RuntimeError:  # data-dependent control flow inside vmap
+        return None
+    return None
+
+
 class MMTransformer(nn.Module):
     """Multi-modal transformer encoder over observation terms and (optional) reference terms.
 
@@ -285,9 +303,10 @@ class MMTransformer(nn.Module):
                         f"got {ref_mask.dtype} {tuple(ref_mask.shape)}"
                     )
                 valid = ref_mask.reshape(n)
-                if bool(valid.all()):
+                shortcut = _all_or_none(valid)
+                if shortcut is True:
                     valid = None
-                elif not bool(valid.any()):
+                elif shortcut is False:
                     ref = None
         elif ref is not None:
             raise ValueError("MMTransformer: a reference was given but the model has no ref_terms")
