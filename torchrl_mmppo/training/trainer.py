@@ -460,7 +460,7 @@ class StageTrainer:
         flat = batch.reshape(-1)
         rb = self.replay_buffer
         rb.empty()
-        rb.extend(flat)
+        rb.extend(flat.exclude("next"))  # the losses read only the current step (GAE already ran)
         imitation_on = flags.get("imitation_applies", False)
         dagger_on = flags.get("dagger_update", False)
         for _ in range(p.num_epochs):
