@@ -11,7 +11,6 @@ point is the wiring. Run:  python tutorials/01_compose_losses.py --frames 2048
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import torch
@@ -25,6 +24,7 @@ from torchrl_mmppo.envs import HumanoidMimicEnv
 from torchrl_mmppo.modules import lora_parameters, make_actor, make_critic, make_dagger_network
 from torchrl_mmppo.objectives import DAggerLoRALoss, MMPPOLoss
 from torchrl_mmppo.schedules import TeacherSchedule
+from _cli import parse_args  # tutorials/_cli.py: the Args dataclass becomes the CLI
 
 
 @dataclasses.dataclass
@@ -40,13 +40,6 @@ class Args:
     lr: float = 3e-4
     teacher_lr: float = 5e-4
     seed: int = 0
-
-
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
-    return Args(**vars(parser.parse_args()))
 
 
 def main(args: Args) -> None:
@@ -106,4 +99,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    main(parse_args(Args, __doc__))

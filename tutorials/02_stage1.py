@@ -14,12 +14,12 @@ Run:  python tutorials/02_stage1.py --iterations 10        (the folder is reused
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import torch
 
 from torchrl_mmppo.training import StageTrainer, evaluate_checkpoint, make_config
+from _cli import parse_args  # tutorials/_cli.py: the Args dataclass becomes the CLI
 
 
 @dataclasses.dataclass
@@ -31,13 +31,6 @@ class Args:
     out: str = "runs/tutorial"
     """run folder; stage 1 goes to <out>/stage1"""
     seed: int = 0
-
-
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
-    return Args(**vars(parser.parse_args()))
 
 
 def main(args: Args) -> None:
@@ -65,4 +58,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    main(parse_args(Args, __doc__))

@@ -15,7 +15,6 @@ Run:  python tutorials/03_stage2_lora_dagger.py --iterations 10
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import torch
 
 from torchrl_mmppo.modules import lora_parameters
 from torchrl_mmppo.training import CheckpointManager, StageTrainer, make_config
+from _cli import parse_args  # tutorials/_cli.py: the Args dataclass becomes the CLI
 
 
 @dataclasses.dataclass
@@ -34,13 +34,6 @@ class Args:
     """a run folder holding stage1/checkpoints (tutorial 02 writes one)"""
     out: str = "runs/tutorial"
     seed: int = 0
-
-
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
-    return Args(**vars(parser.parse_args()))
 
 
 def main(args: Args) -> None:
@@ -77,4 +70,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    main(parse_args(Args, __doc__))

@@ -14,7 +14,6 @@ Run:  python tutorials/04_amp_style_reward.py --iterations 8
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import torch
@@ -26,6 +25,7 @@ from torchrl_mmppo.modules import Discriminator, make_actor, make_critic
 from torchrl_mmppo.objectives import AMPLoss
 from torchrl_mmppo.transforms import StyleRewardTransform
 from torchrl_mmppo.transforms.amp_reward import AMPReplay
+from _cli import parse_args  # tutorials/_cli.py: the Args dataclass becomes the CLI
 
 
 @dataclasses.dataclass
@@ -37,13 +37,6 @@ class Args:
     """discriminator updates per iteration"""
     style_weight: float = 0.5
     seed: int = 0
-
-
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
-    return Args(**vars(parser.parse_args()))
 
 
 def main(args: Args) -> None:
@@ -82,4 +75,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    main(parse_args(Args, __doc__))

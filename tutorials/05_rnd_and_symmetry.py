@@ -16,7 +16,6 @@ Run:  python tutorials/05_rnd_and_symmetry.py
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import torch
@@ -26,6 +25,7 @@ from torchrl_mmppo.envs import HumanoidMimicEnv, mirror_loss
 from torchrl_mmppo.modules import make_actor
 from torchrl_mmppo.training import StageTrainer, make_config
 from torchrl_mmppo.transforms import RNDTransform, SymmetryAugment
+from _cli import parse_args  # tutorials/_cli.py: the Args dataclass becomes the CLI
 
 
 @dataclasses.dataclass
@@ -39,13 +39,6 @@ class Args:
     """stage-1 iterations with RND + symmetry in the trainer (0 skips)"""
     out: str = "runs/tutorial_rnd_symmetry"
     seed: int = 0
-
-
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
-    return Args(**vars(parser.parse_args()))
 
 
 def main(args: Args) -> None:
@@ -106,4 +99,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    main(parse_args(Args, __doc__))
