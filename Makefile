@@ -6,8 +6,10 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-export MUJOCO_GL ?= osmesa
-export PYOPENGL_PLATFORM ?= osmesa
+# Off-screen MuJoCo rendering through OSMesa where it is installed (checked when the recipe runs,
+# after sysdeps); without it MUJOCO_GL stays unset and the rendering tests skip with the reason.
+GL_ENV = if [ -z "$$MUJOCO_GL" ] && ldconfig -p 2>/dev/null | grep -q libOSMesa; then \
+	export MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa; fi;
 
 .PHONY: demo test install sysdeps bench clean
 
@@ -32,10 +34,10 @@ sysdeps:
 	fi
 
 test: install
-	$(PY) -m pytest tests torchrl_mmppo
+	$(GL_ENV) $(PY) -m pytest tests torchrl_mmppo
 
 demo: install
-	$(PY) -m torchrl_mmppo train
+	$(GL_ENV) $(PY) -m torchrl_mmppo train
 
 bench: install
 	$(PY) -m pip install -c constraints.txt -e ".[test,bench]"

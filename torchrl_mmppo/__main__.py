@@ -11,6 +11,10 @@ import json
 import sys
 from pathlib import Path
 
+from torchrl_mmppo._gl import default_headless_gl
+
+default_headless_gl()  # before anything imports mujoco: film strips render off-screen on headless machines
+
 __all__ = ["main", "build_parser"]
 
 

@@ -1,12 +1,10 @@
 """Shared fixtures of the training tests: tiny configs and one smoke run folder reused by several tests."""
 from __future__ import annotations
 
-import os
-
 # before anything imports mujoco: an off-screen GL backend for the film-strip test (the Makefile sets it too)
-if not os.environ.get("DISPLAY"):
-    os.environ.setdefault("MUJOCO_GL", "osmesa")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+from torchrl_mmppo._gl import default_headless_gl  # noqa: E402
+
+default_headless_gl()
 
 import pytest  # noqa: E402
 import torch  # noqa: E402

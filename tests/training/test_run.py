@@ -21,7 +21,7 @@ TINY_CLI = ["--set", "run.progress=false", "--set", "run.num_threads=1", "--set"
 
 
 def _cli(*args, timeout=240, check=True):
-    env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "osmesa"))
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # the child picks its GL backend like the parent
     proc = subprocess.run([sys.executable, "-m", "torchrl_mmppo", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)
     if check:

@@ -13,11 +13,10 @@ On a machine without a display, MuJoCo needs ``MUJOCO_GL=osmesa`` (package ``lib
 from __future__ import annotations
 
 import os
-import sys
 
-if "mujoco" not in sys.modules and not os.environ.get("DISPLAY") and "MUJOCO_GL" not in os.environ:
-    os.environ["MUJOCO_GL"] = "osmesa"
-    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+from torchrl_mmppo._gl import default_headless_gl
+
+default_headless_gl()
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
