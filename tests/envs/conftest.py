@@ -23,3 +23,17 @@ def library():
     from torchrl_mmppo.envs.motions import MotionLibrary
 
     return MotionLibrary()
+
+
+@pytest.fixture(scope="module")
+def dm_walker():
+    """dm_control's own V2020 walker on a floor, with its Physics: the reference the tests compare to."""
+    from dm_control import mjcf
+    from dm_control.locomotion.arenas import floors
+    from dm_control.locomotion.tasks.reference_pose import utils
+    from dm_control.locomotion.walkers import cmu_humanoid
+
+    arena = floors.Floor()
+    w = utils.add_walker(cmu_humanoid.CMUHumanoidPositionControlledV2020, arena)
+    arena.mjcf_model.option.timestep = 0.005
+    return w, mjcf.Physics.from_mjcf_model(arena.mjcf_model)

@@ -17,19 +17,6 @@ NUM_STATES = 100
 
 
 @pytest.fixture(scope="module")
-def dm():
-    from dm_control import mjcf
-    from dm_control.locomotion.arenas import floors
-    from dm_control.locomotion.tasks.reference_pose import utils
-    from dm_control.locomotion.walkers import cmu_humanoid
-
-    arena = floors.Floor()
-    walker = utils.add_walker(cmu_humanoid.CMUHumanoidPositionControlledV2020, arena)
-    arena.mjcf_model.option.timestep = 0.005
-    return walker, mjcf.Physics.from_mjcf_model(arena.mjcf_model)
-
-
-@pytest.fixture(scope="module")
 def perturbed_core():
     """100 humanoids at random reference frames, then pushed off the reference (pose and velocity noise)."""
     core = MimicCore(num_envs=NUM_STATES, seed=0, nthread=1)
@@ -89,12 +76,12 @@ def _dm_rewards():
     return dm_rewards
 
 
-def test_env_reward_equals_dm_control_on_100_states(dm, perturbed_core):
+def test_env_reward_equals_dm_control_on_100_states(dm_walker, perturbed_core):
     ours = perturbed_core.evaluate()
     _, our_terms = rewards.comic_reward(ours["walker"], ours["reference"], ours["tracking_error"], 0.3)
     errors = []
     for i in range(NUM_STATES):
-        out, termination_error = _dm_reward(dm, perturbed_core, i)
+        out, termination_error = _dm_reward(dm_walker, perturbed_core, i)
         errors.append(termination_error)
         np.testing.assert_allclose(ours["tracking_error"][i], termination_error, rtol=0, atol=1e-5)
         np.testing.assert_allclose(ours["reward"][i], out.reward, rtol=0, atol=1e-5)

@@ -5,20 +5,6 @@ import pytest
 from torchrl_mmppo.envs.walker import build_render_model, set_pose
 
 
-@pytest.fixture(scope="module")
-def dm_walker():
-    """dm_control's own V2020 walker on a floor, with its Physics (the reference for the index tables)."""
-    from dm_control import mjcf
-    from dm_control.locomotion.arenas import floors
-    from dm_control.locomotion.tasks.reference_pose import utils
-    from dm_control.locomotion.walkers import cmu_humanoid
-
-    arena = floors.Floor()
-    w = utils.add_walker(cmu_humanoid.CMUHumanoidPositionControlledV2020, arena)
-    arena.mjcf_model.option.timestep = 0.005
-    return w, mjcf.Physics.from_mjcf_model(arena.mjcf_model)
-
-
 def _random_pose(walker, rng):
     lo, hi = walker.joint_range.T
     q = rng.uniform(0, 1, 4)
