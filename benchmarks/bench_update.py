@@ -393,7 +393,13 @@ def build_clip_ppo_mm_nets(cfg: BenchConfig, layout, rollout):
 
 
 def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False) -> dict:
-    """Networks, losses, optimisers, collected rollout and GAE of an MMPPO variant."""
+    """Networks, losses, optimisers, collected rollout, GAE and mini-batch steps of an MMPPO variant.
+
+    ``ppo_step`` is the MMPPOLoss step alone; ``full_step`` (imitation variants) is the trainer's
+    stage-2 mini-batch: MMPPOLoss with ``return_student_loc=True``, DAggerLoRALoss on that student
+    mean (no second student pass), one backward of the summed losses (disjoint parameters), then
+    each optimiser clips and steps its own parameters.
+    """
     from torchrl_mmppo.modules import lora_parameters, make_dagger_network
     from torchrl_mmppo.objectives import DAggerLoRALoss, MMPPOLoss
     from torchrl_mmppo.training.precision import autocast_forward
@@ -409,40 +415,39 @@ def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
         actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
         critic_coeff=cfg.value_coef, loss_critic_type="l2", clip_value=True, normalize_advantage=False,
         teacher_coef_mode=cfg.teacher_coef_mode, teacher_loss_coef=cfg.teacher_loss_coef if imitation else None,
+        return_student_loc=imitation,
     )
     params = [p for p in loss_module.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=cfg.lr)
     parts = {
         "actor": actor, "critic": critic, "dagger": dagger, "loss": loss_module,
         "rollout": _collect(actor, rollout.clone(), extra=dagger), "gae": _gae(cfg, critic),
-        "ppo_step": _ppo_step(loss_module, torch.optim.Adam(params, lr=cfg.lr), params, cfg),
+        "ppo_step": _ppo_step(loss_module, optimizer, params, cfg),
     }
     if imitation:
         dagger_loss = DAggerLoRALoss(dagger, actor, teacher_coef=cfg.teacher_coef)
         dagger_params = list(lora_parameters(dagger))
         dagger_optimizer = torch.optim.AdamW(dagger_params, lr=cfg.teacher_lr)
 
-        def dagger_step(mini_batch):
-            out = dagger_loss(mini_batch)
+        def full_step(mini_batch):
+            out = loss_module(mini_batch)
+            loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+            loss = loss + dagger_loss(mini_batch.set("student_loc", out["student_loc"]))["loss_dagger"]
+            optimizer.zero_grad(set_to_none=True)
             dagger_optimizer.zero_grad(set_to_none=True)
-            out["loss_dagger"].backward()
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             nn.utils.clip_grad_norm_(dagger_params, cfg.max_grad_norm)
+            optimizer.step()
             dagger_optimizer.step()
 
-        parts["dagger_step"] = dagger_step
+        parts["full_step"] = full_step
     return parts
 
 
 def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False):
     parts = _mmppo_parts(cfg, rollout, backbone=backbone, imitation=imitation, bf16=bf16)
-    ppo_step = parts["ppo_step"]
-    if not imitation:
-        return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], ppo_step)
-    dagger_step = parts["dagger_step"]
-
-    def step(mini_batch):
-        ppo_step(mini_batch)
-        dagger_step(mini_batch)
-
+    step = parts["full_step"] if imitation else parts["ppo_step"]
     return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], step)
 
 
@@ -450,17 +455,18 @@ def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
     """Where the time of the full MMPPO update (c) goes: milliseconds per mini-batch of each piece.
 
     Each piece is timed on one fixed mini-batch (best of ``repeats``): the mini-batch gather from
-    the replay buffer, the MMPPOLoss step (forward, backward, clip, Adam), the DAggerLoRALoss step
-    (forward, backward, clip, AdamW) and, inside it, the two forwards it runs (the DAgger network
-    with gradient, the student under ``no_grad``); and GAE once per update. ``share_of_update``
-    projects each piece onto one update (``epochs x mini_batches`` mini-batch pieces plus one GAE).
+    the replay buffer, the MMPPOLoss step alone (forward, backward, clip, Adam), the full stage-2
+    step (the same plus the DAggerLoRALoss term, its share of the joint backward, clip and AdamW),
+    the DAgger network's forward with gradient (a part of the full step), and GAE once per update.
+    ``dagger_share_ms`` = full step - MMPPOLoss step. ``share_of_update`` projects each piece onto
+    one update (``epochs x mini_batches`` mini-batch pieces plus one GAE).
     """
     import time
 
     from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 
     parts = _mmppo_parts(cfg, rollout, backbone="mlp", imitation=True)
-    actor, dagger = parts["actor"], parts["dagger"]
+    dagger = parts["dagger"]
     with torch.no_grad():
         data = parts["gae"](parts["rollout"]).exclude("next").reshape(-1)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.frames), sampler=SamplerWithoutReplacement(),
@@ -468,19 +474,12 @@ def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
     buffer.extend(data)
     mini_batch = buffer.sample()
 
-    def no_grad(fn):
-        def run():
-            with torch.no_grad():
-                fn()
-        return run
-
     pieces = {
         "gather_mini_batch": lambda: buffer.sample(),
         "mmppo_loss_step": lambda: parts["ppo_step"](mini_batch),
-        "dagger_loss_step": lambda: parts["dagger_step"](mini_batch),
+        "full_step": lambda: parts["full_step"](mini_batch.copy()),
         "dagger_network_forward": lambda: dagger.get_dist_params(mini_batch.select(*dagger.in_keys)),
-        "student_forward_no_grad": no_grad(lambda: actor.get_dist_params(mini_batch.select(*actor.in_keys))),
-        "gae": no_grad(lambda: parts["gae"](parts["rollout"])),
+        "gae": lambda: _no_grad_call(parts["gae"], parts["rollout"]),
     }
     ms = {}
     for name, fn in pieces.items():
@@ -491,17 +490,23 @@ def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
             fn()
             best = min(best, time.perf_counter() - start)
         ms[name] = best * 1000.0
+    ms["dagger_share"] = ms["full_step"] - ms["mmppo_loss_step"]
     steps = cfg.epochs * cfg.mini_batches
     per_update = {name: (v if name == "gae" else v * steps) for name, v in ms.items()}
-    total = sum(per_update[k] for k in ("gather_mini_batch", "mmppo_loss_step", "dagger_loss_step", "gae"))
+    total = sum(per_update[k] for k in ("gather_mini_batch", "full_step", "gae"))
     return {
         "ms_per_mini_batch": {k: v for k, v in ms.items() if k != "gae"},
         "gae_ms_per_update": ms["gae"],
         "share_of_update": {k: v / total for k, v in per_update.items()},
         "projected_update_s": total / 1000.0,
         "mini_batch_size": cfg.frames // cfg.mini_batches,
-        "note": "dagger_network_forward and student_forward_no_grad are parts of dagger_loss_step",
+        "note": "mmppo_loss_step, dagger_share and dagger_network_forward are parts of full_step",
     }
+
+
+def _no_grad_call(fn, *args):
+    with torch.no_grad():
+        return fn(*args)
 
 
 def build_mmppo_no_imitation(cfg, layout, rollout):

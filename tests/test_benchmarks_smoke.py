@@ -67,10 +67,11 @@ def test_ratios_are_consistent(result):
 
 def test_breakdown_pieces(result):
     profile = result["breakdown_mmppo_full"]
-    pieces = {"gather_mini_batch", "mmppo_loss_step", "dagger_loss_step", "dagger_network_forward",
-              "student_forward_no_grad"}
-    assert set(profile["ms_per_mini_batch"]) == pieces
-    assert all(v > 0 for v in profile["ms_per_mini_batch"].values())
+    timed = {"gather_mini_batch", "mmppo_loss_step", "full_step", "dagger_network_forward"}
+    ms = profile["ms_per_mini_batch"]
+    assert set(ms) == timed | {"dagger_share"}
+    assert all(ms[k] > 0 for k in timed)
+    assert ms["dagger_share"] == pytest.approx(ms["full_step"] - ms["mmppo_loss_step"])
     shares = profile["share_of_update"]
-    top = ("gather_mini_batch", "mmppo_loss_step", "dagger_loss_step", "gae")
+    top = ("gather_mini_batch", "full_step", "gae")
     assert sum(shares[k] for k in top) == pytest.approx(1.0)

@@ -304,3 +304,61 @@ def test_loss_runs_the_dagger_network_in_train_mode_and_restores_it():
     loss_fn = DAggerLoRALoss(no_dropout, student)
     value = loss_fn(td)["loss_dagger"].item()
     assert value > 0 and value == loss_fn(td)["loss_dagger"].item()
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_student_loc_from_mmppo_loss_replaces_the_student_forward(backbone):
+    """MMPPOLoss(return_student_loc=True) hands over the current student mean: DAggerLoRALoss then
+    gives the same loss and LoRA gradients without running the student, and one backward of the
+    summed losses gives each optimizer exactly the gradients of the separate backwards."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_mmppo.objectives import MMPPOLoss
+
+    student = _trained_student(backbone)
+    critic = nets.make_critic(_spec(), backbone="mlp", hidden_sizes=(16,))
+    dagger = nets.make_dagger_network(student, dropout=0.0)
+    _drift_student(student, backbone)
+    td = _batch()
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        td = critic(dagger(student(td)))
+    td["advantage"] = torch.randn(16, 1)
+    td["value_target"] = torch.randn(16, 1)
+    td["is_mirrored"] = torch.arange(16) % 5 == 0
+    ppo = MMPPOLoss(student, critic, teacher_loss_coef=1.0, return_student_loc=True)
+    dagger_loss = DAggerLoRALoss(dagger, student, teacher_coef=0.5)
+    assert "student_loc" in ppo.out_keys
+
+    def grads(params):
+        return [p.grad.clone() for p in params]
+
+    lora, actor_critic = nets.lora_parameters(dagger), list(ppo.parameters())
+    out = ppo(td)
+    torch.testing.assert_close(out["student_loc"], _means(dagger_loss, td)[1])
+    assert not out["student_loc"].requires_grad
+    separate = dagger_loss(td)
+    separate["loss_dagger"].backward()
+    (out["loss_objective"] + out["loss_critic"] + out["loss_imitation"]).backward()
+    expected_lora, expected_ac = grads(lora), grads(actor_critic)
+    for p in lora + actor_critic:
+        p.grad = None
+
+    calls = []
+    handle = student.module[0].module.register_forward_hook(lambda *a: calls.append(1))
+    out = ppo(td)
+    mb = td.clone().set("student_loc", out["student_loc"])
+    fused = dagger_loss(mb)
+    handle.remove()
+    assert len(calls) == 1  # the ratio's forward only
+    torch.testing.assert_close(fused["loss_dagger"], separate["loss_dagger"])
+    (out["loss_objective"] + out["loss_critic"] + out["loss_imitation"] + fused["loss_dagger"]).backward()
+    for got, want in zip(grads(lora) + grads(actor_critic), expected_lora + expected_ac):
+        torch.testing.assert_close(got, want)
+
+
+def test_student_loc_of_the_wrong_shape_is_named():
+    student = _student("mlp")
+    loss_fn = DAggerLoRALoss(nets.make_dagger_network(student), student)
+    td = _batch().set("student_loc", torch.zeros(16, A + 1))
+    with pytest.raises(ValueError, match="'student_loc' has shape"):
+        loss_fn(td)

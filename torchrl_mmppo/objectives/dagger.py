@@ -79,7 +79,12 @@ class DAggerLoRALoss(LossModule):
     ``loss.parameters()`` are the DAgger network's and ``loss.to(device)`` does not move the student.
 
     Keys (``set_keys``): ``dagger_loc`` (``("dagger", "loc")``, written by the DAgger network),
-    ``loc`` (``"loc"``, written by the student), ``is_mirrored`` (``"is_mirrored"``, optional).
+    ``loc`` (``"loc"``, written by the student), ``is_mirrored`` (``"is_mirrored"``, optional) and
+    ``student_loc`` (``"student_loc"``, optional): when the input holds it, it is taken as ``mu_S``
+    and the student is not run. :class:`~torchrl_mmppo.objectives.MMPPOLoss` with
+    ``return_student_loc=True`` outputs exactly this from the forward pass it runs anyway, so a loop
+    that puts it into the mini-batch saves one student forward per mini-batch; the two losses then
+    touch disjoint parameters and one ``backward()`` of their sum serves both optimizers.
     Returns ``loss_dagger`` and detached diagnostics ``dagger_student_distance`` (mean over rows of
     ``||mu_D - mu_S||_2``) and ``teacher_coef``.
 
@@ -117,11 +122,14 @@ class DAggerLoRALoss(LossModule):
             dagger_loc: the DAgger network's mean. Defaults to ``("dagger", "loc")``.
             loc: the student's mean. Defaults to ``"loc"``.
             is_mirrored: bool ``[*B]``, True on mirrored rows (left out). Defaults to ``"is_mirrored"``.
+            student_loc: the student's current mean if already computed (e.g. by MMPPOLoss with
+                ``return_student_loc=True``); absent, the student runs. Defaults to ``"student_loc"``.
         """
 
         dagger_loc: NestedKey = ("dagger", "loc")
         loc: NestedKey = "loc"
         is_mirrored: NestedKey = "is_mirrored"
+        student_loc: NestedKey = "student_loc"
 
     default_keys = _AcceptedKeys
     _schedulable_buffers = frozenset({"teacher_coef"})
@@ -182,12 +190,17 @@ class DAggerLoRALoss(LossModule):
         keys = self.tensor_keys
         with _train_mode(self.dagger_network):
             mu_d = _read(_dist_params(self.dagger_network, tensordict), keys.dagger_loc, self.dagger_network)
-        with torch.no_grad():
-            mu_s = _read(_dist_params(self.actor_network, tensordict), keys.loc, self.actor_network)
+        mu_s, source = tensordict.get(keys.student_loc, default=None), keys.student_loc
+        if mu_s is not None:
+            mu_s = mu_s.detach()
+        else:
+            source = keys.loc
+            with torch.no_grad():
+                mu_s = _read(_dist_params(self.actor_network, tensordict), keys.loc, self.actor_network)
         if mu_d.shape != mu_s.shape:
             raise ValueError(
                 f"DAggerLoRALoss: {self.tensor_keys.dagger_loc!r} has shape {tuple(mu_d.shape)} but "
-                f"{self.tensor_keys.loc!r} has shape {tuple(mu_s.shape)}"
+                f"{source!r} has shape {tuple(mu_s.shape)}"
             )
         rho = self.teacher_coef.to(mu_d.dtype)
         target = (rho * mu_d + (1 - rho) * mu_s).detach()

@@ -133,6 +133,10 @@ class MMPPOLoss(ClipPPOLoss):
         teacher_loss_coef: ``lambda_I`` (``>= 0``); ``None`` disables the imitation term.
         huber_delta: ``delta`` of the ``"huber"`` mode. Default ``1.0``.
         mirror_loss_coeff, mirror: the mirror term; both or neither.
+        return_student_loc: also output ``student_loc``, the current student mean ``mu_S`` of every
+            row ``[*B, A]``, detached, from the ratio's forward pass. Put it in the mini-batch
+            (``mb.set("student_loc", out["student_loc"])``) before calling
+            :class:`~torchrl_mmppo.objectives.DAggerLoRALoss`, which then skips its own student forward.
         **kwargs: any other ClipPPOLoss option (``reduction``, ``functional``, ``separate_losses``...).
 
     Accepted keys (``set_keys``): ClipPPOLoss's, plus ``dagger_action=("dagger", "action")``,
@@ -207,6 +211,7 @@ class MMPPOLoss(ClipPPOLoss):
         huber_delta: float = 1.0,
         mirror_loss_coeff: float | None = None,
         mirror: MirrorOperator | None = None,
+        return_student_loc: bool = False,
         **kwargs,
     ):
         if teacher_coef_mode not in TEACHER_COEF_MODES:
@@ -251,6 +256,7 @@ class MMPPOLoss(ClipPPOLoss):
             dtype=torch.float32,
         )
         self.mirror = mirror
+        self.return_student_loc = bool(return_student_loc)
         self._student_dist = None
         self._in_keys = None
         self._out_keys = None
@@ -294,6 +300,8 @@ class MMPPOLoss(ClipPPOLoss):
                 keys.extend(["loss_imitation", "imitation"])
             if self.mirror is not None:
                 keys.append("loss_mirror")
+            if self.return_student_loc:
+                keys.append("student_loc")
             self._out_keys = keys
         return self._out_keys
 
@@ -335,6 +343,8 @@ class MMPPOLoss(ClipPPOLoss):
             td_out.set("imitation", l_imit.detach())
         if self.mirror is not None:
             td_out.set("loss_mirror", self.mirror_loss_coeff * self._mirror_loss(tensordict, rows, dist))
+        if self.return_student_loc:
+            td_out.set("student_loc", gaussian_loc_scale(dist)[0].detach())
         return td_out
 
     def _used_rows(self, tensordict: TensorDictBase) -> torch.Tensor | None:

@@ -309,6 +309,7 @@ class StageTrainer:
             normalize_advantage=False,
             teacher_coef_mode=t.teacher_coef_mode,
             teacher_loss_coef=t.teacher_loss_coef if t.enabled else None,
+            return_student_loc=self.dagger_loss is not None,  # read by the DAgger step
             **mirror_kwargs,
         )
         self.gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=self.critic, vectorized=True)
@@ -443,12 +444,22 @@ class StageTrainer:
         return m
 
     def _step(self, optim, params, loss: torch.Tensor, max_norm: float) -> float:
-        optim.zero_grad(set_to_none=True)
+        return self._joint_step(loss, [(optim, params, max_norm)])[0]
+
+    def _joint_step(self, loss: torch.Tensor, groups: list[tuple]) -> list[float]:
+        """One backward of ``loss``, then per ``(optimizer, params, max_norm)`` group its own
+        all-reduce, grad clipping and step. The groups' parameters must be disjoint and each term
+        of ``loss`` must depend on one group only, so every optimizer sees exactly the gradient
+        of its own loss (one autograd pass instead of one per loss)."""
+        for optim, _, _ in groups:
+            optim.zero_grad(set_to_none=True)
         loss.backward()
-        self.ctx.all_reduce_grads(params)
-        norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
-        optim.step()
-        return float(norm)
+        norms = []
+        for optim, params, max_norm in groups:
+            self.ctx.all_reduce_grads(params)
+            norms.append(float(torch.nn.utils.clip_grad_norm_(params, max_norm)))
+            optim.step()
+        return norms
 
     def _update(self, batch: TensorDictBase, k: int, flags: dict) -> dict[str, float]:
         p = self.scfg.ppo
@@ -486,12 +497,16 @@ class StageTrainer:
                     kl = self.ctx.mean(float(out["kl_gaussian"]))
                     add("train/kl", kl)
                     self.lr_schedule.step_minibatch(kl)
-                add("grad_norm/actor_critic", self._step(self.optim, self.params, total, p.max_grad_norm))
+                groups = [(self.optim, self.params, p.max_grad_norm)]
                 if dagger_on:
-                    d = self.dagger_loss(mb)
-                    self._step(self.dagger_optim, self.lora_params, d["loss_dagger"], self.scfg.teacher.max_grad_norm)
+                    # the student mean of the PPO forward above: no second student pass; the
+                    # DAgger loss touches only LoRA parameters, so one backward serves both
+                    d = self.dagger_loss(mb.set("student_loc", out["student_loc"]))
+                    total = total + d["loss_dagger"]
+                    groups.append((self.dagger_optim, self.lora_params, self.scfg.teacher.max_grad_norm))
                     add("loss/dagger", d["loss_dagger"].detach())
                     add("train/dagger_student_distance", d["dagger_student_distance"])
+                add("grad_norm/actor_critic", self._joint_step(total, groups)[0])
         if self.amp_loss is not None:
             a = self.scfg.amp
             if k % a.update_interval == 0 or k < a.pretrain_steps:
