@@ -131,8 +131,7 @@ class TermMLP(_TermInputs):
         self._obs_ndim = [len(s) for s in self.obs_shapes.values()]
         self._ref_ndim = [len(s) for s in self.ref_shapes.values()]
         in_features = sum(math.prod(s) for s in self.obs_shapes.values())
-        self._ref_features = sum(math.prod(s) for s in self.ref_shapes.values())
-        in_features += self._ref_features + int(has_mask)
+        in_features += sum(math.prod(s) for s in self.ref_shapes.values()) + int(has_mask)
         self.mlp = MLP(
             in_features=in_features,
             out_features=out_features,
@@ -143,18 +142,13 @@ class TermMLP(_TermInputs):
     def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
         obs, ref, mask = self.split(tensors)
         parts = [x.flatten(x.ndim - nd) if nd > 1 else x for x, nd in zip(obs, self._obs_ndim)]
-        parts += [x.flatten(x.ndim - nd) if nd > 1 else x for x, nd in zip(ref, self._ref_ndim)]
-        if mask is None:
-            return self.mlp(torch.cat(parts, dim=-1))
-        x = torch.cat(parts + [mask.unsqueeze(-1).to(parts[0].dtype)], dim=-1)
-        # Zero the reference features of the rows without reference by indexing just those rows:
-        # an elementwise where / multiply over the whole block costs more than the first layer's
-        # activation, and a multiply would keep the NaN such rows may hold.
-        rows = (~mask).nonzero(as_tuple=True)
-        if rows[0].numel():
-            start = x.shape[-1] - 1 - self._ref_features
-            x[rows + (slice(start, start + self._ref_features),)] = 0.0
-        return self.mlp(x)
+        ref = [x.flatten(x.ndim - nd) if nd > 1 else x for x, nd in zip(ref, self._ref_ndim)]
+        if mask is not None:
+            keep = mask.unsqueeze(-1)
+            parts += [torch.where(keep, x, 0.0) for x in ref] + [keep.to(parts[0].dtype)]
+        else:
+            parts += ref
+        return self.mlp(torch.cat(parts, dim=-1))
 
 
 class TermTransformer(_TermInputs):
