@@ -13,6 +13,7 @@ import torch  # noqa: E402
 TINY = [
     "run.progress=false",
     "run.num_threads=1",
+    "run.update_threads=1",
     "iterations=2",
     "env.num_envs=4",
     "ppo.steps_per_env=8",

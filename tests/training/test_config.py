@@ -89,6 +89,10 @@ def test_validate_catches_direct_edits():
     cfg.stage1.env.num_envs = 0
     with pytest.raises(ConfigError, match="stage1.env.num_envs=0: must be >= 1"):
         cfg.validate()
+    cfg = TrainConfig()
+    cfg.run.update_threads = 0
+    with pytest.raises(ConfigError, match="run.update_threads=0: must be >= 1 or None"):
+        cfg.validate()
     cfg = make_config("smoke")
     with pytest.raises(ConfigError, match="must be <= frames per batch"):
         apply_overrides(cfg, ["env.num_envs=1", "ppo.steps_per_env=1", "ppo.num_minibatches=4"])

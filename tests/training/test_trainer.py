@@ -86,6 +86,41 @@ def test_stage2_starts_from_stage1_and_keeps_its_normaliser(stage1_run, tmp_path
         trainer.close()
 
 
+def _recording(trainer, name, seen):
+    inner = getattr(trainer, name)
+
+    def wrapped(*args, **kwargs):
+        seen.append((name, torch.get_num_threads()))
+        return inner(*args, **kwargs)
+
+    setattr(trainer, name, wrapped)
+
+
+def test_learner_phase_uses_update_threads_and_collection_num_threads(tmp_path):
+    trainer = StageTrainer(tiny_config("run.update_threads=2"), 1, tmp_path / "stage1")
+    seen = []
+    _recording(trainer, "_collect", seen)
+    _recording(trainer, "_update", seen)
+    try:
+        trainer.train(stop_after=2)
+    finally:
+        trainer.close()
+    assert seen == [("_collect", 1), ("_update", 2)] * 2
+    assert torch.get_num_threads() == 1
+
+
+def test_update_threads_default_shares_the_cores_among_ranks(monkeypatch):
+    from torchrl_mmppo.training import threads
+
+    monkeypatch.setattr(threads, "usable_cores", lambda: 16)
+    assert threads.learner_threads(None) == 16
+    assert threads.learner_threads(None, world_size=3) == 5
+    assert threads.learner_threads(None, world_size=32) == 1
+    assert threads.learner_threads(2, world_size=4) == 2
+    with pytest.raises(ValueError, match="update_threads must be >= 1"):
+        threads.learner_threads(0)
+
+
 def test_stage2_without_init_from_is_a_clear_error(tmp_path):
     with pytest.raises(RunError, match="pass --init-from RUN"):
         StageTrainer(tiny_config(), 2, tmp_path / "stage2")

@@ -347,6 +347,11 @@ class RunConfig:
     """torch intra-op threads (``None``: torch's default). 1 by default: the env's physics runs its
     own thread pool (``env.nthread``), and on a small machine two pools oversubscribe the cores
     (measured on 2 cores: ~1.5 s per quick-start iteration with 1 thread, >10 s with torch's 2)."""
+    update_threads: Optional[int] = None
+    """torch intra-op threads for the learner phase of each iteration (GAE, losses, optimisers), set
+    after collection and reset to ``num_threads`` before the next one: the physics pool is idle
+    then, so the update can use every core. ``None``: the cores this process may run on divided by
+    the number of ranks. On a machine shared with other busy processes set it to ``num_threads``."""
     checkpoint_interval: int = 10
     """Iterations between checkpoints (the last iteration is always saved). Also an episode boundary:
     the collector restarts its episodes after every checkpoint, so a resumed run continues exactly."""
@@ -367,6 +372,8 @@ class RunConfig:
         _check(self.precision in ("fp32", "bf16"), f"{path}.precision", self.precision, "must be one of ['fp32', 'bf16']")
         _check(self.device in ("cpu", "cuda", "auto"), f"{path}.device", self.device, "must be one of ['cpu', 'cuda', 'auto']")
         _check(self.num_threads is None or self.num_threads >= 1, f"{path}.num_threads", self.num_threads, "must be >= 1 or None")
+        _check(self.update_threads is None or self.update_threads >= 1, f"{path}.update_threads", self.update_threads,
+               "must be >= 1 or None")
         _check(self.checkpoint_interval >= 1, f"{path}.checkpoint_interval", self.checkpoint_interval, "must be >= 1")
         _check(self.keep_checkpoints >= 1, f"{path}.keep_checkpoints", self.keep_checkpoints, "must be >= 1")
         _check(self.eval_episodes >= 0, f"{path}.eval_episodes", self.eval_episodes, "must be >= 0")

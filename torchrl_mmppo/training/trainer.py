@@ -60,6 +60,7 @@ from torchrl_mmppo.training.config import TrainConfig, config_to_dict
 from torchrl_mmppo.training.distributed import DistContext
 from torchrl_mmppo.training.precision import autocast_forward
 from torchrl_mmppo.training.report import MetricsLogger
+from torchrl_mmppo.training.threads import learner_threads, torch_threads
 
 __all__ = ["StageTrainer", "RunError", "seed_everything", "find_stage_checkpoint"]
 
@@ -134,6 +135,7 @@ class StageTrainer:
         run = cfg.run
         if run.num_threads is not None:
             torch.set_num_threads(run.num_threads)
+        self.update_threads = learner_threads(run.update_threads, self.ctx.world_size)
         self.seed = run.seed + 1000 * self.ctx.rank + 100 * stage
         seed_everything(self.seed)
         self.checkpoints = CheckpointManager(self.directory / "checkpoints", keep=run.keep_checkpoints)
@@ -526,15 +528,8 @@ class StageTrainer:
             add("loss/rnd", loss.detach())
         return {name: _mean(v) for name, v in logs.items()}
 
-    def _iteration(self, k: int) -> dict[str, float]:
-        t0 = time.perf_counter()
-        flags = {}
-        if self.teacher_schedule is not None:
-            flags = self.teacher_schedule.apply(k, self.loss, self.dagger_loss)
-        if k % self.cfg.run.checkpoint_interval == 0:
-            self._restart_episodes(k)
-        batch = self._collect()
-        t_collect = time.perf_counter() - t0
+    def _learn(self, batch: TensorDictBase, k: int, flags: dict) -> dict[str, float]:
+        """The learner phase of an iteration: batch metrics, reward transforms, GAE, the update."""
         metrics = self._episode_metrics(batch)
         with torch.no_grad():
             if self.rnd is not None:
@@ -552,6 +547,19 @@ class StageTrainer:
                 adv = batch.get("advantage")
                 batch.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
         metrics.update(self._update(batch, k, flags))
+        return metrics
+
+    def _iteration(self, k: int) -> dict[str, float]:
+        t0 = time.perf_counter()
+        flags = {}
+        if self.teacher_schedule is not None:
+            flags = self.teacher_schedule.apply(k, self.loss, self.dagger_loss)
+        if k % self.cfg.run.checkpoint_interval == 0:
+            self._restart_episodes(k)
+        batch = self._collect()
+        t_collect = time.perf_counter() - t0
+        with torch_threads(self.update_threads):
+            metrics = self._learn(batch, k, flags)
         lr_used = self.optim.param_groups[0]["lr"]
         self.lr_schedule.step_iteration()
         self.collector.update_policy_weights_()
