@@ -7,8 +7,8 @@ budget of iterations per stage, and splits each iteration's wall time with the t
 
 * ``collect``: ``perf/collect_s`` of the trainer's metrics (the TorchRL ``Collector`` stepping the
   batched env with the policy, plus in stage 2 the DAgger network, and the normaliser sync);
-* ``update``: the trainer's mini-batch loop (``StageTrainer._update``, timed around each call): PPO /
-  MMPPO loss, DAgger LoRA step, optimisers;
+* ``update``: ``perf/update_s``, the trainer's mini-batch loop: PPO / MMPPO loss, DAgger LoRA
+  term, optimisers (run with ``run.update_threads`` torch threads, by default every core);
 * ``learner_other``: the rest of the iteration (``perf/iteration_s`` minus the two above): GAE,
   advantage normalisation, episode metrics, schedules, policy weight sync;
 * ``other``: wall time outside the iterations (metrics logging, checkpoints).
@@ -36,32 +36,14 @@ LEARNER_TARGET = 0.30
 PHASES = ("collect", "update", "learner_other", "other")
 
 
-class _UpdateTimer:
-    """Wraps a trainer's ``_update`` and records the wall time of every call."""
-
-    def __init__(self, trainer):
-        self.inner = trainer._update
-        self.seconds: list[float] = []
-        trainer._update = self
-
-    def __call__(self, *args, **kwargs):
-        start = time.perf_counter()
-        try:
-            return self.inner(*args, **kwargs)
-        finally:
-            self.seconds.append(time.perf_counter() - start)
-
-
-def _stage_split(rows: list[dict], update_s: list[float], wall_s: float, skip: int) -> dict:
-    if len(rows) != len(update_s):
-        raise RuntimeError(f"{len(rows)} metric rows but {len(update_s)} timed updates")
+def _stage_split(rows: list[dict], wall_s: float, skip: int) -> dict:
     if len(rows) <= skip:
         raise ValueError(f"need more than --skip={skip} iterations, got {len(rows)}")
     iter_all = sum(r["perf/iteration_s"] for r in rows)
-    kept = list(zip(rows, update_s))[skip:]
-    collect = sum(r["perf/collect_s"] for r, _ in kept)
-    update = sum(u for _, u in kept)
-    iteration = sum(r["perf/iteration_s"] for r, _ in kept)
+    kept = rows[skip:]
+    collect = sum(r["perf/collect_s"] for r in kept)
+    update = sum(r["perf/update_s"] for r in kept)
+    iteration = sum(r["perf/iteration_s"] for r in kept)
     # wall time outside the iterations, pro rata to the kept iterations
     other = max(0.0, wall_s - iter_all) * len(kept) / len(rows)
     seconds = {"collect": collect, "update": update, "learner_other": iteration - collect - update, "other": other}
@@ -96,7 +78,6 @@ def run(preset: str, iterations: int, overrides: list[str], skip: int, out: Path
         build_start = time.perf_counter()
         trainer = StageTrainer(cfg, stage, directory, init_from=init_from)
         build_s = time.perf_counter() - build_start
-        timer = _UpdateTimer(trainer)
         start = time.perf_counter()
         try:
             trainer.train()
@@ -104,7 +85,7 @@ def run(preset: str, iterations: int, overrides: list[str], skip: int, out: Path
             trainer.close()
         wall = time.perf_counter() - start
         rows = read_metrics(directory / "metrics.csv")
-        split = _stage_split(rows, timer.seconds, wall, skip)
+        split = _stage_split(rows, wall, skip)
         split["build_s"] = build_s
         split["frames_per_iteration"] = cfg.stage(stage).env.num_envs * cfg.stage(stage).ppo.steps_per_env
         stages[f"stage{stage}"] = split
@@ -119,7 +100,7 @@ def run(preset: str, iterations: int, overrides: list[str], skip: int, out: Path
         "config": {
             "preset": preset, "iterations_per_stage": iterations, "overrides": overrides,
             "backbone": cfg.network.backbone, "precision": cfg.run.precision,
-            "num_threads": cfg.run.num_threads, "env_nthread": s1.env.nthread, "num_envs": s1.env.num_envs,
+            "num_threads": cfg.run.num_threads, "update_threads": trainer.update_threads, "env_nthread": s1.env.nthread, "num_envs": s1.env.num_envs,
             "steps_per_env": s1.ppo.steps_per_env, "epochs": s1.ppo.num_epochs,
             "minibatches": s1.ppo.num_minibatches, "schedule": s1.ppo.schedule,
             "stage2_teacher_apply_interval": s2.teacher.teacher_apply_interval,

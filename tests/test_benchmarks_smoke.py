@@ -75,3 +75,22 @@ def test_breakdown_pieces(result):
     shares = profile["share_of_update"]
     top = ("gather_mini_batch", "full_step", "gae")
     assert sum(shares[k] for k in top) == pytest.approx(1.0)
+
+
+def test_bench_train_quick_splits_the_wall_time(tmp_path):
+    """bench_train.py --quick: both stages ran, the four phases add up to the timed wall time and
+    the learner fraction is update + learner_other, all from the trainer's own perf/ metrics."""
+    out = tmp_path / "bench_train.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_train.py"), "--quick", "--json", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    data = json.loads(out.read_text())
+    assert set(data["stages"]) == {"stage1", "stage2"}
+    for stage in data["stages"].values():
+        seconds, fractions = stage["seconds"], stage["fractions"]
+        assert set(seconds) == {"collect", "update", "learner_other", "other"}
+        assert seconds["collect"] > 0 and seconds["update"] > 0 and seconds["learner_other"] >= 0
+        assert sum(fractions.values()) == pytest.approx(1.0)
+        assert stage["learner_fraction"] == pytest.approx(fractions["update"] + fractions["learner_other"])
+    assert data["target"]["learner_fraction_max"] == 0.3
+    assert data["config"]["update_threads"] >= 1

@@ -546,7 +546,9 @@ class StageTrainer:
             if self.scfg.ppo.normalize_advantage:
                 adv = batch.get("advantage")
                 batch.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
+        start = time.perf_counter()
         metrics.update(self._update(batch, k, flags))
+        metrics["perf/update_s"] = time.perf_counter() - start
         return metrics
 
     def _iteration(self, k: int) -> dict[str, float]:
