@@ -32,3 +32,26 @@ def test_wrapping_is_idempotent_and_skips_parameterless():
     forward = module.module.forward
     assert isinstance(forward, functools.partial) and not isinstance(forward.args[0], functools.partial)
     assert autocast_forward([TensorDictModule(torch.nn.Identity(), ["x"], ["y"])], "cpu") == 0
+
+
+def test_actor_and_dagger_networks_run_in_bf16():
+    """make_actor / make_dagger_network return ProbabilisticActors (TensorDictSequentials): the
+    network inside must be wrapped, not the ModuleList of the sequence (which is never called)."""
+    from torchrl.data import Bounded, Composite, Unbounded
+
+    from torchrl_mmppo.modules import make_actor, make_critic, make_dagger_network
+
+    spec = Composite(observation=Composite(q=Unbounded(shape=(4, 6)), shape=(4,)), shape=(4,))
+    actor = make_actor(spec, Bounded(-1, 1, shape=(4, 3)), hidden_sizes=(8,))
+    dagger = make_dagger_network(actor, r=2)
+    critic = make_critic(spec, hidden_sizes=(8,))
+    assert autocast_forward([actor, dagger, critic], "cpu") == 3
+    seen = []
+    for net in (actor, dagger, critic):
+        first = next(m for m in net.modules() if isinstance(m, torch.nn.Linear))
+        first.register_forward_hook(lambda mod, args, out: seen.append(out.dtype))
+    td = spec.rand()
+    with torch.no_grad():
+        out = critic(dagger(actor(td)))
+    assert seen == [torch.bfloat16] * 3
+    assert out["loc"].dtype == out["dagger", "loc"].dtype == out["state_value"].dtype == torch.float32

@@ -10,7 +10,7 @@ bf16 needs no GradScaler; fp16 is not offered.
 Example:
     >>> import torch
     >>> from tensordict import TensorDict
-    >>> from tensordict.nn import TensorDictModule
+    >>> from tensordict.nn import TensorDictModule, TensorDictSequential
     >>> m = TensorDictModule(torch.nn.Linear(3, 2), ["x"], ["y"])
     >>> autocast_forward([m], "cpu")
     1
@@ -23,7 +23,7 @@ import functools
 from collections.abc import Iterable
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torch.utils._pytree import tree_map
 
@@ -52,14 +52,18 @@ def _wrap(module: nn.Module, device_type: str, dtype: torch.dtype) -> None:
 def autocast_forward(modules: Iterable[nn.Module], device_type: str, dtype: torch.dtype = torch.bfloat16) -> int:
     """Run the networks inside ``modules`` under autocast; returns how many networks were wrapped.
 
-    Each outermost ``TensorDictModule`` found in each module's tree has its inner ``nn.Module``
+    Each outermost ``TensorDictModule`` found in each module's tree (looking through
+    ``TensorDictSequential`` and ``ProbabilisticActor`` into their steps) has its inner ``nn.Module``
     wrapped (an ``nn.Module`` given directly, outside any ``TensorDictModule``, is wrapped itself).
     """
     count = 0
 
     def visit(module: nn.Module) -> None:
         nonlocal count
-        if isinstance(module, TensorDictModule) and isinstance(module.module, nn.Module):
+        # a TensorDictSequential (ProbabilisticActor included) is a TensorDictModule whose .module
+        # is the ModuleList of its steps, never called itself: look inside it instead
+        if (isinstance(module, TensorDictModule) and not isinstance(module, TensorDictSequential)
+                and isinstance(module.module, nn.Module)):
             if any(True for _ in module.module.parameters()):
                 _wrap(module.module, device_type, dtype)
                 count += 1
