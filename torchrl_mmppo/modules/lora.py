@@ -93,7 +93,10 @@ class LoRALinear(nn.Module):
         out = self.base(x)
         if self.merged:
             return out
-        return out + (self.lora_dropout(x) @ self.lora_A.t() @ self.lora_B.t()) * self.scaling
+        # scale the rank-r activation (not the output) and fuse the add into the second matmul:
+        # two fewer elementwise passes over the layer's output, forward and backward
+        h = (self.lora_dropout(x) @ self.lora_A.t()) * self.scaling
+        return torch.addmm(out.reshape(-1, out.shape[-1]), h.reshape(-1, self.r), self.lora_B.t()).view(out.shape)
 
     @torch.no_grad()
     def merge(self) -> None:
