@@ -2,8 +2,10 @@
 
 The whole DAgger-MMPPO update, visible in one file (no trainer): a batched humanoid env, a TorchRL
 Collector whose policy is the student followed by the DAgger network, GAE, a replay buffer of
-mini-batches, then per mini-batch ONE backward through PPO + imitation (one optimizer) and a
-separate LoRA update of the DAgger network (its own AdamW). The teacher schedule writes rho and
+mini-batches, then per mini-batch PPO + imitation for the student (one optimizer) and the LoRA
+update of the DAgger network (its own AdamW). The DAgger loss takes the student's mean from the PPO
+forward (``return_student_loc=True``) and depends on LoRA parameters only, so one backward of the
+sum gives each optimizer exactly its own loss's gradient. The teacher schedule writes rho and
 lambda_I into the two losses every iteration.
 
 Here the "stage-1 policy" is just a freshly initialised actor (tutorial 02 trains a real one); the
@@ -59,12 +61,13 @@ def main(args: Args) -> None:
     collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=args.frames,
                           auto_register_policy_transforms=False)
 
-    loss = MMPPOLoss(actor, critic, teacher_coef_mode="kl", teacher_loss_coef=1.0)
+    loss = MMPPOLoss(actor, critic, teacher_coef_mode="kl", teacher_loss_coef=1.0, return_student_loc=True)
     dagger_loss = DAggerLoRALoss(dagger, actor, teacher_coef=0.9)
     schedule = TeacherSchedule(0.9, 1.0, teacher_coef_range=(0.1, 0.9), teacher_coef_decay=0.9,
                                teacher_coef_decay_interval=1, teacher_apply_interval=2)
     gae = GAE(gamma=0.95, lmbda=0.95, value_network=critic, vectorized=True)
-    optim = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=args.lr)
+    actor_critic = list(actor.parameters()) + list(critic.parameters())
+    optim = torch.optim.Adam(actor_critic, lr=args.lr)
     dagger_optim = torch.optim.AdamW(lora_parameters(dagger), lr=args.teacher_lr)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(frames_per_batch),
                                     sampler=SamplerWithoutReplacement(drop_last=True),
@@ -81,14 +84,17 @@ def main(args: Args) -> None:
                 mb = buffer.sample()
                 out = loss(mb)
                 total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"] + out["loss_imitation"]
+                if flags["dagger_update"]:
+                    # the DAgger network's mean follows the student's (LoRA only), whose mean
+                    # comes from the PPO forward above: no second student pass
+                    d = dagger_loss(mb.set("student_loc", out["student_loc"]))
+                    total = total + d["loss_dagger"]
                 optim.zero_grad()
-                total.backward()  # ONE backward: PPO and imitation share the student's gradient
-                torch.nn.utils.clip_grad_norm_(list(actor.parameters()) + list(critic.parameters()), 1.0)
+                dagger_optim.zero_grad()
+                total.backward()  # ONE backward; the two losses touch disjoint parameters
+                torch.nn.utils.clip_grad_norm_(actor_critic, 1.0)
                 optim.step()
                 if flags["dagger_update"]:
-                    d = dagger_loss(mb)  # the DAgger network's mean follows the student's (LoRA only)
-                    dagger_optim.zero_grad()
-                    d["loss_dagger"].backward()
                     dagger_optim.step()
         collector.update_policy_weights_()
         print(f"iter {k}: reward {batch['next', 'reward'].mean():.3f}  tracking error "
