@@ -161,3 +161,16 @@ def test_merged_state_travels_with_the_checkpoint():
     fresh.load_state_dict(net.state_dict())
     assert all(m.merged for m in fresh.modules() if isinstance(m, LoRALinear))
     torch.testing.assert_close(fresh(obs, ref, mask), adapted, rtol=0, atol=1e-6)
+
+
+def test_loading_an_unmerged_checkpoint_into_a_merged_layer_clears_the_flag():
+    net = _transformer()
+    obs, ref, mask = _inputs()
+    inject_lora(net, r=4, dropout=0.0)
+    _randomise_lora(net)
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    adapted = net(obs, ref, mask).detach()
+    merge_lora(net)
+    net.load_state_dict(state)
+    assert not any(m.merged for m in net.modules() if isinstance(m, LoRALinear))
+    torch.testing.assert_close(net(obs, ref, mask), adapted, rtol=0, atol=1e-6)

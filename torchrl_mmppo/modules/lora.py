@@ -72,10 +72,16 @@ class LoRALinear(nn.Module):
         self.lora_dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
         # a buffer, so a checkpoint of a merged layer loads back as merged (weights and flag agree)
         self.register_buffer("merge_state", torch.zeros((), dtype=torch.bool, device=base.weight.device))
+        # a host-side copy of the flag: reading the buffer in forward would sync a GPU every call
+        self._merged = False
 
     @property
     def merged(self) -> bool:
-        return bool(self.merge_state)
+        return self._merged
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self._merged = bool(self.merge_state)
 
     @property
     def in_features(self) -> int:
@@ -104,6 +110,7 @@ class LoRALinear(nn.Module):
         if not self.merged:
             self.base.weight.add_(self.delta_weight())
             self.merge_state.fill_(True)
+            self._merged = True
 
     @torch.no_grad()
     def unmerge(self) -> None:
@@ -111,6 +118,7 @@ class LoRALinear(nn.Module):
         if self.merged:
             self.base.weight.sub_(self.delta_weight())
             self.merge_state.fill_(False)
+            self._merged = False
 
     def extra_repr(self) -> str:
         return f"r={self.r}, alpha={self.alpha}, merged={self.merged}"
