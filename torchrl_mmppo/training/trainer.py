@@ -96,7 +96,8 @@ def find_stage_checkpoint(path: str | Path, stage: int = 1, what: str = "--init-
     )
 
 
-def _mean(values: list[float]) -> float:
+def _mean(values: list) -> float:
+    """Mean of floats and/or 0-d tensors, as a float."""
     return float(sum(values) / len(values)) if values else float("nan")
 
 
@@ -445,10 +446,10 @@ class StageTrainer:
             m["train/episodes"] = float(done.sum())
         return m
 
-    def _step(self, optim, params, loss: torch.Tensor, max_norm: float) -> float:
+    def _step(self, optim, params, loss: torch.Tensor, max_norm: float) -> torch.Tensor:
         return self._joint_step(loss, [(optim, params, max_norm)])[0]
 
-    def _joint_step(self, loss: torch.Tensor, groups: list[tuple]) -> list[float]:
+    def _joint_step(self, loss: torch.Tensor, groups: list[tuple]) -> list[torch.Tensor]:
         """One backward of ``loss``, then per ``(optimizer, params, max_norm)`` group its own
         all-reduce, grad clipping and step. The groups' parameters must be disjoint and each term
         of ``loss`` must depend on one group only, so every optimizer sees exactly the gradient
@@ -459,16 +460,17 @@ class StageTrainer:
         norms = []
         for optim, params, max_norm in groups:
             self.ctx.all_reduce_grads(params)
-            norms.append(float(torch.nn.utils.clip_grad_norm_(params, max_norm)))
+            norms.append(torch.nn.utils.clip_grad_norm_(params, max_norm))
             optim.step()
         return norms
 
     def _update(self, batch: TensorDictBase, k: int, flags: dict) -> dict[str, float]:
         p = self.scfg.ppo
-        logs: dict[str, list[float]] = {}
+        logs: dict[str, list] = {}
 
         def add(name, value):
-            logs.setdefault(name, []).append(float(value))
+            # keep tensors as they are: one device sync per metric per update, not per mini-batch
+            logs.setdefault(name, []).append(value.detach() if torch.is_tensor(value) else float(value))
 
         flat = batch.reshape(-1)
         rb = self.replay_buffer
