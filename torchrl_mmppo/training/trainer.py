@@ -235,7 +235,7 @@ class StageTrainer:
         self.dagger.to(self.device)
         self.lora_params = list(lora_parameters(self.dagger))
         self.dagger_loss = DAggerLoRALoss(self.dagger, self.actor, teacher_coef=t.teacher_coef)
-        self.dagger_optim = torch.optim.AdamW(self.lora_params, lr=t.teacher_lr)
+        self.dagger_optim = torch.optim.AdamW(self.lora_params, lr=t.teacher_lr, fused=True)
         self.teacher_schedule = TeacherSchedule(
             t.teacher_coef,
             t.teacher_loss_coef,
@@ -317,7 +317,7 @@ class StageTrainer:
         )
         self.gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=self.critic, vectorized=True)
         self.params = [q for q in list(self.actor.parameters()) + list(self.critic.parameters()) if q.requires_grad]
-        self.optim = torch.optim.Adam(self.params, lr=p.lr)
+        self.optim = torch.optim.Adam(self.params, lr=p.lr, fused=True)  # one kernel per step (PyTorch's fused CPU/CUDA Adam)
         kwargs = {"fixed": dict(lr=p.lr), "linear": dict(min_lr=p.min_lr), "cosine": dict(min_lr=p.min_lr),
                   "adaptive": dict(lr=p.lr, desired_kl=p.desired_kl, min_lr=p.min_lr, max_lr=p.max_lr)}[p.schedule]
         self.lr_schedule = make_lr_schedule(p.schedule, self.optim, total_iterations=self.scfg.iterations, **kwargs)
