@@ -37,12 +37,15 @@ stage lengths; ``--seeds`` and ``--arms`` run a subset.
 Run ``python benchmarks/learning.py --out benchmarks/results/learning`` (writes
 ``learning.json`` and ``learning.png`` there, plus the run folders under ``runs/``);
 ``--quick`` is a couple-of-minutes check of the whole pipeline at toy sizes (numbers meaningless).
+Each finished (arm, seed) writes ``result.json`` in its run folder; after an interruption,
+``--resume`` reuses those finished under the same protocol and runs the rest.
 It drives the trainer's public API only (``make_config``, ``StageTrainer``, ``evaluate_checkpoint``).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import shutil
 import statistics
@@ -56,6 +59,7 @@ from benchmarks.common import load_average, machine_info, write_json  # noqa: E4
 
 CLIPS = ("CMU_016_22", "CMU_016_31", "CMU_069_01", "CMU_069_20")
 ARMS = ("dagger_mmppo", "ppo_scratch")
+RESULT_FILE = "result.json"
 FINAL_KEYS = ("success_rate", "episode_steps", "joint_error_rad", "mpjpe_mm", "mpjpe_local_mm")
 
 
@@ -161,8 +165,28 @@ def run_arm(arm: str, seed: int, proto: Protocol, root: Path) -> dict:
     wall = time.perf_counter() - start
     ckpt = CheckpointManager(final_dir / "checkpoints").latest()
     final = evaluate_checkpoint(ckpt, episodes=proto.final_eval_episodes, max_steps=proto.eval_max_steps)
-    return {"arm": arm, "seed": seed, "wall_time_s": wall, "train_curve": train, "eval_curve": evals,
-            "final": final["summary"], "final_per_clip": final["per_clip"], "run_folder": str(out)}
+    result = {"arm": arm, "seed": seed, "wall_time_s": wall, "train_curve": train, "eval_curve": evals,
+              "final": final["summary"], "final_per_clip": final["per_clip"], "run_folder": str(out)}
+    write_json(out / RESULT_FILE, {"protocol": _protocol_dict(proto), **result})
+    return result
+
+
+def _protocol_dict(proto: Protocol) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(proto)))  # tuples as lists, as read back from JSON
+
+
+def finished_result(arm: str, seed: int, proto: Protocol, root: Path) -> dict | None:
+    """The stored result of a completed (arm, seed) run under the same protocol, else ``None``."""
+    path = root / f"{arm}_seed{seed}" / RESULT_FILE
+    if not path.exists():
+        return None
+    try:
+        stored = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None  # a torn file: run it again
+    if stored.pop("protocol", None) != _protocol_dict(proto):
+        return None
+    return stored
 
 
 def _mean_std(values: list[float]) -> dict:
@@ -261,6 +285,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--seeds", type=int, nargs="+", default=None)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply both stages' iteration counts")
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
+    parser.add_argument("--resume", action="store_true",
+                        help="reuse the (arm, seed) runs an interrupted invocation finished under the same protocol")
     args = parser.parse_args(argv)
     proto = QUICK if args.quick else PROTOCOL
     runs = args.runs or Path("runs/learning_quick" if args.quick else "runs/learning")
@@ -276,8 +302,10 @@ def main(argv=None) -> dict:
     results = []
     for seed in proto.seeds:
         for arm in args.arms:
-            results.append(run_arm(arm, seed, proto, runs))
-            print(f"{arm} seed {seed}: {results[-1]['wall_time_s']:.0f} s, final {results[-1]['final']}", flush=True)
+            done = finished_result(arm, seed, proto, runs) if args.resume else None
+            results.append(done if done is not None else run_arm(arm, seed, proto, runs))
+            print(f"{arm} seed {seed}: {results[-1]['wall_time_s']:.0f} s{' (reused)' if done else ''}, "
+                  f"final {results[-1]['final']}", flush=True)
     arms = summarize(results)
     payload = {
         "protocol": {**dataclasses.asdict(proto), "frames_per_iteration": proto.frames_per_iteration,

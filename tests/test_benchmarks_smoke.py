@@ -94,3 +94,22 @@ def test_bench_train_quick_splits_the_wall_time(tmp_path):
         assert stage["learner_fraction"] == pytest.approx(fractions["update"] + fractions["learner_other"])
     assert data["target"]["learner_fraction_max"] == 0.3
     assert data["config"]["update_threads"] >= 1
+
+
+def test_learning_resume_reuses_only_finished_runs_of_the_same_protocol(tmp_path):
+    import dataclasses
+
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import learning
+
+    proto = learning.QUICK
+    folder = tmp_path / "dagger_mmppo_seed0"
+    folder.mkdir()
+    result = {"arm": "dagger_mmppo", "seed": 0, "wall_time_s": 1.0, "final": {"success_rate": 0.5}}
+    learning.write_json(folder / learning.RESULT_FILE, {"protocol": learning._protocol_dict(proto), **result})
+    assert learning.finished_result("dagger_mmppo", 0, proto, tmp_path) == result
+    assert learning.finished_result("dagger_mmppo", 1, proto, tmp_path) is None  # never ran
+    other = dataclasses.replace(proto, stage2_iterations=proto.stage2_iterations + 1)
+    assert learning.finished_result("dagger_mmppo", 0, other, tmp_path) is None  # another protocol
+    (folder / learning.RESULT_FILE).write_text('{"protocol": ')  # torn write
+    assert learning.finished_result("dagger_mmppo", 0, proto, tmp_path) is None
