@@ -27,12 +27,10 @@ Protocol (the defaults of :data:`PROTOCOL`):
 
 Budget: about 90 minutes on the 2-core development machine. The stage lengths are the
 quick-start recipe's (150 + 150 iterations, so the result is about the recipe users run), 614k
-frames per run, 3.7M frames for the 6 runs. Measured: a one-seed run at ``--scale 0.2`` (30 + 30
-iterations, evaluations included) took 142 s for DAgger-MMPPO and 169 s for PPO from scratch
-(the trainer's default single torch thread; ~985 / ~770 frames/s in stage 1 / 2 in
-``benchmarks/results/bench_train.json``), so the full protocol needs about 3 x 5 x 5.2 = 78
-minutes, with ~10 minutes of margin for a machine that is not quiet. ``--scale`` multiplies both
-stage lengths; ``--seeds`` and ``--arms`` run a subset.
+frames per run, 3.7M frames for the 6 runs: 3 seeds is the minimum for a spread, and longer stages
+would not fit. Measured: the full protocol took 55 minutes (8.5-10 minutes per run, evaluations
+included) while sharing the machine at low priority with other work, so a quiet machine needs
+less. ``--scale`` multiplies both stage lengths; ``--seeds`` and ``--arms`` run a subset.
 
 Run ``python benchmarks/learning.py --out benchmarks/results/learning`` (writes
 ``learning.json`` and ``learning.png`` there, plus the run folders under ``runs/``);
