@@ -113,3 +113,28 @@ def test_learning_resume_reuses_only_finished_runs_of_the_same_protocol(tmp_path
     assert learning.finished_result("dagger_mmppo", 0, other, tmp_path) is None  # another protocol
     (folder / learning.RESULT_FILE).write_text('{"protocol": ')  # torn write
     assert learning.finished_result("dagger_mmppo", 0, proto, tmp_path) is None
+
+
+def test_learning_quick_writes_curves_and_metrics_and_resumes(tmp_path):
+    """learning.py --quick (one seed): both arms train, the JSON carries the protocol, the final
+    metrics of both arms and their curves, the PNG is written; a --resume rerun trains nothing."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "learning.py"), "--quick", "--seeds", "0",
+           "--out", str(tmp_path / "out"), "--runs", str(tmp_path / "runs")]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    data = json.loads((tmp_path / "out" / "learning.json").read_text())
+    assert set(data["final_metrics"]) == {"dagger_mmppo", "ppo_scratch"}
+    for arm in data["final_metrics"].values():
+        assert set(arm["over_seeds"]) == {"success_rate", "episode_steps", "joint_error_rad", "mpjpe_mm",
+                                          "mpjpe_local_mm"}
+        assert arm["over_seeds"]["episode_steps"]["n"] == 1
+    dagger = data["curves"]["dagger_mmppo_seed0"]["train"]
+    scratch = data["curves"]["ppo_scratch_seed0"]["train"]
+    assert {p["stage"] for p in dagger} == {1, 2} and {p["stage"] for p in scratch} == {2}
+    assert dagger[-1]["frames"] == scratch[-1]["frames"] == data["protocol"]["frames_per_run"]
+    assert (tmp_path / "out" / "learning.png").stat().st_size > 0
+    resumed = subprocess.run(cmd + ["--resume"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-4000:]
+    assert resumed.stdout.count("(reused)") == 2
+    again = json.loads((tmp_path / "out" / "learning.json").read_text())
+    assert again["final_metrics"] == data["final_metrics"]
