@@ -10,7 +10,7 @@ bf16 needs no GradScaler; fp16 is not offered.
 Example:
     >>> import torch
     >>> from tensordict import TensorDict
-    >>> from tensordict.nn import TensorDictModule, TensorDictSequential
+    >>> from tensordict.nn import TensorDictModule
     >>> m = TensorDictModule(torch.nn.Linear(3, 2), ["x"], ["y"])
     >>> autocast_forward([m], "cpu")
     1
