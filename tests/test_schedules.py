@@ -16,7 +16,6 @@ from torchrl_mmppo.schedules import (
     FixedLR,
     LinearDecayLR,
     TeacherSchedule,
-    gaussian_kl,
     make_lr_schedule,
 )
 
@@ -274,22 +273,6 @@ class TestAdaptiveKLLR:
         resumed = AdaptiveKLLR(_optimizer(1e-3))
         resumed.load_state_dict(sched.state_dict())
         assert resumed.lr == sched.lr == resumed.optimizer.param_groups[0]["lr"] and resumed.iteration == 2
-
-
-def test_gaussian_kl_by_hand():
-    old_loc, old_scale = torch.tensor([[0.0, 1.0], [0.5, -0.5]]), torch.tensor([[1.0, 0.5], [2.0, 1.0]])
-    new_loc = torch.tensor([[0.2, 0.8], [0.0, 0.0]], requires_grad=True)
-    new_scale = torch.tensor([[1.5, 0.5], [1.0, 3.0]])
-    per = [
-        sum(
-            math.log(s1 / s0) + (s0**2 + (m0 - m1) ** 2) / (2 * s1**2) - 0.5
-            for m0, s0, m1, s1 in zip(old_loc[i].tolist(), old_scale[i].tolist(), new_loc[i].tolist(), new_scale[i].tolist())
-        )
-        for i in range(2)
-    ]
-    kl = gaussian_kl(old_loc, old_scale, new_loc, new_scale)
-    assert not kl.requires_grad
-    assert float(kl) == pytest.approx(sum(per) / 2, rel=1e-6)
 
 
 # -------------------------------------------------------------------- linear and cosine (item 11)

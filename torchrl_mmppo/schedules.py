@@ -17,7 +17,6 @@ import math
 from numbers import Integral, Real
 
 import torch
-from torch import distributions as D
 from torch.optim.lr_scheduler import LambdaLR
 
 __all__ = [
@@ -28,7 +27,6 @@ __all__ = [
     "LinearDecayLR",
     "CosineDecayLR",
     "make_lr_schedule",
-    "gaussian_kl",
     "LR_SCHEDULES",
 ]
 
@@ -249,23 +247,6 @@ class TeacherSchedule:
         self.last_iteration = state["last_iteration"]
 
 
-def gaussian_kl(old_loc, old_scale, new_loc, new_scale) -> torch.Tensor:
-    """Batch mean of ``KL(N(old_loc, old_scale) || N(new_loc, new_scale))`` summed over the last dim.
-
-    The quantity the adaptive learning-rate rule watches (old: the stored behaviour Gaussian, new:
-    the current policy on the same mini-batch). Computed without gradient. Average it across ranks
-    (``torch.distributed.all_reduce``) before :meth:`AdaptiveKLLR.step_minibatch` in multi-process runs.
-
-    Example:
-        >>> import torch
-        >>> float(gaussian_kl(torch.zeros(1, 2), torch.ones(1, 2), torch.ones(1, 2), torch.ones(1, 2)))
-        1.0
-    """
-    with torch.no_grad():
-        kl = D.kl_divergence(D.Normal(old_loc, old_scale), D.Normal(new_loc, new_scale))
-        return kl.sum(-1).mean()
-
-
 class LRSchedule:
     """Common protocol of the learning-rate schedules (writes the lr into every param group).
 
@@ -326,7 +307,8 @@ class FixedLR(LRSchedule):
 class AdaptiveKLLR(LRSchedule):
     """rsl_rl's adaptive learning rate (``schedule="adaptive"``), one decision per mini-batch.
 
-    With ``kl`` the mean Gaussian ``KL(old || new)`` of the mini-batch (:func:`gaussian_kl`):
+    With ``kl`` the mean Gaussian ``KL(old || new)`` of the mini-batch (``kl_gaussian`` of
+    :class:`~torchrl_mmppo.objectives.MMPPOLoss` with ``return_behavior_kl=True``):
     ``kl > 2 desired_kl`` -> ``lr = max(min_lr, lr / factor)``; ``0 < kl < desired_kl / 2`` ->
     ``lr = min(max_lr, lr * factor)``; otherwise unchanged. After ``max_lr_restriction_epoch``
     iterations (``iteration > max_lr_restriction_epoch``) the cap becomes
@@ -400,7 +382,7 @@ class AdaptiveKLLR(LRSchedule):
 
     def step_minibatch(self, kl=None, iteration: int | None = None) -> float:
         if kl is None:
-            raise ValueError("AdaptiveKLLR.step_minibatch needs the mini-batch KL (see gaussian_kl)")
+            raise ValueError("AdaptiveKLLR.step_minibatch needs the mini-batch KL (MMPPOLoss(return_behavior_kl=True) outputs it)")
         kl = float(kl)
         if not math.isfinite(kl):
             raise ValueError(f"the KL must be finite, got {kl}")

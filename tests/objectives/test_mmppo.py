@@ -536,7 +536,9 @@ def test_kl_gaussian_diagnostic(hand_setup):
     old_loc, old_scale = torch.tensor([[0.0, -0.5], [1.0, 0.0]]), torch.tensor([[1.0, 1.0], [0.4, 2.5]])
     batch.set("loc", old_loc)
     batch.set("scale", old_scale)
-    loss = MMPPOLoss(actor, critic)
+    assert "kl_gaussian" not in MMPPOLoss(actor, critic)(batch).keys()  # opt-in: ClipPPOLoss's outputs only
+    loss = MMPPOLoss(actor, critic, return_behavior_kl=True)
+    assert "kl_gaussian" in loss.out_keys
     out = loss(batch)
     per = [
         sum(math.log(s1 / s0) + (s0**2 + (m0 - m1) ** 2) / (2 * s1**2) - 0.5 for m0, s0, m1, s1 in zip(lo, so, x, SIGMA_S))
@@ -546,7 +548,8 @@ def test_kl_gaussian_diagnostic(hand_setup):
     assert not out["kl_gaussian"].requires_grad
     batch.set("is_mirrored", torch.tensor([False, True]))
     torch.testing.assert_close(loss(batch)["kl_gaussian"], torch.tensor(per[0]))
-    assert "kl_gaussian" not in loss(batch.exclude("loc")).keys()
+    with pytest.raises(KeyError, match="behavior_loc"):
+        loss(batch.exclude("loc"))
     loss.set_keys(behavior_loc="old_loc")
     batch.rename_key_("loc", "old_loc")
     torch.testing.assert_close(loss(batch)["kl_gaussian"], torch.tensor(per[0]))
@@ -578,3 +581,22 @@ def test_mirror_loss_with_a_given_target_equals_the_recomputed_one(nets, mirror_
     torch.testing.assert_close(mirror_loss(actor, batch, mirror_op, target_loc=loc), mirror_loss(actor, batch, mirror_op))
     # a wrong target changes the value: the argument is really used
     assert not torch.allclose(mirror_loss(actor, batch, mirror_op, target_loc=loc + 1.0), mirror_loss(actor, batch, mirror_op))
+
+
+def test_mirrored_flag_with_a_trailing_one_selects_the_same_rows_in_both_losses(nets, make_dagger_network):
+    """MMPPOLoss and DAggerLoRALoss read ``is_mirrored`` through one helper: ``[B]`` and ``[B, 1]`` agree."""
+    from torchrl_mmppo.objectives import DAggerLoRALoss
+
+    actor, critic, batch = nets
+    flag = torch.zeros(batch.shape, dtype=torch.bool)
+    flag[::3] = True
+    loss = MMPPOLoss(actor, critic, teacher_coef_mode="mse", teacher_loss_coef=1.0)
+    dagger = DAggerLoRALoss(make_dagger_network(), actor, teacher_coef=0.5)
+    flat, column = batch.clone().set("is_mirrored", flag), batch.clone().set("is_mirrored", flag[:, None])
+    kept = batch[~flag]
+    torch.testing.assert_close(loss(column)["imitation"], loss(flat)["imitation"])
+    torch.testing.assert_close(loss(column)["imitation"], loss(kept)["imitation"])
+    torch.testing.assert_close(dagger(column)["loss_dagger"], dagger(flat)["loss_dagger"])
+    torch.testing.assert_close(dagger(column)["loss_dagger"], dagger(kept)["loss_dagger"])
+    with pytest.raises(ValueError, match="is_mirrored"):
+        dagger(batch.clone().set("is_mirrored", flag.float()))

@@ -1,7 +1,6 @@
 """DAggerLoRALoss: pull the DAgger network's mean toward the student's (spec section 4)."""
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -11,6 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_mmppo.objectives.mmppo import SmoothL2Loss
+from torchrl_mmppo.objectives.utils import batch_mask, train_mode
 
 __all__ = ["DAggerLoRALoss"]
 
@@ -34,18 +34,6 @@ def _dist_params(network: TensorDictModuleBase, tensordict: TensorDictBase) -> T
     if hasattr(network, "get_dist_params"):
         return network.get_dist_params(td)
     return network(td)
-
-
-@contextlib.contextmanager
-def _train_mode(module: torch.nn.Module):
-    """Run ``module`` in train mode (LoRA dropout on) and restore every submodule's flag after."""
-    flags = [(m, m.training) for m in module.modules()]
-    module.train()
-    try:
-        yield
-    finally:
-        for m, flag in flags:
-            m.training = flag
 
 
 def _read(tensordict: TensorDictBase, key: NestedKey, network: TensorDictModuleBase) -> torch.Tensor:
@@ -175,20 +163,13 @@ class DAggerLoRALoss(LossModule):
         return ["loss_dagger", "dagger_student_distance", "teacher_coef"]
 
     def _kept_rows(self, tensordict: TensorDictBase) -> TensorDictBase:
-        mirrored = tensordict.get(self.tensor_keys.is_mirrored, default=None)
-        if mirrored is None:
-            return tensordict
-        if mirrored.dtype != torch.bool or mirrored.shape != tensordict.batch_size:
-            raise ValueError(
-                f"DAggerLoRALoss: {self.tensor_keys.is_mirrored!r} must be bool of shape "
-                f"{tuple(tensordict.batch_size)}, got {mirrored.dtype} {tuple(mirrored.shape)}"
-            )
-        return tensordict[~mirrored]
+        mirrored = batch_mask(tensordict, self.tensor_keys.is_mirrored)
+        return tensordict if mirrored is None else tensordict[~mirrored]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self._kept_rows(tensordict)
         keys = self.tensor_keys
-        with _train_mode(self.dagger_network):
+        with train_mode(self.dagger_network):
             mu_d = _read(_dist_params(self.dagger_network, tensordict), keys.dagger_loc, self.dagger_network)
         mu_s, source = tensordict.get(keys.student_loc, default=None), keys.student_loc
         if mu_s is not None:

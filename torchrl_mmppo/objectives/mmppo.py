@@ -16,7 +16,7 @@ from torch import distributions as D, nn
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_mmppo.envs.mirror import MirrorOperator, mirror_loss
-from torchrl_mmppo.objectives.utils import gaussian_loc_scale
+from torchrl_mmppo.objectives.utils import batch_mask, eval_mode, gaussian_kl, gaussian_loc_scale, masked_mean
 
 __all__ = ["MMPPOLoss", "SmoothL2Loss", "L2Loss", "TEACHER_COEF_MODES"]
 
@@ -67,24 +67,14 @@ class L2Loss(nn.MSELoss):
         super().__init__(reduction=reduction)
 
 
-@contextlib.contextmanager
-def _eval_mode(module: nn.Module):
-    """Run ``module`` in eval mode (no LoRA dropout) and restore every submodule's flag after."""
-    flags = [(m, m.training) for m in module.modules()]
-    module.eval()
-    try:
-        yield
-    finally:
-        for m, flag in flags:
-            m.training = flag
-
-
 class MMPPOLoss(ClipPPOLoss):
     """Clipped PPO loss plus the DAgger imitation term of DAgger-MMPPO (and an optional mirror term).
 
-    With ``teacher_loss_coef=None`` this is exactly :class:`~torchrl.objectives.ClipPPOLoss` built
-    with the same arguments: same ``loss_objective`` / ``loss_critic`` / ``loss_entropy`` and
-    diagnostics, no imitation term. Otherwise the output also holds
+    A drop-in :class:`~torchrl.objectives.ClipPPOLoss`: every ClipPPOLoss argument passes through
+    with ClipPPOLoss's own default, and with ``teacher_loss_coef=None`` (the default) the loss is
+    exactly ClipPPOLoss built with the same arguments: the same outputs, gradients, keys, state and
+    errors, whatever else the input holds (``tests/objectives/test_mmppo_drop_in.py``). Otherwise
+    the output also holds
 
     * ``loss_imitation = teacher_loss_coef * L_imit`` (0 when the coefficient is 0), and
     * ``imitation``: ``L_imit`` detached, a diagnostic,
@@ -126,9 +116,11 @@ class MMPPOLoss(ClipPPOLoss):
 
     Keyword Args:
         dagger_network: optional module recomputing ``mu_D`` / ``sigma_D``; see above.
-        clip_epsilon, entropy_coeff, critic_coeff, clip_value, normalize_advantage, loss_critic_type:
-            as in ClipPPOLoss (``clip_value=True`` clips the value by ``clip_epsilon``); the defaults
-            here are rsl_rl's (no entropy bonus weight, squared-error clipped value loss).
+        **kwargs: every ClipPPOLoss argument (``clip_epsilon``, ``entropy_coeff``, ``critic_coeff``,
+            ``clip_value``, ``loss_critic_type``, ``normalize_advantage``, ``reduction``,
+            ``functional``, ``separate_losses``...), with ClipPPOLoss's defaults. The training
+            recipe's choices (rsl_rl's: no entropy bonus, clipped squared-error value loss) are
+            set in its config (:class:`~torchrl_mmppo.training.config.PPOConfig`).
         teacher_coef_mode: one of ``"kl"``, ``"original_kl"``, ``"norm"``, ``"mse"``, ``"huber"``.
         teacher_loss_coef: ``lambda_I`` (``>= 0``); ``None`` disables the imitation term.
         huber_delta: ``delta`` of the ``"huber"`` mode. Default ``1.0``.
@@ -137,7 +129,10 @@ class MMPPOLoss(ClipPPOLoss):
             row ``[*B, A]``, detached, from the ratio's forward pass. Put it in the mini-batch
             (``mb.set("student_loc", out["student_loc"])``) before calling
             :class:`~torchrl_mmppo.objectives.DAggerLoRALoss`, which then skips its own student forward.
-        **kwargs: any other ClipPPOLoss option (``reduction``, ``functional``, ``separate_losses``...).
+        return_behavior_kl: also output ``kl_gaussian``, the detached mean ``KL(behaviour || current)``
+            of the stored ``loc`` / ``scale`` and the current Gaussian (what
+            :class:`~torchrl_mmppo.schedules.AdaptiveKLLR` watches; no extra actor pass). Off by
+            default, so the input's ``loc`` / ``scale`` are not read.
 
     Accepted keys (``set_keys``): ClipPPOLoss's, plus ``dagger_action=("dagger", "action")``,
     ``dagger_loc=("dagger", "loc")``, ``dagger_scale=("dagger", "scale")`` and
@@ -178,9 +173,7 @@ class MMPPOLoss(ClipPPOLoss):
             is_mirrored: bool ``[*B]`` flag of the mirrored half written by SymmetryAugment; those
                 rows are left out of the imitation and mirror terms. Defaults to ``"is_mirrored"``.
             behavior_loc, behavior_scale: the actor's Gaussian stored at collection (TorchRL's
-                ``"loc"`` / ``"scale"``). When both are in the batch the output carries the detached
-                diagnostic ``kl_gaussian``, the mean ``KL(behaviour || current)`` summed over action
-                dims, which :class:`~torchrl_mmppo.schedules.AdaptiveKLLR` needs (no extra actor pass).
+                ``"loc"`` / ``"scale"``), read only with ``return_behavior_kl=True``.
         """
 
         dagger_action: NestedKey = ("dagger", "action")
@@ -200,18 +193,13 @@ class MMPPOLoss(ClipPPOLoss):
         critic_network=None,
         *,
         dagger_network: TensorDictModuleBase | None = None,
-        clip_epsilon: float = 0.2,
-        entropy_coeff: float = 0.0,
-        critic_coeff: float = 1.0,
-        clip_value: bool | float | None = True,
-        normalize_advantage: bool = False,
-        loss_critic_type: str = "l2",
         teacher_coef_mode: str = "kl",
         teacher_loss_coef: float | None = None,
         huber_delta: float = 1.0,
         mirror_loss_coeff: float | None = None,
         mirror: MirrorOperator | None = None,
         return_student_loc: bool = False,
+        return_behavior_kl: bool = False,
         **kwargs,
     ):
         if teacher_coef_mode not in TEACHER_COEF_MODES:
@@ -227,18 +215,9 @@ class MMPPOLoss(ClipPPOLoss):
             )
         if mirror is not None and not isinstance(mirror, MirrorOperator):
             raise TypeError(f"mirror must be a MirrorOperator, got {type(mirror).__name__}")
-        super().__init__(
-            actor_network,
-            critic_network,
-            clip_epsilon=clip_epsilon,
-            entropy_coeff=entropy_coeff,
-            critic_coeff=critic_coeff,
-            clip_value=clip_value,
-            normalize_advantage=normalize_advantage,
-            loss_critic_type=loss_critic_type,
-            **kwargs,
-        )
-        device = self.entropy_coeff.device
+        # every ClipPPOLoss argument and default passes through untouched: a drop-in replacement
+        super().__init__(actor_network, critic_network, **kwargs)
+        device = next(iter(self.buffers())).device  # ClipPPOLoss's clip_epsilon buffer(s)
         self.teacher_coef_mode = teacher_coef_mode
         # kept out of the module tree on purpose: its parameters belong to the DAgger optimizer
         self.__dict__["dagger_network"] = dagger_network
@@ -257,6 +236,7 @@ class MMPPOLoss(ClipPPOLoss):
         )
         self.mirror = mirror
         self.return_student_loc = bool(return_student_loc)
+        self.return_behavior_kl = bool(return_behavior_kl)
         self._student_dist = None
         self._in_keys = None
         self._out_keys = None
@@ -300,6 +280,8 @@ class MMPPOLoss(ClipPPOLoss):
                 keys.extend(["loss_imitation", "imitation"])
             if self.mirror is not None:
                 keys.append("loss_mirror")
+            if self.return_behavior_kl:
+                keys.append("kl_gaussian")
             if self.return_student_loc:
                 keys.append("student_loc")
             self._out_keys = keys
@@ -325,16 +307,14 @@ class MMPPOLoss(ClipPPOLoss):
             dist = self._student_dist
         finally:
             self._student_dist = None
+        if not (self.imitation_enabled or self.mirror is not None or self.return_behavior_kl):
+            return td_out  # plain ClipPPOLoss: nothing else is read from the input
         rows = self._used_rows(tensordict)
-        kl = self._behavior_kl(tensordict, dist, rows)
-        if kl is not None:
-            td_out.set("kl_gaussian", kl)
+        if self.return_behavior_kl:
+            td_out.set("kl_gaussian", self._behavior_kl(tensordict, dist, rows))
         if self.imitation_enabled:
             per_sample = self._imitation_per_sample(tensordict, dist, rows)
-            if rows is None:
-                l_imit = per_sample.mean()
-            else:
-                l_imit = per_sample[rows].sum() / rows.sum().clamp_min(1)
+            l_imit = masked_mean(per_sample, rows)
             if self.reduction == "none":
                 term = per_sample if rows is None else torch.where(rows, per_sample, torch.zeros_like(per_sample))
             else:
@@ -352,39 +332,29 @@ class MMPPOLoss(ClipPPOLoss):
         rows = None
         keys = [self.tensor_keys.is_mirrored, *self._loss_mask_keys()]
         for i, key in enumerate(keys):
-            value = tensordict.get(key, None)
-            if value is None:
-                continue
-            while value.ndim > tensordict.batch_dims and value.shape[-1] == 1:
-                value = value.squeeze(-1)
-            if value.shape != tensordict.batch_size or value.dtype != torch.bool:
-                raise ValueError(
-                    f"{key!r} must be a bool tensor of the batch shape {tuple(tensordict.batch_size)}, "
-                    f"got {value.dtype} of shape {tuple(value.shape)}"
-                )
-            value = ~value if i == 0 else value
-            rows = value if rows is None else rows & value
+            value = batch_mask(tensordict, key)
+            if value is not None:
+                value = ~value if i == 0 else value
+                rows = value if rows is None else rows & value
         return rows
 
-    def _behavior_kl(self, tensordict: TensorDictBase, dist: D.Distribution, rows) -> torch.Tensor | None:
-        old_loc = tensordict.get(self.tensor_keys.behavior_loc, None)
-        old_scale = tensordict.get(self.tensor_keys.behavior_scale, None)
+    def _behavior_kl(self, tensordict: TensorDictBase, dist: D.Distribution, rows) -> torch.Tensor:
+        keys = self.tensor_keys
+        old_loc, old_scale = tensordict.get(keys.behavior_loc, None), tensordict.get(keys.behavior_scale, None)
         if old_loc is None or old_scale is None:
-            return None
-        try:
-            loc, scale = gaussian_loc_scale(dist)
-        except TypeError:  # not a Gaussian actor: the diagnostic does not apply
-            return None
+            raise KeyError(
+                f"MMPPOLoss(return_behavior_kl=True) needs the behaviour Gaussian {keys.behavior_loc!r} and "
+                f"{keys.behavior_scale!r} stored at collection; rename them with set_keys(behavior_loc=..., "
+                "behavior_scale=...) or build the loss with return_behavior_kl=False"
+            )
+        loc, scale = gaussian_loc_scale(dist)
         if old_loc.shape != loc.shape or old_scale.shape != scale.shape:
             raise ValueError(
-                f"stored {self.tensor_keys.behavior_loc!r} / {self.tensor_keys.behavior_scale!r} have shapes "
+                f"stored {keys.behavior_loc!r} / {keys.behavior_scale!r} have shapes "
                 f"{tuple(old_loc.shape)} / {tuple(old_scale.shape)}, the actor's Gaussian {tuple(loc.shape)}"
             )
         with torch.no_grad():
-            kl = D.kl_divergence(D.Normal(old_loc, old_scale), D.Normal(loc, scale)).sum(-1)
-            if rows is None:
-                return kl.mean()
-            return kl[rows].sum() / rows.sum().clamp_min(1)
+            return masked_mean(gaussian_kl(old_loc, old_scale, loc, scale), rows)
 
     def _read(self, tensordict: TensorDictBase, name: str, source: str = "the input TensorDict"):
         key = getattr(self.tensor_keys, name)
@@ -405,7 +375,7 @@ class MMPPOLoss(ClipPPOLoss):
             return loc, self._read(tensordict, "dagger_scale") if needs_scale else None
         # run the DAgger network only on the rows the term uses, then scatter back
         sub = tensordict if rows is None else tensordict[rows]
-        with torch.no_grad(), _eval_mode(net):
+        with torch.no_grad(), eval_mode(net):
             out = net(sub.select(*net.in_keys, strict=False).copy())
         source = "the dagger_network's output"
         loc_rows = self._read(out, "dagger_loc", source)
@@ -437,7 +407,7 @@ class MMPPOLoss(ClipPPOLoss):
                 f"loc has shape {tuple(loc_s.shape)}"
             )
         if mode == "original_kl":
-            return D.kl_divergence(D.Normal(loc_d, scale_d), D.Normal(loc_s, scale_s)).sum(-1)
+            return gaussian_kl(loc_d, scale_d, loc_s, scale_s)
         if mode == "norm":
             return torch.linalg.vector_norm(loc_s - loc_d, dim=-1)
         if mode == "mse":

@@ -147,6 +147,8 @@ class PPOConfig:
     """Entropy bonus weight."""
     critic_coeff: float = 1.0
     """Value loss weight."""
+    loss_critic_type: str = "l2"
+    """Value loss: ``"l2"`` (rsl_rl's squared error, the recipe's), ``"l1"`` or ``"smooth_l1"`` (TorchRL's default)."""
     normalize_advantage: bool = True
     """Normalise advantages over the whole batch after GAE (per-mini-batch normalisation is off)."""
     lr: float = 1e-3
@@ -171,6 +173,8 @@ class PPOConfig:
         _check(0.0 < self.clip_epsilon < 1.0, f"{path}.clip_epsilon", self.clip_epsilon, "must be in (0, 1)")
         _check(self.entropy_coeff >= 0, f"{path}.entropy_coeff", self.entropy_coeff, "must be >= 0")
         _check(self.critic_coeff >= 0, f"{path}.critic_coeff", self.critic_coeff, "must be >= 0")
+        _check(self.loss_critic_type in ("l1", "l2", "smooth_l1"), f"{path}.loss_critic_type", self.loss_critic_type,
+               "must be one of ['l1', 'l2', 'smooth_l1']")
         _check(self.lr > 0, f"{path}.lr", self.lr, "must be > 0")
         _check(self.schedule in ("fixed", "adaptive", "linear", "cosine"), f"{path}.schedule", self.schedule,
                "must be one of ['fixed', 'adaptive', 'linear', 'cosine']")

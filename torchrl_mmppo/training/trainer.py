@@ -298,6 +298,11 @@ class StageTrainer:
         from torchrl_mmppo.schedules import make_lr_schedule
 
         p, t, sym = self.scfg.ppo, self.scfg.teacher, self.scfg.symmetry
+        self.params = [q for q in list(self.actor.parameters()) + list(self.critic.parameters()) if q.requires_grad]
+        self.optim = torch.optim.Adam(self.params, lr=p.lr, fused=True)  # one kernel per step (PyTorch's fused CPU/CUDA Adam)
+        kwargs = {"fixed": dict(lr=p.lr), "linear": dict(min_lr=p.min_lr), "cosine": dict(min_lr=p.min_lr),
+                  "adaptive": dict(lr=p.lr, desired_kl=p.desired_kl, min_lr=p.min_lr, max_lr=p.max_lr)}[p.schedule]
+        self.lr_schedule = make_lr_schedule(p.schedule, self.optim, total_iterations=self.scfg.iterations, **kwargs)
         mirror_kwargs = {}
         if sym.mirror_loss_coeff > 0:
             mirror_kwargs = dict(mirror_loss_coeff=sym.mirror_loss_coeff, mirror=self.mirror_normalized)
@@ -309,18 +314,15 @@ class StageTrainer:
             entropy_coeff=p.entropy_coeff,
             critic_coeff=p.critic_coeff,
             clip_value=p.clip_value,
-            normalize_advantage=False,
+            loss_critic_type=p.loss_critic_type,
+            normalize_advantage=False,  # the trainer normalises over the whole batch (ppo.normalize_advantage)
             teacher_coef_mode=t.teacher_coef_mode,
             teacher_loss_coef=t.teacher_loss_coef if t.enabled else None,
             return_student_loc=self.dagger_loss is not None,  # read by the DAgger step
+            return_behavior_kl=self.lr_schedule.needs_kl,  # the KL the adaptive lr rule watches
             **mirror_kwargs,
         )
         self.gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=self.critic, vectorized=True)
-        self.params = [q for q in list(self.actor.parameters()) + list(self.critic.parameters()) if q.requires_grad]
-        self.optim = torch.optim.Adam(self.params, lr=p.lr, fused=True)  # one kernel per step (PyTorch's fused CPU/CUDA Adam)
-        kwargs = {"fixed": dict(lr=p.lr), "linear": dict(min_lr=p.min_lr), "cosine": dict(min_lr=p.min_lr),
-                  "adaptive": dict(lr=p.lr, desired_kl=p.desired_kl, min_lr=p.min_lr, max_lr=p.max_lr)}[p.schedule]
-        self.lr_schedule = make_lr_schedule(p.schedule, self.optim, total_iterations=self.scfg.iterations, **kwargs)
 
     def _synced_modules(self) -> list[torch.nn.Module]:
         mods = [self.actor, self.critic]
