@@ -18,7 +18,7 @@ $(PY):
 
 $(STAMP): $(PY) pyproject.toml constraints.txt
 	$(PY) -m pip install $(TORCH_SPEC)
-	$(PY) -m pip install -c constraints.txt -e ".[test]"
+	$(PY) -m pip install -c constraints.txt -e ".[test,gpu]"
 	touch $(STAMP)
 
 install: sysdeps $(STAMP)
@@ -40,7 +40,7 @@ demo: install
 	$(GL_ENV) $(PY) -m torchrl_mmppo train
 
 bench: install
-	$(PY) -m pip install -c constraints.txt -e ".[test,bench]"
+	$(PY) -m pip install -c constraints.txt -e ".[test,gpu,bench]"
 	$(PY) benchmarks/bench_update.py --json benchmarks/results/bench_update.json
 	$(PY) benchmarks/bench_env.py --json benchmarks/results/env.json
 	$(PY) benchmarks/bench_train.py --json benchmarks/results/bench_train.json
