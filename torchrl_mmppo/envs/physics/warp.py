@@ -1,0 +1,385 @@
+"""Physics backend ``"warp"``: N CMU humanoids stepped by MuJoCo Warp, state shared with torch.
+
+:class:`WarpPhysics` holds one ``mujoco_warp`` model and one ``Data`` with ``nworld = num_envs``
+(``mujoco_warp.put_model`` / ``put_data``, float32, the solver options of the MuJoCo model). Every
+state attribute (``qpos``, ``qvel``, ``act``, ``ctrl``, ``xpos``, ``xquat``, ``xmat``,
+``subtree_com``, ``actuator_force``) is a ``wp.to_torch`` view of the warp array: torch reads and
+writes the simulator's memory, nothing is copied, and on a GPU nothing leaves it.
+
+One control step is a fixed sequence of kernels: save the state, ``n_substeps`` calls of
+``mujoco_warp.step`` (in fixed-base mode the root is set to the target pose with zero velocity
+before each substep and after the last one), check every world, then kinematics and centre of mass
+at the new state. On a CUDA device the sequence is captured once as a CUDA graph (``wp.ScopedCapture``)
+and replayed each step, so a step is one graph launch; on warp's CPU device the kernels are launched
+one by one (slow, for tests and CI). The step never waits for the host.
+
+Failures never pass silently. A world whose state turns non-finite, or whose contact or constraint
+buffers overflowed during the step (``Data.overflow``: more than ``nconmax`` contacts per world on
+average, more than ``njmax`` constraint rows), gets its state from before the step back and is
+reported in the returned mask, so the task terminates it while the others go on. Overflows are also
+counted on the device (:attr:`WarpPhysics.overflow_count`); :meth:`WarpPhysics.overflow_report`
+names the kinds and the argument to raise (it reads the device, so call it once per iteration, not per
+step). The default buffer sizes come from MuJoCo C on this walker: over 2,400 substeps of mocap
+starts held or driven by random actions (falls included) the most contacts in one world was 19 and
+the most constraint rows 51; ``nconmax=64`` and ``njmax=256`` (64 elliptic contacts of 3 rows plus
+the 56 joint limits) leave margin over that.
+
+Solver iteration limits (``ITERATIONS``, ``LS_ITERATIONS``) are not failures: MuJoCo C also returns
+the last iterate when the limit is reached.
+"""
+from __future__ import annotations
+
+import logging
+from typing import ClassVar
+
+import mujoco
+import torch
+
+try:
+    import mujoco_warp as mjw
+    import warp as wp
+except ImportError as err:  # pragma: no cover - exercised where the extra is missing
+    raise ImportError(
+        "the 'warp' physics backend needs MuJoCo Warp: pip install 'torchrl-mmppo[gpu]' "
+        f"(mujoco-warp and warp-lang); import failed with: {err}"
+    ) from err
+
+from torchrl_mmppo.envs.walker import WalkerModel
+
+__all__ = ["WarpPhysics", "BUFFER_OVERFLOWS", "warp_device"]
+
+logger = logging.getLogger(__name__)
+
+# Overflows of fixed-size buffers: the physics of that world is wrong. Solver iteration limits are not.
+BUFFER_OVERFLOWS = int(mjw.OverflowType.ALL) & ~int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
+_OVERFLOW_FIX = {
+    "NEFC": "njmax", "NJMAX_NNZ": "njmax", "BROADPHASE": "nconmax", "NARROWPHASE": "nconmax",
+    "CCD": "nconmax", "EPA_HORIZON": "nconmax",
+}
+
+
+def warp_device(device) -> tuple[torch.device, str]:
+    """The torch device and the warp device name of ``device`` (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...).
+
+    Raises ``ValueError`` for a CUDA device where torch or warp sees no GPU, naming the fix.
+
+    Example:
+        >>> warp_device("cpu")
+        (device(type='cpu'), 'cpu')
+    """
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        return dev, "cpu"
+    if dev.type != "cuda":
+        raise ValueError(f"the warp backend runs on 'cpu' or 'cuda[:index]', got device={str(device)!r}")
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"device={str(device)!r} but torch sees no CUDA GPU (torch {torch.__version__}, "
+            "torch.cuda.is_available() is False): use device='cpu', or install a CUDA build of torch on a GPU machine"
+        )
+    index = torch.cuda.current_device() if dev.index is None else dev.index
+    if index >= torch.cuda.device_count():
+        raise ValueError(f"device={str(device)!r} but only {torch.cuda.device_count()} CUDA device(s) are visible")
+    if not wp.is_cuda_available():
+        raise ValueError(
+            f"device={str(device)!r}: torch sees a GPU but warp finds no CUDA driver (warp {wp.config.version}); "
+            "check the NVIDIA driver, or use device='cpu'"
+        )
+    return torch.device("cuda", index), f"cuda:{index}"
+
+
+@wp.kernel
+def _save_state(
+    qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float), act: wp.array2d(dtype=float),
+    force: wp.array2d(dtype=float), overflow: wp.array(dtype=int),
+    qpos0: wp.array2d(dtype=float), qvel0: wp.array2d(dtype=float), act0: wp.array2d(dtype=float),
+    force0: wp.array2d(dtype=float),
+):
+    i = wp.tid()
+    for j in range(qpos.shape[1]):
+        qpos0[i, j] = qpos[i, j]
+    for j in range(qvel.shape[1]):
+        qvel0[i, j] = qvel[i, j]
+    for j in range(act.shape[1]):
+        act0[i, j] = act[i, j]
+    for j in range(force.shape[1]):
+        force0[i, j] = force[i, j]
+    overflow[i] = 0
+
+
+@wp.kernel
+def _hold_root(
+    k: int, qadr: int, dadr: int, pos: wp.array3d(dtype=float), quat: wp.array3d(dtype=float),
+    qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float),
+):
+    i = wp.tid()
+    for j in range(3):
+        qpos[i, qadr + j] = pos[k, i, j]
+    for j in range(4):
+        qpos[i, qadr + 3 + j] = quat[k, i, j]
+    for j in range(6):
+        qvel[i, dadr + j] = 0.0
+
+
+@wp.kernel
+def _check_worlds(
+    buffer_bits: int, overflow: wp.array(dtype=int),
+    qpos0: wp.array2d(dtype=float), qvel0: wp.array2d(dtype=float), act0: wp.array2d(dtype=float),
+    force0: wp.array2d(dtype=float),
+    qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float), act: wp.array2d(dtype=float),
+    force: wp.array2d(dtype=float), warmstart: wp.array2d(dtype=float),
+    failed: wp.array(dtype=wp.bool), overflow_count: wp.array(dtype=wp.int64), overflow_kinds: wp.array(dtype=int),
+):
+    i = wp.tid()
+    finite = bool(True)
+    for j in range(qpos.shape[1]):
+        if not wp.isfinite(qpos[i, j]):
+            finite = False
+    for j in range(qvel.shape[1]):
+        if not wp.isfinite(qvel[i, j]):
+            finite = False
+    for j in range(act.shape[1]):
+        if not wp.isfinite(act[i, j]):
+            finite = False
+    bits = overflow[i] & buffer_bits
+    if bits != 0:
+        wp.atomic_add(overflow_count, 0, wp.int64(1))
+        wp.atomic_or(overflow_kinds, 0, bits)
+    bad = (not finite) or bits != 0
+    failed[i] = bad
+    if bad:
+        for j in range(qpos.shape[1]):
+            qpos[i, j] = qpos0[i, j]
+        for j in range(qvel.shape[1]):
+            qvel[i, j] = qvel0[i, j]
+            warmstart[i, j] = 0.0
+        for j in range(act.shape[1]):
+            act[i, j] = act0[i, j]
+        for j in range(force.shape[1]):
+            force[i, j] = force0[i, j]
+
+
+@wp.kernel
+def _reset_worlds(
+    ids: wp.array(dtype=wp.int64), qpos_in: wp.array2d(dtype=float), qvel_in: wp.array2d(dtype=float),
+    act_in: wp.array2d(dtype=float), ctrl_in: wp.array2d(dtype=float),
+    qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float), act: wp.array2d(dtype=float),
+    ctrl: wp.array2d(dtype=float), warmstart: wp.array2d(dtype=float), qacc: wp.array2d(dtype=float),
+    act_dot: wp.array2d(dtype=float), qfrc_applied: wp.array2d(dtype=float), time: wp.array(dtype=float),
+    overflow: wp.array(dtype=int), failed: wp.array(dtype=wp.bool),
+):
+    r = wp.tid()
+    i = int(ids[r])
+    for j in range(qpos.shape[1]):
+        qpos[i, j] = qpos_in[r, j]
+    for j in range(qvel.shape[1]):
+        qvel[i, j] = qvel_in[r, j]
+        warmstart[i, j] = 0.0
+        qacc[i, j] = 0.0
+        qfrc_applied[i, j] = 0.0
+    for j in range(act.shape[1]):
+        act[i, j] = act_in[r, j]
+        act_dot[i, j] = 0.0
+    for j in range(ctrl.shape[1]):
+        ctrl[i, j] = ctrl_in[r, j]
+    time[i] = 0.0
+    overflow[i] = 0
+    failed[i] = False
+
+
+class WarpPhysics:
+    """``num_envs`` CMU humanoids on MuJoCo Warp (float32), their state as torch views on ``device``.
+
+    The backend ``"warp"`` of the physics contract (see the module docstring): ``reset_envs`` writes
+    chosen worlds and computes their kinematics and velocities; ``step`` advances every world one
+    control step (``n_substeps`` physics steps with ``ctrl`` held) and returns the failure mask.
+
+    Args:
+        walker: the walker model (``build_walker_model()``).
+        num_envs: number of worlds.
+        device: ``"cpu"`` (warp's CPU device: slow, for tests) or ``"cuda[:index]"``.
+        n_substeps: physics steps per control step.
+        nthread: accepted for the common backend signature; warp schedules its own threads.
+        nconmax: contacts allocated per world (pooled over worlds).
+        njmax: constraint rows allocated per world.
+
+    Attributes:
+        qpos, qvel, act, ctrl, actuator_force: ``[N, nq]``, ``[N, nv]``, ``[N, na]``, ``[N, nu]``, ``[N, nu]``.
+        xpos, xquat, xmat, subtree_com: ``[N, nbody, 3]``, ``[N, nbody, 4]``, ``[N, nbody, 3, 3]``, ``[N, nbody, 3]``.
+        overflow_count: long ``[1]``: world-steps that failed on a buffer overflow since construction.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_mmppo.envs.walker import build_walker_model
+        >>> walker = build_walker_model()
+        >>> physics = WarpPhysics(walker, 2, device="cpu")
+        >>> m = walker.model
+        >>> qpos = torch.tensor(m.qpos0, dtype=torch.float32).repeat(2, 1)
+        >>> qpos[:, 2] = 1.3  # root height: standing, feet above the floor
+        >>> ids = torch.arange(2)
+        >>> physics.reset_envs(ids, qpos, torch.zeros(2, m.nv), torch.zeros(2, m.na), torch.zeros(2, m.nu))
+        >>> failed = physics.step(torch.zeros(2, m.nu))
+        >>> failed.tolist(), physics.qpos.dtype, bool(physics.qpos[0, 2] < 1.3)
+        ([False, False], torch.float32, True)
+    """
+
+    name: ClassVar[str] = "warp"
+    dtype: ClassVar[torch.dtype] = torch.float32
+
+    def __init__(
+        self,
+        walker: WalkerModel,
+        num_envs: int,
+        *,
+        device="cpu",
+        n_substeps: int = 6,
+        nthread: int = 2,
+        nconmax: int = 64,
+        njmax: int = 256,
+    ):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if int(n_substeps) < 1:
+            raise ValueError(f"n_substeps must be >= 1, got {n_substeps}")
+        if int(nconmax) < 1 or int(njmax) < 1:
+            raise ValueError(f"nconmax and njmax must be >= 1, got nconmax={nconmax}, njmax={njmax}")
+        self.device, self._wp_device = warp_device(device)
+        self.walker = walker
+        self.num_envs, self.n_substeps = int(num_envs), int(n_substeps)
+        self.nconmax, self.njmax = int(nconmax), int(njmax)
+        mjm = walker.model
+        self._root_qadr, self._root_dadr = int(walker.root_qposadr[0]), int(walker.root_dofadr[0])
+        n = self.num_envs
+        with wp.ScopedDevice(self._wp_device):
+            self._m = mjw.put_model(mjm)
+            self._m.opt.warn_overflow = BUFFER_OVERFLOWS
+            self._d = mjw.put_data(mjm, mujoco.MjData(mjm), nworld=n, nconmax=self.nconmax, njmax=self.njmax)
+            zeros = lambda *shape, dtype=float: wp.zeros(shape, dtype=dtype)  # noqa: E731
+            self._saved = [zeros(n, mjm.nq), zeros(n, mjm.nv), zeros(n, mjm.na), zeros(n, mjm.nu)]
+            self._failed = zeros(n, dtype=wp.bool)
+            self._overflow_count = zeros(1, dtype=wp.int64)
+            self._overflow_kinds = zeros(1, dtype=int)
+            self._targets = (zeros(self.n_substeps + 1, n, 3), zeros(self.n_substeps + 1, n, 4))
+        d = self._d
+        view = wp.to_torch
+        self.qpos, self.qvel, self.act, self.ctrl = view(d.qpos), view(d.qvel), view(d.act), view(d.ctrl)
+        self.xpos, self.xquat, self.xmat = view(d.xpos), view(d.xquat), view(d.xmat)
+        self.subtree_com, self.actuator_force = view(d.subtree_com), view(d.actuator_force)
+        self.overflow_count = view(self._overflow_count)
+        self._target_pos, self._target_quat = view(self._targets[0]), view(self._targets[1])
+        self._graphs: dict[bool, object] = {}
+        self._use_graph = wp.get_device(self._wp_device).is_cuda and wp.is_mempool_enabled(self._wp_device)
+        if wp.get_device(self._wp_device).is_cuda and not self._use_graph:
+            logger.warning("warp's memory pool is off on %s: the control step runs without a CUDA graph (slower)", self._wp_device)
+
+    # ------------------------------------------------------------------ contract
+    def reset_envs(self, ids: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, act: torch.Tensor, ctrl: torch.Tensor) -> None:
+        """Write the state of worlds ``ids`` (warmstart, time and overflow flags cleared), then their kinematics.
+
+        Forward position and velocity stages run for every world: for the others they recompute the
+        same values from an unchanged state.
+        """
+        m = self.walker.model
+        ids = torch.as_tensor(ids, device=self.device).reshape(-1)
+        if ids.dtype != torch.int64:
+            raise ValueError(f"ids must be a LongTensor of env indices, got dtype {ids.dtype}")
+        rows = ids.numel()
+        inputs = []
+        for name, x, dim in (("qpos", qpos, m.nq), ("qvel", qvel, m.nv), ("act", act, m.na), ("ctrl", ctrl, m.nu)):
+            x = torch.as_tensor(x)
+            if x.shape != (rows, dim):
+                raise ValueError(f"{name} must have shape [{rows}, {dim}] (one row per id), got {tuple(x.shape)}")
+            inputs.append(wp.from_torch(x.to(self.device, torch.float32).contiguous()))
+        if rows == 0:
+            return
+        d = self._d
+        with self._on_torch_stream():
+            wp.launch(
+                _reset_worlds, dim=rows,
+                inputs=[wp.from_torch(ids.contiguous(), dtype=wp.int64), *inputs],
+                outputs=[d.qpos, d.qvel, d.act, d.ctrl, d.qacc_warmstart, d.qacc, d.act_dot, d.qfrc_applied,
+                         d.time, d.overflow, self._failed],
+            )
+            mjw.fwd_position(self._m, d)
+            mjw.fwd_velocity(self._m, d)
+
+    def step(self, ctrl: torch.Tensor, root_targets: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """One control step with ``ctrl [N, nu]`` held; fixed base when ``root_targets=(pos [S+1, N, 3], quat [S+1, N, 4])``.
+
+        Returns the bool ``[N]`` mask of worlds that failed this step (their state is the one before it).
+        """
+        n, nu, s = self.num_envs, self.walker.model.nu, self.n_substeps
+        if tuple(ctrl.shape) != (n, nu):
+            raise ValueError(f"ctrl must have shape [{n}, {nu}], got {tuple(ctrl.shape)}")
+        self.ctrl.copy_(ctrl)
+        fixed = root_targets is not None
+        if fixed:
+            pos, quat = root_targets
+            if tuple(pos.shape) != (s + 1, n, 3) or tuple(quat.shape) != (s + 1, n, 4):
+                raise ValueError(
+                    f"root_targets must be (pos [{s + 1}, {n}, 3], quat [{s + 1}, {n}, 4]), "
+                    f"got {tuple(pos.shape)} and {tuple(quat.shape)}"
+                )
+            self._target_pos.copy_(pos)
+            self._target_quat.copy_(quat)
+        if self._use_graph and fixed not in self._graphs:
+            self._capture(fixed)
+        with self._on_torch_stream():
+            if self._use_graph:
+                wp.capture_launch(self._graphs[fixed])
+            else:
+                self._control_step(fixed)
+        return wp.to_torch(self._failed).clone()
+
+    # ------------------------------------------------------------------ reporting
+    def overflow_report(self) -> str | None:
+        """``None`` if no buffer ever overflowed, else a message naming the kinds and what to raise (reads the device)."""
+        count = int(self.overflow_count.item())
+        if count == 0:
+            return None
+        kinds = int(self._overflow_kinds.numpy()[0])
+        names = [f.name for f in mjw.OverflowType if f.value and not f.value & (f.value - 1) and kinds & f.value]
+        fixes = sorted({_OVERFLOW_FIX.get(k, "nconmax") for k in names})
+        return (
+            f"MuJoCo Warp buffer overflow in {count} world-step(s) ({', '.join(names)}): those envs were "
+            f"terminated; raise {' and '.join(fixes)} (now nconmax={self.nconmax}, njmax={self.njmax})"
+        )
+
+    # ------------------------------------------------------------------ kernels
+    def _control_step(self, fixed: bool) -> None:
+        m, d = self._m, self._d
+        n = self.num_envs
+        wp.launch(_save_state, dim=n, inputs=[d.qpos, d.qvel, d.act, d.actuator_force],
+                  outputs=[d.overflow, *self._saved])
+        for k in range(self.n_substeps + 1):
+            if fixed:
+                wp.launch(_hold_root, dim=n, inputs=[k, self._root_qadr, self._root_dadr, *self._targets],
+                          outputs=[d.qpos, d.qvel])
+            if k < self.n_substeps:
+                mjw.step(m, d)
+        wp.launch(
+            _check_worlds, dim=n, inputs=[BUFFER_OVERFLOWS, d.overflow, *self._saved],
+            outputs=[d.qpos, d.qvel, d.act, d.actuator_force, d.qacc_warmstart, self._failed,
+                     self._overflow_count, self._overflow_kinds],
+        )
+        mjw.kinematics(m, d)
+        mjw.com_pos(m, d)
+
+    def _on_torch_stream(self):
+        # Warp work is queued on torch's current stream: ordered with the task's torch ops and safe
+        # for torch's caching allocator, with no host synchronisation.
+        if self.device.type == "cpu":
+            return wp.ScopedDevice("cpu")
+        return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.device)))
+
+    def _capture(self, fixed: bool) -> None:
+        # A CUDA graph cannot be captured on torch's legacy default stream: capture on warp's own
+        # stream once, then launch it on torch's stream every step.
+        torch.cuda.current_stream(self.device).synchronize()
+        with wp.ScopedDevice(self._wp_device), wp.ScopedCapture(self._wp_device) as capture:
+            self._control_step(fixed)
+        self._graphs[fixed] = capture.graph
+
+    def __repr__(self) -> str:
+        return (f"WarpPhysics(num_envs={self.num_envs}, device={str(self.device)!r}, n_substeps={self.n_substeps}, "
+                f"nconmax={self.nconmax}, njmax={self.njmax})")
