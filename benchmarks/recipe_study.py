@@ -1,0 +1,162 @@
+"""The recipe study: which settings make the student track whole clips, measured on this machine.
+
+Each *arm* is a named list of config overrides on top of a common base: PPO from random
+initialisation on the full-physics (stage-2) env, the four fixed clips of the learning benchmark
+(:data:`benchmarks.learning.CLIPS`, 2.5-4.5 s each). Every (arm, seed) trains in chunks of
+``--eval-every`` iterations; after each chunk the latest checkpoint is evaluated deterministically
+from every clip's first frame to its end (success = the clip's end reached without the
+tracking-error termination) and the point (frames, wall time, success, episode length, joint error,
+MPJPE) is appended to ``<out>/<arm>_seed<seed>/curve.json``, written atomically. The training run
+itself is a normal run folder under ``--runs`` (checkpoints every chunk), so an interrupted study
+continues where it stopped: rerun the same command (finished points are kept, the trainer
+resumes from its latest checkpoint). ``summary.json`` and ``study.png`` collect every arm.
+
+Run ``python benchmarks/recipe_study.py --arms base256 --seeds 0 1 --iterations 500`` (at
+``nice -n 19`` next to other work); ``--list`` prints the arms.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.common import machine_info, write_json  # noqa: E402
+from benchmarks.learning import CLIPS  # noqa: E402
+
+BASE = (
+    "stage2.teacher.enabled=false", f"env.clips=[{','.join(CLIPS)}]", "run.progress=false",
+    "run.render=false", "env.num_envs=256", "ppo.steps_per_env=32", "ppo.schedule=fixed", "ppo.lr=3e-4",
+    "env.nthread=1", "run.update_threads=1",
+)
+# arm -> overrides on top of BASE (the levers of the study)
+ARMS = {
+    "base256": (),
+    "base64": ("env.num_envs=64",),
+    "adaptive_kl": ("ppo.schedule=adaptive", "ppo.desired_kl=0.01", "ppo.min_lr=5e-5"),
+    "gamma0.98": ("ppo.gamma=0.98",),
+    "epochs2": ("ppo.num_epochs=2",),
+}
+CURVE = "curve.json"
+
+
+def arm_config(arm: str, seed: int, iterations: int, eval_every: int, extra=()):
+    from torchrl_mmppo.training import make_config
+
+    if arm not in ARMS:
+        raise SystemExit(f"unknown arm {arm!r}; known: {sorted(ARMS)}")
+    overrides = [*BASE, *ARMS[arm], f"stage2.iterations={iterations}", f"run.seed={seed}",
+                 f"run.checkpoint_interval={eval_every}", *extra]
+    return make_config("quickstart", overrides=overrides), overrides
+
+
+def run_arm(arm: str, seed: int, args) -> dict:
+    """Train (or continue) one (arm, seed), evaluating after every chunk; return its curve record."""
+    from torchrl_mmppo.training import CheckpointManager, StageTrainer, evaluate_checkpoint
+
+    cfg, overrides = arm_config(arm, seed, args.iterations, args.eval_every, args.set)
+    out = args.out / f"{arm}_seed{seed}"
+    run_dir = args.runs / f"{arm}_seed{seed}" / "stage2"
+    path = out / CURVE
+    record = json.loads(path.read_text()) if path.exists() else None
+    if record is None or record.get("overrides") != overrides:
+        record = {"arm": arm, "seed": seed, "overrides": overrides, "machine": machine_info(),
+                  "points": [], "wall_time_s": 0.0}
+    resume = CheckpointManager(run_dir / "checkpoints").latest() is not None
+    trainer = StageTrainer(cfg, 2, run_dir, resume=resume)
+    done = {p["iteration"] for p in record["points"]}
+    try:
+        while trainer.iteration < args.iterations:
+            t0 = time.perf_counter()
+            trainer.train(stop_after=args.eval_every)
+            record["wall_time_s"] += time.perf_counter() - t0
+            if trainer.iteration in done:
+                continue
+            ckpt = CheckpointManager(run_dir / "checkpoints").latest()
+            ev = evaluate_checkpoint(ckpt, episodes=args.eval_episodes, max_steps=args.eval_max_steps)
+            record["points"].append({"iteration": trainer.iteration, "frames": trainer.frames,
+                                     "train_wall_s": round(record["wall_time_s"], 1),
+                                     **ev["summary"], "per_clip": ev["per_clip"]})
+            write_json(path, record)
+            s = ev["summary"]
+            print(f"{arm} seed {seed} it {trainer.iteration} frames {trainer.frames}: success "
+                  f"{s['success_rate']:.2f} steps {s['episode_steps']:.0f} mpjpe_l {s['mpjpe_local_mm']:.0f} mm",
+                  flush=True)
+    finally:
+        trainer.close()
+    return record
+
+
+def summarize(records: list[dict]) -> dict:
+    arms: dict = {}
+    for r in records:
+        if not r["points"]:
+            continue
+        last = r["points"][-1]
+        arms.setdefault(r["arm"], {})[str(r["seed"])] = {
+            k: last[k] for k in ("iteration", "frames", "train_wall_s", "success_rate", "episode_steps",
+                                 "mpjpe_local_mm", "mpjpe_mm", "joint_error_rad")}
+    for arm, seeds in arms.items():
+        vals = list(seeds.values())
+        seeds["mean"] = {k: statistics.fmean(v[k] for v in vals) for k in vals[0]}
+    return arms
+
+
+def plot(records: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+    panels = [("frames", "success_rate", "eval success (clip end reached)", 1e-6, "frames (M)"),
+              ("frames", "episode_steps", "eval episode length (steps of 0.03 s)", 1e-6, "frames (M)"),
+              ("train_wall_s", "success_rate", "eval success vs wall time", 1 / 60, "training wall time (min)")]
+    colours = {}
+    for ax, (x, y, title, scale, xlabel) in zip(axes, panels):
+        for r in records:
+            c = colours.setdefault(r["arm"], f"C{len(colours)}")
+            pts = r["points"]
+            ax.plot([p[x] * scale for p in pts], [p[y] for p in pts], color=c,
+                    label=f"{r['arm']} s{r['seed']}", alpha=0.85, linestyle=["-", "--", ":"][r["seed"] % 3])
+        ax.set_title(title)
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--arms", nargs="+", default=["base256"])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--iterations", type=int, default=400)
+    parser.add_argument("--eval-every", type=int, default=25)
+    parser.add_argument("--eval-episodes", type=int, default=1)
+    parser.add_argument("--eval-max-steps", type=int, default=200, help="longer than every benchmark clip")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/recipe"))
+    parser.add_argument("--runs", type=Path, default=Path("runs/recipe"))
+    parser.add_argument("--list", action="store_true")
+    args = parser.parse_args(argv)
+    if args.list:
+        for arm, over in ARMS.items():
+            print(f"{arm}: {' '.join(over) or '(base)'}")
+        return {}
+    records = [run_arm(arm, seed, args) for arm in args.arms for seed in args.seeds]
+    all_records = [json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))]
+    summary = summarize(all_records)
+    write_json(args.out / "summary.json", {"base": list(BASE), "arms": {a: list(ARMS[a]) for a in ARMS},
+                                           "final": summary})
+    plot(all_records, args.out / "study.png")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
