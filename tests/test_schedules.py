@@ -340,3 +340,40 @@ def test_make_lr_schedule_names():
         make_lr_schedule("step", _optimizer(1e-3))
     for name in ("fixed", "adaptive", "linear", "cosine"):
         assert repr(name) in str(err.value)
+
+
+# --------------------------------------------------------------------------- adaptive KL, one decision per update
+class TestAdaptiveKLPerIteration:
+    def test_minibatch_rule_climbs_within_an_update_and_ends_at_the_floor(self):
+        # the KL against the behaviour policy is 0 at the first mini-batch and grows with every step:
+        # the per-mini-batch rule raises the lr early and lowers it late, ending each update at min_lr
+        sched = AdaptiveKLLR(_optimizer(5e-5), desired_kl=0.01, min_lr=5e-5, max_lr=1e-2)
+        kls = [0.0, 0.001, 0.002, 0.004, 0.008, 0.015, 0.025, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03, 0.03]
+        used = []
+        for kl in kls:
+            used.append(sched.lr)
+            sched.step_minibatch(kl)
+        assert max(used) == pytest.approx(5e-5 * 1.5 ** 3)  # kl 0.0 leaves it; 0.001, 0.002, 0.004 raise it
+        assert sched.lr == pytest.approx(5e-5)
+
+    def test_iteration_rule_holds_the_lr_within_an_update(self):
+        opt = _optimizer(1e-3)
+        sched = AdaptiveKLLR(opt, desired_kl=0.01, decide="iteration")
+        for kl in (0.0, 0.001, 0.03):
+            assert sched.step_minibatch(kl) == 1e-3
+            assert opt.param_groups[0]["lr"] == 1e-3
+        assert sched.step_iteration() == pytest.approx(1e-3 / 1.5)  # last KL 0.03 > 2 * 0.01
+        for kl in (0.0, 0.002):
+            sched.step_minibatch(kl)
+        assert sched.step_iteration() == pytest.approx(1e-3)  # last KL 0.002 < 0.005: raised again
+        sched.step_minibatch(0.01)
+        assert sched.step_iteration() == pytest.approx(1e-3)  # within [desired/2, 2 desired]: unchanged
+        assert sched.iteration == 3
+
+    def test_iteration_rule_without_minibatches_keeps_the_lr(self):
+        sched = AdaptiveKLLR(_optimizer(1e-3), decide="iteration")
+        assert sched.step_iteration() == 1e-3
+
+    def test_unknown_decision_names_the_valid_ones(self):
+        with pytest.raises(ValueError, match=r"decide must be one of \['minibatch', 'iteration'\]"):
+            AdaptiveKLLR(_optimizer(1e-3), decide="epoch")

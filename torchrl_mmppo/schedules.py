@@ -305,12 +305,21 @@ class FixedLR(LRSchedule):
 
 
 class AdaptiveKLLR(LRSchedule):
-    """rsl_rl's adaptive learning rate (``schedule="adaptive"``), one decision per mini-batch.
+    """rsl_rl's adaptive learning rate (``schedule="adaptive"``): the lr follows a KL target.
 
     With ``kl`` the mean Gaussian ``KL(old || new)`` of the mini-batch (``kl_gaussian`` of
     :class:`~torchrl_mmppo.objectives.MMPPOLoss` with ``return_behavior_kl=True``):
     ``kl > 2 desired_kl`` -> ``lr = max(min_lr, lr / factor)``; ``0 < kl < desired_kl / 2`` ->
-    ``lr = min(max_lr, lr * factor)``; otherwise unchanged. After ``max_lr_restriction_epoch``
+    ``lr = min(max_lr, lr * factor)``; otherwise unchanged.
+
+    ``decide="minibatch"`` (rsl_rl's rule) decides after every mini-batch. The KL is measured
+    against the behaviour policy that collected the batch, so it is 0 at the first mini-batch of
+    every update and grows with each optimiser step: the lr climbs by ``factor`` per mini-batch at
+    the start of each update and falls back at its end (with 5 epochs x 4 mini-batches on the
+    CMU humanoid: from ``min_lr`` to ~7.6x ``min_lr`` and back, every iteration), so the lr after
+    the update always reads ``min_lr``. ``decide="iteration"`` makes one decision per update, in
+    :meth:`step_iteration`, from the KL of the update's last mini-batch (the policy's whole move
+    over the update): the lr is then constant within an update. After ``max_lr_restriction_epoch``
     iterations (``iteration > max_lr_restriction_epoch``) the cap becomes
     ``max_lr_after_certain_epoch``, likewise the floor with ``min_lr_*``; ``None`` disables a
     restriction. When a bound moves, the lr is clamped into the new ``[min, max]`` on the next
@@ -322,9 +331,13 @@ class AdaptiveKLLR(LRSchedule):
         >>> sched = AdaptiveKLLR(opt, desired_kl=0.01)
         >>> sched.step_minibatch(kl=0.05), sched.step_minibatch(kl=0.001), opt.param_groups[0]["lr"]
         (0.0006666666666666666, 0.001, 0.001)
+        >>> per_update = AdaptiveKLLR(opt, lr=1e-3, desired_kl=0.01, decide="iteration")
+        >>> per_update.step_minibatch(kl=0.0), per_update.step_minibatch(kl=0.05), per_update.step_iteration()
+        (0.001, 0.001, 0.0006666666666666666)
     """
 
     needs_kl = True
+    DECISIONS = ("minibatch", "iteration")
 
     def __init__(
         self,
@@ -339,8 +352,13 @@ class AdaptiveKLLR(LRSchedule):
         min_lr_after_certain_epoch: float | None = 5e-5,
         min_lr_restriction_epoch: int | None = 25000,
         factor: float = 1.5,
+        decide: str = "minibatch",
     ):
         super().__init__(optimizer)
+        if decide not in self.DECISIONS:
+            raise ValueError(f"decide must be one of {list(self.DECISIONS)}, got {decide!r}")
+        self.decide = decide
+        self._last_kl: float | None = None
         lr = float(optimizer.param_groups[0]["lr"] if lr is None else lr)
         if not float(desired_kl) > 0:
             raise ValueError(f"desired_kl must be > 0, got {desired_kl!r}")
@@ -386,7 +404,20 @@ class AdaptiveKLLR(LRSchedule):
         kl = float(kl)
         if not math.isfinite(kl):
             raise ValueError(f"the KL must be finite, got {kl}")
-        low, high = self.bounds(self.iteration if iteration is None else _check_iteration(iteration))
+        if self.decide == "iteration":
+            self._last_kl = kl
+            return self._lr
+        return self._decide(kl, self.iteration if iteration is None else _check_iteration(iteration))
+
+    def step_iteration(self) -> float:
+        """Count a finished update; with ``decide="iteration"`` apply the rule to its last KL first."""
+        if self.decide == "iteration" and self._last_kl is not None:
+            self._decide(self._last_kl, self.iteration)
+            self._last_kl = None
+        return super().step_iteration()
+
+    def _decide(self, kl: float, iteration: int) -> float:
+        low, high = self.bounds(iteration)
         lr = self._lr
         if kl > 2.0 * self.desired_kl:
             lr = lr / self.factor

@@ -1,5 +1,6 @@
 """The stage trainer: exact resume, stage-2 initialisation, auxiliary modules wired in, bf16."""
 import copy
+import math
 import random
 
 import pytest
@@ -193,3 +194,50 @@ def test_symmetric_normaliser_commutes_with_the_mirror(stage1_run):
     other = vecnorm._stateful_norm(mirror.mirror_tensordict(raw).select(*vecnorm.in_keys))
     assert max(float((plain[k] - other[k]).abs().max()) for k in vecnorm.in_keys) > 1e-2
     env.close()
+
+
+@pytest.mark.parametrize("decide", ["minibatch", "iteration"])
+def test_logged_lr_is_what_the_update_steps_used(tmp_path, decide):
+    """``schedule/lr`` is the mean lr of the update's optimiser steps, with its min and max beside it.
+
+    With the per-mini-batch adaptive rule the lr moves within an update (the KL to the behaviour
+    policy is 0 at the first mini-batch, which raises the lr); logging the lr left after the update
+    hid that. With one decision per update the lr is constant within it.
+    """
+    cfg = tiny_config("iterations=2", "ppo.schedule=adaptive", "ppo.lr=1e-3", "ppo.min_lr=1e-4",
+                      "ppo.num_epochs=2", "ppo.num_minibatches=2", f"ppo.adaptive_decide={decide}")
+    trainer = StageTrainer(cfg, 1, tmp_path / "stage1")
+    seen = []
+    step = trainer.optim.step
+
+    def spy(*args, **kwargs):
+        seen.append(trainer.optim.param_groups[0]["lr"])
+        return step(*args, **kwargs)
+
+    trainer.optim.step = spy
+    kls = []
+    decide_kl = trainer.lr_schedule.step_minibatch
+
+    def spy_kl(kl, *args, **kwargs):
+        kls.append(float(kl))
+        return decide_kl(kl, *args, **kwargs)
+
+    trainer.lr_schedule.step_minibatch = spy_kl
+    try:
+        metrics = trainer.train(stop_after=1)
+    finally:
+        trainer.close()
+    assert len(seen) == 4
+    assert metrics["schedule/lr"] == pytest.approx(sum(seen) / 4)
+    assert (metrics["schedule/lr_min"], metrics["schedule/lr_max"]) == (min(seen), max(seen))
+    assert math.isfinite(metrics["train/kl_last"]) and metrics["train/kl_last"] >= 0
+    if decide == "minibatch":
+        # each step used the lr the rule gave for that mini-batch's KL (measured before the step)
+        expected, lr = [], 1e-3
+        for kl in kls:
+            lr = lr / 1.5 if kl > 0.02 else lr * 1.5 if 0 < kl < 0.005 else lr
+            expected.append(min(1e-2, max(1e-4, lr)))
+        assert seen == pytest.approx(expected)
+        assert kls[0] == 0.0  # the first mini-batch's policy is the behaviour policy
+    else:
+        assert len(set(seen)) == 1

@@ -31,6 +31,8 @@ from typing import Any, Optional
 
 import yaml
 
+from torchrl_mmppo.schedules import AdaptiveKLLR
+
 __all__ = [
     "ConfigError",
     "EnvConfig",
@@ -157,6 +159,9 @@ class PPOConfig:
     """``"fixed"``, ``"adaptive"`` (KL rule), ``"linear"`` or ``"cosine"`` (over the stage's iterations)."""
     desired_kl: float = 0.01
     """Target KL of the adaptive schedule."""
+    adaptive_decide: str = "minibatch"
+    """When the adaptive schedule decides: ``"minibatch"`` (rsl_rl's rule: the lr climbs during each
+    update and falls back at its end) or ``"iteration"`` (once per update, from its last KL)."""
     min_lr: float = 1e-4
     """Floor of the adaptive schedule (and end value of linear/cosine)."""
     max_lr: float = 1e-2
@@ -179,6 +184,8 @@ class PPOConfig:
         _check(self.schedule in ("fixed", "adaptive", "linear", "cosine"), f"{path}.schedule", self.schedule,
                "must be one of ['fixed', 'adaptive', 'linear', 'cosine']")
         _check(self.desired_kl > 0, f"{path}.desired_kl", self.desired_kl, "must be > 0")
+        _check(self.adaptive_decide in AdaptiveKLLR.DECISIONS, f"{path}.adaptive_decide", self.adaptive_decide,
+               f"must be one of {list(AdaptiveKLLR.DECISIONS)}")
         _check(0 < self.min_lr <= self.max_lr, f"{path}.min_lr", self.min_lr, f"must be in (0, max_lr={self.max_lr}]")
         if self.schedule == "adaptive":
             _check(self.min_lr <= self.lr <= self.max_lr, f"{path}.lr", self.lr,

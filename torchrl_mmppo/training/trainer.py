@@ -301,7 +301,8 @@ class StageTrainer:
         self.params = [q for q in list(self.actor.parameters()) + list(self.critic.parameters()) if q.requires_grad]
         self.optim = torch.optim.Adam(self.params, lr=p.lr, fused=True)  # one kernel per step (PyTorch's fused CPU/CUDA Adam)
         kwargs = {"fixed": dict(lr=p.lr), "linear": dict(min_lr=p.min_lr), "cosine": dict(min_lr=p.min_lr),
-                  "adaptive": dict(lr=p.lr, desired_kl=p.desired_kl, min_lr=p.min_lr, max_lr=p.max_lr)}[p.schedule]
+                  "adaptive": dict(lr=p.lr, desired_kl=p.desired_kl, min_lr=p.min_lr, max_lr=p.max_lr,
+                                decide=p.adaptive_decide)}[p.schedule]
         self.lr_schedule = make_lr_schedule(p.schedule, self.optim, total_iterations=self.scfg.iterations, **kwargs)
         mirror_kwargs = {}
         if sym.mirror_loss_coeff > 0:
@@ -480,6 +481,7 @@ class StageTrainer:
         rb.extend(flat.exclude("next"))  # the losses read only the current step (GAE already ran)
         imitation_on = flags.get("imitation_applies", False)
         dagger_on = flags.get("dagger_update", False)
+        lr_steps: list[float] = []
         for _ in range(p.num_epochs):
             for _ in range(p.num_minibatches):
                 mb = rb.sample()
@@ -503,6 +505,7 @@ class StageTrainer:
                     kl = self.ctx.mean(float(out["kl_gaussian"]))
                     add("train/kl", kl)
                     self.lr_schedule.step_minibatch(kl)
+                lr_steps.append(self.optim.param_groups[0]["lr"])  # the lr this mini-batch's step uses
                 groups = [(self.optim, self.params, p.max_grad_norm)]
                 if dagger_on:
                     # the student mean of the PPO forward above: no second student pass; the
@@ -530,7 +533,13 @@ class StageTrainer:
             loss = self.rnd.loss(batch)
             self._step(self.rnd.optimizer, rnd_params, loss, 1e9)
             add("loss/rnd", loss.detach())
-        return {name: _mean(v) for name, v in logs.items()}
+        metrics = {name: _mean(v) for name, v in logs.items()}
+        # the lr the update's steps used (an adaptive lr moves within an update: its end value alone misleads)
+        metrics.update({"schedule/lr": _mean(lr_steps), "schedule/lr_min": min(lr_steps),
+                        "schedule/lr_max": max(lr_steps)})
+        if "train/kl" in logs:
+            metrics["train/kl_last"] = float(logs["train/kl"][-1])  # the policy's whole move over the update
+        return metrics
 
     def _learn(self, batch: TensorDictBase, k: int, flags: dict) -> dict[str, float]:
         """The learner phase of an iteration: batch metrics, reward transforms, GAE, the update."""
@@ -566,13 +575,11 @@ class StageTrainer:
         t_collect = time.perf_counter() - t0
         with torch_threads(self.update_threads):
             metrics = self._learn(batch, k, flags)
-        lr_used = self.optim.param_groups[0]["lr"]
         self.lr_schedule.step_iteration()
         self.collector.update_policy_weights_()
         self.frames += batch.numel() * self.ctx.world_size
         dt = time.perf_counter() - t0
         metrics.update({
-            "schedule/lr": lr_used,
             "perf/fps": batch.numel() * self.ctx.world_size / dt,
             "perf/collect_s": t_collect,
             "perf/iteration_s": dt,
