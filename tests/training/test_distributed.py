@@ -37,7 +37,9 @@ def _worker(rank: int, world: int, port: int, queue):
     params[1].grad = None if rank == 1 else params[1].grad  # a missing grad counts as zero
     ctx.all_reduce_grads(params)
     kl = ctx.mean(0.1 * (rank + 1))
-    queue.put((rank, [p.detach().clone() for p in params], [p.grad.clone() for p in params], kl))
+    # plain lists, not tensors: a tensor in a multiprocessing queue is shared through a file
+    # descriptor served by this process, which may have exited by the time the parent reads it
+    queue.put((rank, [p.detach().tolist() for p in params], [p.grad.tolist() for p in params], kl))
     ctx.close()
 
 
@@ -48,7 +50,8 @@ def test_two_ranks_broadcast_and_average_gradients():
     procs = [ctx.Process(target=_worker, args=(r, world, port, queue)) for r in range(world)]
     for p in procs:
         p.start()
-    out = dict((r, (w, g, kl)) for r, w, g, kl in (queue.get(timeout=120) for _ in procs))
+    out = {r: ([torch.tensor(x) for x in w], [torch.tensor(x) for x in g], kl)
+           for r, w, g, kl in (queue.get(timeout=120) for _ in procs)}
     for p in procs:
         p.join(timeout=60)
         assert p.exitcode == 0
