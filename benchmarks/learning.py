@@ -128,9 +128,9 @@ def _train_stage(cfg, stage: int, directory: Path, proto: Protocol, *, init_from
         while trainer.iteration < cfg.stage(stage).iterations:
             trainer.train(stop_after=proto.eval_every)
             ckpt = CheckpointManager(directory / "checkpoints").latest()
-            ev = evaluate_checkpoint(ckpt, episodes=proto.eval_episodes, max_steps=proto.eval_max_steps)
+            ev = evaluate_checkpoint(ckpt, episodes=proto.eval_episodes, max_steps=proto.eval_max_steps, baseline=False)
             evals.append({"frames": frame_offset + trainer.frames, "iteration": trainer.iteration,
-                          "stage": stage, **ev["summary"]})
+                          "stage": stage, **ev["overall"]})
         frames = trainer.frames
     finally:
         trainer.close()
@@ -162,9 +162,10 @@ def run_arm(arm: str, seed: int, proto: Protocol, root: Path) -> dict:
         raise ValueError(f"unknown arm {arm!r}; expected one of {ARMS}")
     wall = time.perf_counter() - start
     ckpt = CheckpointManager(final_dir / "checkpoints").latest()
-    final = evaluate_checkpoint(ckpt, episodes=proto.final_eval_episodes, max_steps=proto.eval_max_steps)
+    final = evaluate_checkpoint(ckpt, episodes=proto.final_eval_episodes, max_steps=proto.eval_max_steps,
+                                baseline=False)
     result = {"arm": arm, "seed": seed, "wall_time_s": wall, "train_curve": train, "eval_curve": evals,
-              "final": final["summary"], "final_per_clip": final["per_clip"], "run_folder": str(out)}
+              "final": final["overall"], "final_per_clip": final["per_clip"], "run_folder": str(out)}
     write_json(out / RESULT_FILE, {"protocol": _protocol_dict(proto), **result})
     return result
 

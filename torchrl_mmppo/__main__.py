@@ -1,13 +1,13 @@
-"""Command line: ``python -m torchrl_mmppo train | eval | render | bench``.
+"""Command line: python -m torchrl_mmppo train | eval | render | clips | bench.
 
-``train`` with no arguments runs the quick-start: stage 1 (fixed base, PPO) then stage 2
-(DAgger-MMPPO) on the bundled CMU walking clips, and writes a run folder with ``report.md``.
-Multi-process: ``torchrun --nproc_per_node=2 -m torchrl_mmppo train --preset smoke``.
+train with no arguments runs the quick-start: stage 1 (fixed base, PPO) then stage 2
+(DAgger-MMPPO) on the bundled CMU walking clips, and writes a run folder with report.md.
+Multi-process: torchrun --nproc_per_node=2 -m torchrl_mmppo train --preset smoke.
 """
 from __future__ import annotations
 
 import argparse
-import json
+import logging
 import sys
 from pathlib import Path
 
@@ -23,7 +23,13 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    train = sub.add_parser("train", help="train stage 1, stage 2, or both (default) and write a run folder")
+    train = sub.add_parser(
+        "train", help="train stage 1, stage 2, or both (default) and write a run folder",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="choosing clips (python -m torchrl_mmppo clips lists the ids):\n"
+               "  --set env.clips=[CMU_016_22,CMU_038_03]   train on these clips only (default: all 36)\n"
+               "  --set env.eval_clips=[CMU_016_22]         hold these out: trained on the rest, evaluated\n"
+               "                                            and reported separately")
     train.add_argument("--stage", type=int, choices=(1, 2), default=None,
                        help="run only this stage (default: both; stage 2 alone needs --init-from)")
     train.add_argument("--init-from", type=Path, default=None, metavar="RUN",
@@ -37,17 +43,26 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="dotted override, repeatable (e.g. --set ppo.lr=3e-4 --set stage2.iterations=50)")
 
-    ev = sub.add_parser("eval", help="evaluate a run's final policy per clip (writes eval.json)")
+    ev = sub.add_parser("eval", help="evaluate a stage's final policy per clip against the zero-residual control")
     ev.add_argument("run", type=Path)
     ev.add_argument("--stage", type=int, choices=(1, 2), default=None, help="default: the last stage present")
-    ev.add_argument("--episodes", type=int, default=None, help="episodes per clip (default: run.eval_episodes)")
-    ev.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: run.eval_max_steps)")
+    ev.add_argument("--clips", nargs="+", default=None, metavar="ID",
+                    help="clip ids to evaluate, any of the library (default: the stage's training and held-out clips)")
+    ev.add_argument("--episodes", type=int, default=None, help="episodes per clip, >= 1 (default: run.eval_episodes)")
+    ev.add_argument("--max-steps", type=int, default=None,
+                    help="cap on an episode's steps, >= 1 (default: none, to the clip's end); a cut episode is no success")
+    ev.add_argument("--json", type=Path, default=None, metavar="PATH",
+                    help="results file (default: a new RUN/eval/stage<N>_<time>.json)")
+    ev.add_argument("--no-baseline", action="store_true", help="skip the zero-residual control")
 
-    rd = sub.add_parser("render", help="render agent vs reference: PNG film strip and MP4/GIF")
+    rd = sub.add_parser("render", help="render agent vs reference on one clip: labelled PNG film strip and MP4")
     rd.add_argument("run", type=Path)
-    rd.add_argument("--stage", type=int, choices=(1, 2), default=None)
-    rd.add_argument("--steps", type=int, default=90, help="control steps to render")
+    rd.add_argument("--stage", type=int, choices=(1, 2), default=None, help="default: the last stage present")
+    rd.add_argument("--clip", default=None, metavar="ID", help="clip id (default: the stage's first training clip)")
+    rd.add_argument("--steps", type=int, default=None, help="control steps at most, >= 1 (default: run.render_steps)")
+    rd.add_argument("--out", type=Path, default=None, metavar="DIR", help="folder (default: RUN/renders)")
 
+    sub.add_parser("clips", help="list the clip ids of the bundled library with their lengths")
     sub.add_parser("bench", help="benchmarks live in benchmarks/ (see `make bench`)")
     return parser
 
@@ -70,24 +85,77 @@ def _train(args) -> int:
     return 0
 
 
+def format_eval(results: dict) -> str:
+    """The per-clip table of an evaluation, rounded, with the overall and control rows."""
+    from torchrl_mmppo.training.report import describe_evaluation
+
+    head = f"{'clip':<12} {'split':<8} {'success':>7} {'episode s / possible':>20} {'joint err':>9} {'MPJPE':>7} {'root-rel':>8}"
+    units = f"{'':<12} {'':<8} {'':>7} {'':>20} {'(rad)':>9} {'(mm)':>7} {'(mm)':>8}"
+
+    def row(name, split, m):
+        return (f"{name:<12} {split:<8} {m['success_rate']:>7.2f} {m['episode_s']:>9.2f} / {m['full_episode_s']:>8.2f} "
+                f"{m['joint_error_rad']:>9.3f} {m['mpjpe_mm']:>7.1f} {m['mpjpe_local_mm']:>8.1f}")
+
+    cap = "to each clip's end" if results["max_steps"] is None else f"at most {results['max_steps']} steps"
+    lines = [f"stage {results['stage']} policy, iteration {results['iteration']}: {results['episodes_per_clip']} "
+             f"episode(s) per clip from its first frame, deterministic actions, {cap}", head, units]
+    lines += [row(clip, m.get("split", ""), m) for clip, m in results["per_clip"].items()]
+    for split, m in results.get("overall_by_split", {}).items():
+        lines.append(row(f"all {split}", "", m))
+    lines.append(row("overall", "", results["overall"]))
+    if "baseline" in results:
+        lines.append(row("control", "", results["baseline"]["overall"]) + "  (zero residual: holds the reference pose)")
+    lines += ["", describe_evaluation(results)]
+    return "\n".join(lines)
+
+
 def _eval(args) -> int:
     from torchrl_mmppo.training.run import evaluate_run
 
-    results, path = evaluate_run(args.run, stage=args.stage, episodes=args.episodes, max_steps=args.max_steps)
-    print(json.dumps(results["summary"], indent=2))
-    print(f"eval: {path}")
+    results, path, note = evaluate_run(args.run, stage=args.stage, clips=args.clips, episodes=args.episodes,
+                                       max_steps=args.max_steps, json_path=args.json, baseline=not args.no_baseline)
+    print(format_eval(results))
+    print(f"eval: {path}" + (f" ({note})" if note else ""))
     return 0
 
 
 def _render(args) -> int:
     from torchrl_mmppo.training.run import render_run
 
-    files, note = render_run(args.run, stage=args.stage, steps=args.steps)
+    files, note = render_run(args.run, stage=args.stage, clip=args.clip, steps=args.steps, out=args.out)
     for f in files:
         print(f"wrote {f}")
     if note:
         print(note)
     return 0
+
+
+def _clips(args) -> int:
+    from torchrl_mmppo.envs import MotionLibrary
+
+    library = MotionLibrary()
+    print(f"{'clip id':<12} {'frames':>6} {'seconds':>7}")
+    for i, clip in enumerate(library.clip_ids):
+        print(f"{clip:<12} {int(library.lengths[i]):>6} {float(library.duration(i)):>7.2f}")
+    print(f"{library.num_clips} clips, {library.total_frames} frames. Train on some: --set env.clips=[ID,...]; "
+          "hold some out: --set env.eval_clips=[ID,...]")
+    return 0
+
+
+class _StderrHandler(logging.Handler):
+    """Writes the bare message to the current ``sys.stderr``."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        print(self.format(record), file=sys.stderr, flush=True)
+
+
+def _show_progress_messages() -> None:
+    """The library's INFO messages (run folder, stages, evaluation, rendering) on stderr, unadorned."""
+    log = logging.getLogger("torchrl_mmppo")
+    if not any(isinstance(h, _StderrHandler) for h in log.handlers):
+        log.addHandler(_StderrHandler())
+    log.setLevel(logging.INFO)
+    log.propagate = False  # a root handler set up by a dependency would print every line twice
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -97,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "bench":
         print("Benchmarks are scripts in benchmarks/ (bench_env.py, bench_update.py, bench_train.py); run `make bench`.")
         return 0
+    if args.command == "clips":
+        return _clips(args)
+    _show_progress_messages()
     from torchrl_mmppo.training.checkpoint import CheckpointError
     from torchrl_mmppo.training.config import ConfigError
     from torchrl_mmppo.training.run import RunError

@@ -1,9 +1,11 @@
 """Pick MuJoCo's off-screen GL backend before mujoco is imported (headless machines)."""
 from __future__ import annotations
 
+import contextlib
 import ctypes.util
 import os
 import sys
+import warnings
 
 
 def default_headless_gl() -> None:
@@ -23,3 +25,20 @@ def default_headless_gl() -> None:
         return
     os.environ["MUJOCO_GL"] = "osmesa"
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+
+@contextlib.contextmanager
+def quiet_glfw_probe():
+    """Silence glfw's "DISPLAY environment variable is missing" warning inside the block.
+
+    dm_control probes glfw first when ``MUJOCO_GL`` is unset (no OSMesa here); on a headless machine
+    that probe warns although nothing of ours uses glfw. Wrap dm_control's first import in this.
+
+    Example:
+        >>> with quiet_glfw_probe():
+        ...     pass
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*DISPLAY environment variable is missing")
+        warnings.filterwarnings("ignore", message=".*The GLFW library is not initialized")
+        yield

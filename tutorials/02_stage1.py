@@ -54,7 +54,7 @@ def main(args: Args) -> None:
         trainer.close()
     ckpt = trainer.checkpoints.latest()
     ev = evaluate_checkpoint(ckpt, episodes=1, max_steps=60)
-    print(f"eval of {ckpt}: " + ", ".join(f"{k} {v:.3f}" for k, v in ev["summary"].items()))
+    print(f"eval of {ckpt}: " + ", ".join(f"{k} {v:.3f}" for k, v in ev["overall"].items()))
 
 
 if __name__ == "__main__":

@@ -176,9 +176,12 @@ def _check_last(x: np.ndarray, dim: int, name: str):
 
 def _build_arena(ghost: bool, timestep: float):
     # Imported lazily: dm_control is only needed to assemble the model.
-    from dm_control.locomotion.arenas import floors
-    from dm_control.locomotion.tasks.reference_pose import utils as ref_utils
-    from dm_control.locomotion.walkers import cmu_humanoid
+    from torchrl_mmppo._gl import quiet_glfw_probe
+
+    with quiet_glfw_probe():
+        from dm_control.locomotion.arenas import floors
+        from dm_control.locomotion.tasks.reference_pose import utils as ref_utils
+        from dm_control.locomotion.walkers import cmu_humanoid
 
     arena = floors.Floor()
     walkers = {"walker": ref_utils.add_walker(cmu_humanoid.CMUHumanoidPositionControlledV2020, arena)}

@@ -30,6 +30,7 @@ __all__ = [
     "ObservationNormalizer",
     "ReferenceResidualAction",
     "make_env",
+    "split_clips",
     "make_networks",
     "normalized_keys",
     "get_vecnorm",
@@ -95,6 +96,29 @@ class ReferenceResidualAction(Transform):
         return self.residual_scale * action + ref
 
 
+def split_clips(env_config) -> tuple[list[str], list[str]]:
+    """``(training clip ids, held-out clip ids)`` of an :class:`~torchrl_mmppo.training.config.EnvConfig`.
+
+    The training clips are ``env.clips`` (``None``: every bundled clip) minus ``env.eval_clips``.
+    Unknown ids raise ``KeyError`` listing the available ones.
+
+    Example:
+        >>> from torchrl_mmppo.training.config import EnvConfig
+        >>> train, held_out = split_clips(EnvConfig(eval_clips=["CMU_016_22"]))
+        >>> len(train), held_out
+        (35, ['CMU_016_22'])
+    """
+    from torchrl_mmppo.envs import MotionLibrary
+
+    every = list(MotionLibrary().clip_ids)
+    held_out = list(env_config.eval_clips or [])
+    unknown = [c for c in [*(env_config.clips or []), *held_out] if c not in every]
+    if unknown:
+        raise KeyError(f"unknown clip id(s) {unknown}; available: {every}")
+    train = [c for c in (env_config.clips or every) if c not in held_out]
+    return train, held_out
+
+
 def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, device: str | torch.device = "cpu",
              normalizer_state: dict | None = None, freeze_normalizer: bool = False) -> TransformedEnv:
     """``HumanoidMimicEnv`` for one stage, wrapped in ``VecNormV2`` (observations) and ``RewardSum``.
@@ -112,7 +136,7 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
     e = stage.env
     base = HumanoidMimicEnv(
         num_envs=num_envs or e.num_envs,
-        clips=e.clips,
+        clips=e.clips if not e.eval_clips else split_clips(e)[0],
         ref_steps=e.ref_steps,
         history=e.history,
         fixed_base=stage.fixed_base,

@@ -72,7 +72,11 @@ class EnvConfig:
     num_envs: int = 32
     """Humanoids simulated in one batched env (per process)."""
     clips: Optional[list[str]] = None
-    """Clip ids of the bundled CMU library to imitate; ``None`` = every bundled walking clip."""
+    """Clip ids of the bundled CMU library to imitate; ``None`` = every bundled walking clip
+    (``python -m torchrl_mmppo clips`` lists them)."""
+    eval_clips: Optional[list[str]] = None
+    """Held-out clips: removed from the training clips and evaluated separately at the end of the
+    stage (``None``: no held-out split). E.g. ``--set env.eval_clips=[CMU_016_22]``."""
     ref_steps: int = 5
     """Future reference frames K in the reference observation."""
     history: int = 1
@@ -102,6 +106,11 @@ class EnvConfig:
                self.termination_error_threshold, "must be > 0")
         _check(self.nthread >= 1, f"{path}.nthread", self.nthread, "must be >= 1")
         _check(self.residual_scale > 0, f"{path}.residual_scale", self.residual_scale, "must be > 0")
+        if self.eval_clips is not None:
+            _check(len(self.eval_clips) >= 1, f"{path}.eval_clips", self.eval_clips, "must name at least one clip or be None")
+            left = [c for c in (self.clips or []) if c not in self.eval_clips]
+            _check(self.clips is None or bool(left), f"{path}.eval_clips", self.eval_clips,
+                   f"holds out every training clip of {path}.clips={self.clips}: keep at least one to train on")
         known = ("comic", "alive", "energy", "action_rate")
         for name in self.reward_weights:
             _check(name in known, f"{path}.reward_weights", self.reward_weights, f"unknown term {name!r}; known: {list(known)}")
@@ -370,8 +379,9 @@ class RunConfig:
     """Checkpoints kept per stage (older ones are deleted)."""
     eval_episodes: int = 2
     """Evaluation episodes per clip at the end of each stage (deterministic actions)."""
-    eval_max_steps: int = 300
-    """Cap on the length of an evaluation episode (control steps)."""
+    eval_max_steps: Optional[int] = None
+    """Cap on the length of an evaluation episode (control steps); ``None``: every episode may run to
+    its clip's end. An episode cut by the cap before its clip's end does not count as a success."""
     render: bool = True
     """Render a film strip of agent vs reference at the end (skipped with a note if no GL)."""
     render_steps: int = 90
@@ -388,7 +398,8 @@ class RunConfig:
         _check(self.checkpoint_interval >= 1, f"{path}.checkpoint_interval", self.checkpoint_interval, "must be >= 1")
         _check(self.keep_checkpoints >= 1, f"{path}.keep_checkpoints", self.keep_checkpoints, "must be >= 1")
         _check(self.eval_episodes >= 0, f"{path}.eval_episodes", self.eval_episodes, "must be >= 0")
-        _check(self.eval_max_steps >= 1, f"{path}.eval_max_steps", self.eval_max_steps, "must be >= 1")
+        _check(self.eval_max_steps is None or self.eval_max_steps >= 1, f"{path}.eval_max_steps", self.eval_max_steps,
+               "must be >= 1 or None (to the clip's end)")
         _check(self.render_steps >= 1, f"{path}.render_steps", self.render_steps, "must be >= 1")
 
 

@@ -1,21 +1,44 @@
-"""Evaluation and rendering of a trained stage from its checkpoint.
+"""Evaluation and rendering of a trained stage from its checkpoint, on any clips of the library.
 
 :func:`evaluate_checkpoint` rebuilds the stage's env (observation normaliser loaded and frozen) and
-its student actor, starts ``episodes`` humanoids at the FIRST frame of every clip, runs deterministic
-actions (the Gaussian mean) and reports per clip and overall:
+its student actor, starts ``episodes`` humanoids at the FIRST frame of every requested clip, runs
+deterministic actions (the Gaussian mean) and reports per clip and under ``"overall"``:
 
-- ``success_rate``: fraction of episodes that reach the clip's end (or the step cap ``max_steps``)
-  without terminating on the tracking-error threshold;
+- ``success_rate``: fraction of episodes that reach the clip's end (truncation) without terminating
+  on the tracking-error threshold. An episode cut by ``max_steps`` before its clip's end is NOT a
+  success (it counts in ``cut_rate``). Training's ``train/success_rate`` is a different number:
+  training episodes start at random frames, so they are shorter than a clip and end sooner;
+- ``episode_steps`` / ``episode_s``: steps (seconds) survived, next to ``full_episode_steps`` /
+  ``full_episode_s`` (an episode that reaches its clip's end: the env truncates ``ref_steps`` frames
+  before the last one, since the observation looks that far ahead) and ``clip_s`` (the clip's length);
 - ``joint_error_rad``: mean absolute joint-angle error over the episode's steps;
-- ``mpjpe_mm`` / ``mpjpe_local_mm``: mean per-body position error, global and root-relative;
-- ``episode_steps``: steps survived.
+- ``mpjpe_mm`` / ``mpjpe_local_mm``: mean per-body position error, global and root-relative.
+
+The same numbers for the zero-residual control (a policy that only holds the next reference pose:
+residual 0 on :class:`~torchrl_mmppo.training.components.ReferenceResidualAction`) come under
+``"baseline"``: every learning result needs it beside it (in stage 1 it tracks every clip too).
+Clips of the run's held-out split (``env.eval_clips``) are marked ``"held_out"`` and summarised
+separately under ``"overall_by_split"``.
+
+Deterministic actions from a fixed first frame make the episodes of one clip identical up to
+thread-level physics nondeterminism; ``episodes > 1`` is a check of that, not more statistics.
 
 :func:`render_checkpoint` renders one episode of the agent beside the reference ghost to a PNG film
-strip and an MP4 (GIF when no ffmpeg writer is installed); without an OpenGL backend it returns a note
-saying why instead of failing.
+strip (every frame labelled with its time and clip id, the agent and the reference marked) and an
+MP4 (GIF when no ffmpeg writer is installed); without an OpenGL backend it returns a note saying
+why instead of failing.
+
+Example:
+    >>> ev = evaluate_checkpoint("runs/X/stage2/checkpoints/ckpt_00000150.pt",
+    ...                          clips=["CMU_016_22"], episodes=1)               # doctest: +SKIP
+    >>> ev["overall"]["success_rate"], ev["baseline"]["overall"]["success_rate"]  # doctest: +SKIP
+    (0.0, 0.0)
 """
 from __future__ import annotations
 
+import copy
+import numbers
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -24,17 +47,74 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_mmppo.training.checkpoint import CheckpointManager
-from torchrl_mmppo.training.components import make_env, make_networks
+from torchrl_mmppo.training.components import make_env, make_networks, split_clips
 from torchrl_mmppo.training.config import config_from_dict
 
-__all__ = ["evaluate_checkpoint", "render_checkpoint", "load_policy"]
+__all__ = ["evaluate_checkpoint", "render_checkpoint", "load_policy", "check_positive_int", "METRICS",
+           "ZeroResidualPolicy"]
+
+#: Per-clip metrics of :func:`evaluate_checkpoint`, in table order.
+METRICS = ("success_rate", "episode_steps", "episode_s", "full_episode_steps", "full_episode_s", "clip_s",
+           "joint_error_rad", "mpjpe_mm", "mpjpe_local_mm", "cut_rate")
 
 
-def load_policy(ckpt: str | Path, *, num_envs: int, seed: int = 12345):
-    """``(env, actor, state, stage_config)`` for a checkpoint: env with the frozen normaliser, actor in eval mode."""
+def check_positive_int(value, name: str, *, allow_none: bool = False) -> int | None:
+    """``value`` as an int >= 1 (``None`` passes if ``allow_none``); else ``ValueError`` naming ``name``.
+
+    Example:
+        >>> check_positive_int(3, "episodes")
+        3
+        >>> check_positive_int(-5, "max_steps")
+        Traceback (most recent call last):
+        ...
+        ValueError: max_steps must be an integer >= 1, got -5
+    """
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1{' or None' if allow_none else ''}, got {value!r}")
+    return int(value)
+
+
+def _resolve_clips(scfg, clips: Sequence[str] | None) -> tuple[list[str], dict[str, str]]:
+    """The clip ids to evaluate and each one's split (``train``, ``held_out`` or ``other``)."""
+    train, held_out = split_clips(scfg.env)
+    if clips is None:
+        ids = train + held_out
+    else:
+        if isinstance(clips, str):
+            raise TypeError(f"clips must be a list of clip ids, got the string {clips!r}")
+        ids = list(dict.fromkeys(clips))
+        if not ids:
+            raise ValueError("clips is empty: name at least one clip id (or None for the run's own clips)")
+        from torchrl_mmppo.envs import MotionLibrary
+
+        every = MotionLibrary().clip_ids
+        unknown = [c for c in ids if c not in every]
+        if unknown:
+            raise ValueError(f"unknown clip id(s) {unknown}; available: {list(every)}")
+    split = {c: "held_out" if c in held_out else "train" if c in train else "other" for c in ids}
+    return ids, split
+
+
+def load_policy(ckpt: str | Path, *, num_envs: int, seed: int = 12345, clips: Sequence[str] | None = None,
+                residual_actions: bool | None = None):
+    """``(env, actor, state, stage_config)`` for a checkpoint: env with the frozen normaliser, actor in eval mode.
+
+    Args:
+        ckpt: a checkpoint file.
+        num_envs: humanoids in the env.
+        seed: seed of the env.
+        clips: clip ids of the env (any of the library; ``None``: the stage's training clips).
+        residual_actions: override the stage's ``env.residual_actions`` (the zero-residual control needs True).
+    """
     state = CheckpointManager.load(ckpt)
     cfg = config_from_dict(state["config"])
-    scfg = cfg.stage(int(state["stage"]))
+    scfg = copy.deepcopy(cfg.stage(int(state["stage"])))
+    if clips is not None:
+        scfg.env.clips, scfg.env.eval_clips = list(clips), None
+    if residual_actions is not None:
+        scfg.env.residual_actions = bool(residual_actions)
     env = make_env(scfg, seed=seed, num_envs=num_envs, normalizer_state=state["normalizer"], freeze_normalizer=True)
     actor, _ = make_networks(env, cfg.network)
     actor.load_state_dict(state["actor"])
@@ -42,88 +122,162 @@ def load_policy(ckpt: str | Path, *, num_envs: int, seed: int = 12345):
     return env, actor, state, scfg
 
 
-def _reset_at_clip_starts(env, clips: np.ndarray):
-    """Reset every env of ``env`` (transforms included) at the first frame of its clip, reference kept."""
-    return env.reset(clip_index=clips, frame_index=0, ref_mask=True)
+class ZeroResidualPolicy(torch.nn.Module):
+    """The control policy: writes ``"action"`` = 0, i.e. (with residual actions) hold the next reference pose.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> td = ZeroResidualPolicy(56)(TensorDict({}, batch_size=[3]))
+        >>> td["action"].shape, float(td["action"].abs().sum())
+        (torch.Size([3, 56]), 0.0)
+    """
+
+    def __init__(self, action_dim: int):
+        super().__init__()
+        self.action_dim = int(action_dim)
+
+    def forward(self, td):
+        return td.set("action", torch.zeros(*td.batch_size, self.action_dim))
 
 
-@torch.no_grad()
-def evaluate_checkpoint(ckpt: str | Path, *, episodes: int = 2, max_steps: int = 300) -> dict[str, Any]:
-    """Per-clip and overall tracking metrics of a checkpoint's policy (see the module docstring)."""
-    state = CheckpointManager.load(ckpt)
-    cfg = config_from_dict(state["config"])
-    n_clips = len(cfg.stage(int(state["stage"])).env.clips or []) or None
-    if n_clips is None:
-        from torchrl_mmppo.envs import MotionLibrary
-
-        n_clips = MotionLibrary().num_clips
-    env, actor, state, _ = load_policy(ckpt, num_envs=n_clips * episodes)
-    core = env.base_env.core
-    clips = np.repeat(np.arange(core.reference.length.shape[0]), episodes)
-    n = len(clips)
+def _rollout(env, policy, clip_index: np.ndarray, max_steps: int | None, full_steps: np.ndarray) -> dict:
+    """Run every env from its clip's first frame until done (or ``max_steps``); per-episode metrics."""
+    n = len(clip_index)
     alive = torch.ones(n, dtype=torch.bool)
-    terminated = torch.zeros(n, dtype=torch.bool)
+    success = torch.zeros(n, dtype=torch.bool)
     steps = torch.zeros(n)
     sums = {k: torch.zeros(n) for k in ("joint_error", "mpjpe", "mpjpe_local")}
+    limit = int(full_steps.max()) + 1 if max_steps is None else max_steps
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = _reset_at_clip_starts(env, clips)
-        for _ in range(max_steps):
-            td = actor(td)
+        td = env.reset(clip_index=clip_index, frame_index=0, ref_mask=True)
+        for _ in range(limit):
+            td = policy(td)
             td, td_next = env.step_and_maybe_reset(td)
             nxt = td.get("next")
             for k in sums:
                 sums[k] += torch.where(alive, nxt.get(k).reshape(-1), torch.zeros(()))
             steps += alive.float()
-            term = nxt.get("terminated").reshape(-1)
             done = nxt.get("done").reshape(-1)
-            terminated |= alive & term
+            reached_end = nxt.get("truncated").reshape(-1) & ~nxt.get("terminated").reshape(-1)
+            success |= alive & reached_end
             alive &= ~done
             if not bool(alive.any()):
                 break
             td = td_next
-    env.close()
-    per_steps = steps.clamp_min(1)
-    metrics = {
-        "success": (~terminated).float(),
-        "joint_error_rad": sums["joint_error"] / per_steps,
-        "mpjpe_mm": sums["mpjpe"] / per_steps,
-        "mpjpe_local_mm": sums["mpjpe_local"] / per_steps,
-        "episode_steps": steps,
-    }
-    ids = core.clip_ids
+    per_step = steps.clamp_min(1)
+    return {"success": success.float(), "cut": alive.float(), "episode_steps": steps,
+            "joint_error_rad": sums["joint_error"] / per_step, "mpjpe_mm": sums["mpjpe"] / per_step,
+            "mpjpe_local_mm": sums["mpjpe_local"] / per_step}
+
+
+def _tables(episodes_metrics: dict, clip_index: np.ndarray, ids: list[str], split: dict[str, str],
+            full_steps: np.ndarray, clip_s: np.ndarray, dt: float) -> tuple[dict, dict, dict]:
+    """``(per_clip, overall, overall_by_split)`` from per-episode metrics."""
+    m = dict(episodes_metrics)
+    m["episode_s"] = m["episode_steps"] * dt
+    m["full_episode_steps"] = torch.as_tensor(full_steps[clip_index], dtype=torch.float32)
+    m["full_episode_s"] = m["full_episode_steps"] * dt
+    m["clip_s"] = torch.as_tensor(clip_s[clip_index], dtype=torch.float32)
+    m["success_rate"], m["cut_rate"] = m.pop("success"), m.pop("cut")
+
+    def summary(sel: torch.Tensor) -> dict[str, float]:
+        return {k: float(m[k][sel].mean()) for k in METRICS}
+
     per_clip = {}
-    for c in range(len(ids)):
-        sel = torch.as_tensor(clips == c)
-        per_clip[ids[c]] = {
-            "success_rate": float(metrics["success"][sel].mean()),
-            **{k: float(v[sel].mean()) for k, v in metrics.items() if k != "success"},
-        }
-    summary = {"success_rate": float(metrics["success"].mean()),
-               **{k: float(v.mean()) for k, v in metrics.items() if k != "success"}}
-    return {"checkpoint": str(ckpt), "stage": int(state["stage"]), "iteration": int(state["iteration"]),
-            "episodes_per_clip": episodes, "max_steps": max_steps, "deterministic": True,
-            "summary": summary, "per_clip": per_clip}
+    for c, clip_id in enumerate(ids):
+        per_clip[clip_id] = {"split": split[clip_id], **summary(torch.as_tensor(clip_index == c))}
+    overall = summary(torch.ones(len(clip_index), dtype=torch.bool))
+    by_split = {}
+    splits = np.array([split[ids[c]] for c in clip_index])
+    for name in ("train", "held_out", "other"):
+        sel = splits == name
+        if sel.any() and not sel.all():
+            by_split[name] = summary(torch.as_tensor(sel))
+    return per_clip, overall, by_split
 
 
 @torch.no_grad()
-def render_checkpoint(ckpt: str | Path, out_dir: str | Path, *, steps: int = 90, clip: int = 0,
-                      frames_in_strip: int = 8) -> tuple[list[Path], str | None]:
+def evaluate_checkpoint(ckpt: str | Path, *, clips: Sequence[str] | None = None, episodes: int = 2,
+                        max_steps: int | None = None, baseline: bool = True) -> dict[str, Any]:
+    """Per-clip and overall tracking metrics of a checkpoint's policy (see the module docstring).
+
+    Args:
+        ckpt: a stage checkpoint file.
+        clips: clip ids to evaluate, any of the library (``None``: the stage's training clips, then
+            its held-out ``env.eval_clips``).
+        episodes: episodes per clip (>= 1).
+        max_steps: cap on an episode's steps (``None``: run to the clip's end); cut episodes fail.
+        baseline: also evaluate the zero-residual control (``"baseline"`` in the result).
+    """
+    episodes = check_positive_int(episodes, "episodes")
+    max_steps = check_positive_int(max_steps, "max_steps", allow_none=True)
+    state = CheckpointManager.load(ckpt)
+    scfg = config_from_dict(state["config"]).stage(int(state["stage"]))
+    ids, split = _resolve_clips(scfg, clips)
+    clip_index = np.repeat(np.arange(len(ids)), episodes)
+
+    def run(policy_kind: str) -> tuple[dict, dict, dict, float]:
+        env, actor, _, _ = load_policy(ckpt, num_envs=len(clip_index), clips=ids,
+                                       residual_actions=True if policy_kind == "baseline" else None)
+        library = env.base_env.motion_library
+        lengths = library.lengths.cpu().numpy().astype(np.int64)
+        full_steps = lengths - 1 - scfg.env.ref_steps
+        clip_s = library.duration(torch.arange(len(ids))).cpu().numpy()
+        dt = float(env.base_env.control_dt)
+        policy = actor if policy_kind == "policy" else ZeroResidualPolicy(env.action_spec.shape[-1])
+        try:
+            metrics = _rollout(env, policy, clip_index, max_steps, full_steps)
+        finally:
+            env.close()
+        return (*_tables(metrics, clip_index, ids, split, full_steps, clip_s, dt), dt)
+
+    per_clip, overall, by_split, dt = run("policy")
+    out = {"checkpoint": str(ckpt), "stage": int(state["stage"]), "iteration": int(state["iteration"]),
+           "clips": ids, "episodes_per_clip": episodes, "max_steps": max_steps, "deterministic": True,
+           "control_dt": dt, "overall": overall, "per_clip": per_clip}
+    if by_split:
+        out["overall_by_split"] = by_split
+    if baseline:
+        b_clip, b_overall, b_split, _ = run("baseline")
+        out["baseline"] = {"name": "zero_residual", "description": "holds the next reference pose (residual 0)",
+                           "overall": b_overall, "per_clip": b_clip, **({"overall_by_split": b_split} if b_split else {})}
+    return out
+
+
+@torch.no_grad()
+def render_checkpoint(ckpt: str | Path, out_dir: str | Path, *, steps: int | None = 90, clip: str | None = None,
+                      frames_in_strip: int = 8, name: str | None = None) -> tuple[list[Path], str | None]:
     """Film strip (PNG) and clip (MP4 or GIF) of the agent beside the reference; ``(files, note)``.
+
+    Args:
+        ckpt: a stage checkpoint file.
+        out_dir: folder of the files ``filmstrip_<name>.png`` and ``clip_<name>.mp4``.
+        steps: control steps to render at most (``None``: to the clip's end or the fall).
+        clip: clip id (any of the library; ``None``: the stage's first training clip).
+        frames_in_strip: frames of the film strip.
+        name: file stem (default ``stage<N>_<clip>``).
 
     ``note`` explains a skipped rendering (no OpenGL backend, ...) and is ``None`` on success.
     """
+    steps = check_positive_int(steps, "steps", allow_none=True)
+    frames_in_strip = check_positive_int(frames_in_strip, "frames_in_strip")
     out_dir = Path(out_dir)
     from torchrl_mmppo.envs.render import gl_backend_error, render_filmstrip, render_video
 
     reason = gl_backend_error()
     if reason is not None:
         return [], f"rendering skipped: {reason}"
-    env, actor, state, _ = load_policy(ckpt, num_envs=1)
+    state = CheckpointManager.load(ckpt)
+    scfg = config_from_dict(state["config"]).stage(int(state["stage"]))
+    clip_id = _resolve_clips(scfg, None if clip is None else [clip])[0][0]
+    env, actor, state, _ = load_policy(ckpt, num_envs=1, clips=[clip_id])
+    dt = float(env.base_env.control_dt)
+    limit = steps if steps is not None else int(env.base_env.motion_library.lengths[0])
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = _reset_at_clip_starts(env, np.array([clip]))
+        td = env.reset(clip_index=np.array([0]), frame_index=0, ref_mask=True)
         env.base_env.start_recording(0)
         ended = False
-        for _ in range(steps):
+        for _ in range(limit):
             td = actor(td)
             td, td_next = env.step_and_maybe_reset(td)
             if bool(td.get(("next", "done")).any()):
@@ -136,8 +290,9 @@ def render_checkpoint(ckpt: str | Path, out_dir: str | Path, *, steps: int = 90,
     env.close()
     out_dir.mkdir(parents=True, exist_ok=True)
     stage = int(state["stage"])
-    strip = out_dir / f"filmstrip_stage{stage}.png"
-    render_filmstrip(agent, reference, strip, n_frames=frames_in_strip)
+    stem = name or f"stage{stage}_{clip_id}"
+    strip = out_dir / f"filmstrip_{stem}.png"
+    render_filmstrip(agent, reference, strip, n_frames=frames_in_strip, dt=dt, label=clip_id)
     files = [strip]
     try:
         import imageio_ffmpeg  # noqa: F401
@@ -145,6 +300,6 @@ def render_checkpoint(ckpt: str | Path, out_dir: str | Path, *, steps: int = 90,
         ext = ".mp4"
     except ImportError:
         ext = ".gif"
-    files.append(Path(render_video(agent, reference, out_dir / f"clip_stage{stage}{ext}")))
+    files.append(Path(render_video(agent, reference, out_dir / f"clip_{stem}{ext}")))
     note = None if ext == ".mp4" else "the clip is a GIF: install imageio-ffmpeg (torchrl-mmppo[video]) for MP4"
     return files, note

@@ -46,6 +46,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.objectives.value import GAE
 
+from torchrl_mmppo._quiet import quiet_storage_init
 from torchrl_mmppo.training.checkpoint import CheckpointError, CheckpointManager, rng_state, set_rng_state
 from torchrl_mmppo.training.components import (
     get_vecnorm,
@@ -94,6 +95,13 @@ def find_stage_checkpoint(path: str | Path, stage: int = 1, what: str = "--init-
         f"{what} {str(path)!r}: no stage-{stage} checkpoint found (looked for ckpt_*.pt in "
         + " and ".join(repr(str(c)) for c in candidates) + ")"
     )
+
+
+def _clock(seconds: float) -> str:
+    """``m:ss`` (or ``h:mm:ss``) of a duration, e.g. the estimated time left."""
+    m, sec = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
 
 
 def _mean(values: list) -> float:
@@ -478,7 +486,8 @@ class StageTrainer:
         flat = batch.reshape(-1)
         rb = self.replay_buffer
         rb.empty()
-        rb.extend(flat.exclude("next"))  # the losses read only the current step (GAE already ran)
+        with quiet_storage_init():  # torchrl's INFO line on the first extend would cut into the progress bar
+            rb.extend(flat.exclude("next"))  # the losses read only the current step (GAE already ran)
         imitation_on = flags.get("imitation_applies", False)
         dagger_on = flags.get("dagger_update", False)
         lr_steps: list[float] = []
@@ -603,7 +612,10 @@ class StageTrainer:
         if self.ctx.is_rank0 and run.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=total, initial=self.iteration, desc=f"stage {self.stage}", unit="it", dynamic_ncols=True)
+            # tqdm's own estimate is dominated by the first, slow iterations: ours (eta=) uses recent ones
+            bar = tqdm(total=total, initial=self.iteration, desc=f"stage {self.stage}", unit="it", dynamic_ncols=True,
+                       bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+        recent: list[float] = []
         last: dict[str, float] = {}
         done_here = 0
         try:
@@ -619,8 +631,11 @@ class StageTrainer:
                 if logger is not None:
                     logger.log(last, step=k)
                 if bar is not None:
+                    recent = (recent + [last["perf/iteration_s"]])[-10:]
                     bar.update(1)
-                    bar.set_postfix(fps=f"{last['perf/fps']:.0f}", reward=f"{last['train/reward']:.3f}",
+                    # median of the last 10 iterations: a slow first one or a restart does not swing it
+                    bar.set_postfix(eta=_clock(float(np.median(recent)) * (total - self.iteration)),
+                                    fps=f"{last['perf/fps']:.0f}", reward=f"{last['train/reward']:.3f}",
                                     ret=f"{last.get('train/episode_return', float('nan')):.2f}",
                                     err=f"{last.get('train/tracking_error', float('nan')):.3f}")
                 if self.iteration % run.checkpoint_interval == 0 or self.iteration == total:
