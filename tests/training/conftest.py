@@ -6,6 +6,8 @@ from torchrl_mmppo._gl import default_headless_gl  # noqa: E402
 
 default_headless_gl()
 
+import logging  # noqa: E402
+
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
@@ -38,6 +40,15 @@ def tiny_config(*extra: str):
     return make_config("smoke", overrides=TINY + list(extra))
 
 
+RUN_LOG: list[str] = []
+"""The progress messages (logger ``torchrl_mmppo``) of the ``smoke_run`` fixture's run."""
+
+
+class _ListHandler(logging.Handler):
+    def emit(self, record):
+        RUN_LOG.append(record.getMessage())
+
+
 @pytest.fixture(scope="session")
 def smoke_run(tmp_path_factory):
     """Both stages of a tiny run through ``train_run`` (the CLI's code path); returns the run folder."""
@@ -46,6 +57,14 @@ def smoke_run(tmp_path_factory):
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("runs") / "smoke"
-    report = train_run(preset="smoke", out=root, overrides=TINY + ["run.render_steps=6", "run.eval_max_steps=20"])
+    log = logging.getLogger("torchrl_mmppo")
+    handler, level = _ListHandler(), log.level
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    try:
+        report = train_run(preset="smoke", out=root, overrides=TINY + ["run.render_steps=6", "run.eval_max_steps=20"])
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(level)
     assert report == root / "report.md"
     return root

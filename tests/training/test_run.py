@@ -1,6 +1,8 @@
 """End to end: both stages through the CLI's code path produce every artefact; eval; CLI errors."""
 import json
+import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -11,6 +13,7 @@ import pytest
 import torch
 
 from torchrl_mmppo.training.checkpoint import CheckpointManager
+from torchrl_mmppo.training.evaluate import METRICS
 from torchrl_mmppo.training.report import read_metrics
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -38,17 +41,21 @@ def test_both_stages_write_every_artefact(smoke_run):
         assert ckpts and CheckpointManager.load(ckpts[-1])["iteration"] == 2
         rows = read_metrics(d / "metrics.csv")
         assert [r["iteration"] for r in rows] == [0, 1]
-        assert all(r["train/reward"] == r["train/reward"] for r in rows)
+        assert all(math.isfinite(r["train/reward"]) for r in rows)
         assert (d / "csv" / "scalars" / "train" / "reward.csv").is_file()
         assert list((d / "tensorboard").rglob("events.out.tfevents.*"))
         ev = json.loads((d / "eval.json").read_text())
-        assert set(ev["summary"]) == {"success_rate", "joint_error_rad", "mpjpe_mm", "mpjpe_local_mm", "episode_steps"}
+        assert set(METRICS) == set(ev["overall"]) == set(ev["baseline"]["overall"])
+        assert len(ev["per_clip"]) == 36 and ev["max_steps"] == 20
     rows2 = read_metrics(root / "stage2" / "metrics.csv")
     assert all("schedule/rho" in r and "schedule/lambda_I" in r and "loss/dagger" in r for r in rows2)
-    for panel in ("reward", "return", "tracking_error", "success", "losses", "lr", "teacher"):
+    for panel in ("reward", "return", "tracking_error", "success", "losses", "lr", "kl", "teacher"):
         assert (root / "plots" / f"{panel}.png").stat().st_size > 1000, panel
     report = (root / "report.md").read_text()
-    assert "## Final numbers" in report and "eval success_rate" in report and "plots/teacher.png" in report
+    for part in ("## What happened", "zero-residual control", "**Training success**", "## Training, per stage",
+                 "learning rate used", "KL per mini-batch", "rho (DAgger target mix)", "| CMU_016_22 | train |",
+                 "stage 2 control", "plots/teacher.png", "plots/lr.png"):
+        assert part in report, part
     from torchrl_mmppo.envs.render import gl_backend_error
 
     reason = gl_backend_error()
@@ -56,33 +63,106 @@ def test_both_stages_write_every_artefact(smoke_run):
         assert "rendering skipped" in report
         pytest.skip(f"film strip not rendered here: {reason}")
     assert (root / "media" / "filmstrip_stage2.png").stat().st_size > 1000
-    assert "media/filmstrip_stage2.png" in report
+    assert "media/filmstrip_stage2.png" in report and "clip CMU_016_22" in report
 
 
-def test_eval_metrics_are_consistent_and_deterministic(smoke_run):
-    """eval: same numbers twice (deterministic actions, fixed starts); per clip, success <=> survived the episode."""
-    from torchrl_mmppo.training.evaluate import evaluate_checkpoint
+def test_run_announces_its_folder_stages_evaluation_and_rendering(smoke_run):
+    from tests.training.conftest import RUN_LOG
 
-    ckpt = CheckpointManager(smoke_run / "stage1" / "checkpoints").latest()
-    a = evaluate_checkpoint(ckpt, episodes=2, max_steps=15)
-    b = evaluate_checkpoint(ckpt, episodes=2, max_steps=15)
-    assert a["per_clip"] == b["per_clip"] and a["deterministic"]
-    assert len(a["per_clip"]) == 36
-    for clip, m in a["per_clip"].items():
-        assert m["success_rate"] in (0.0, 1.0), clip  # both episodes of a clip start at its first frame
-        assert 1 <= m["episode_steps"] <= 15
-        assert (m["episode_steps"] == 15) == (m["success_rate"] == 1.0), clip  # clips are longer than 15 steps
-        assert 0 <= m["joint_error_rad"] < 3.2 and m["mpjpe_mm"] >= 0 and m["mpjpe_local_mm"] >= 0
-    s = a["summary"]
-    assert s["success_rate"] == pytest.approx(sum(m["success_rate"] for m in a["per_clip"].values()) / 36)
+    assert RUN_LOG[0] == f"run folder: {smoke_run}"
+    assert RUN_LOG[1].startswith("  stage 1 (fixed base, PPO): ") and "2 iterations x 32 frames" in RUN_LOG[1]
+    assert RUN_LOG[2].startswith("  stage 2 (floating base, DAgger-MMPPO): ")
+    assert any(m.startswith("evaluating the stage 2") for m in RUN_LOG)
+    assert any(m.startswith("rendering the stage 2") for m in RUN_LOG)
 
 
-def test_cli_eval_writes_eval_json(smoke_run, capsys):
+def test_report_numbers_match_eval_json(smoke_run):
+    """The report's words and tables quote eval.json (policy and control), rounded."""
+    ev = json.loads((smoke_run / "stage2" / "eval.json").read_text())
+    report = (smoke_run / "report.md").read_text()
+    o, b = ev["overall"], ev["baseline"]["overall"]
+    assert f"stayed up {o['episode_s']:.2f} s of a possible {o['full_episode_s']:.2f} s" in report
+    assert f"reached {b['success_rate']:.2f} and stayed up {b['episode_s']:.2f} s" in report
+    m = ev["per_clip"]["CMU_016_22"]
+    assert f"| CMU_016_22 | train | {m['success_rate']:.2f} | {m['episode_s']:.2f} / {m['full_episode_s']:.2f}" in report
+
+
+def test_cli_eval_prints_a_rounded_table_and_never_replaces_the_reports_eval_json(smoke_run, capsys, tmp_path):
     from torchrl_mmppo.__main__ import main
 
-    (smoke_run / "stage2" / "eval.json").unlink()
-    assert main(["eval", str(smoke_run), "--episodes", "1", "--max-steps", "5"]) == 0
-    assert (smoke_run / "stage2" / "eval.json").is_file() and "success_rate" in capsys.readouterr().out
+    official = (smoke_run / "stage2" / "eval.json").read_text()
+    out = tmp_path / "e.json"
+    assert main(["eval", str(smoke_run), "--clips", "CMU_016_27", "CMU_016_22", "--episodes", "1",
+                 "--max-steps", "5", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    ev = json.loads(out.read_text())
+    assert list(ev["per_clip"]) == ["CMU_016_27", "CMU_016_22"] and ev["max_steps"] == 5 and ev["stage"] == 2
+    assert "CMU_016_27" in text and "control" in text and f"eval: {out}" in text
+    assert not re.search(r"\d\.\d{6,}", text), text  # rounded, not 17 digits
+    row = next(line for line in text.splitlines() if line.startswith("overall"))
+    assert f"{ev['overall']['mpjpe_mm']:.1f}" in row
+    assert main(["eval", str(smoke_run), "--clips", "CMU_016_27", "--episodes", "1", "--max-steps", "2",
+                 "--json", str(out), "--no-baseline"]) == 0
+    assert f"(replaced {out})" in capsys.readouterr().out and "baseline" not in json.loads(out.read_text())
+    assert main(["eval", str(smoke_run), "--stage", "1", "--clips", "CMU_016_27", "--episodes", "1",
+                 "--max-steps", "2"]) == 0
+    written = sorted((smoke_run / "eval").glob("stage1_*.json"))
+    assert len(written) == 1 and json.loads(written[0].read_text())["stage"] == 1
+    assert (smoke_run / "stage2" / "eval.json").read_text() == official
+
+
+@pytest.mark.parametrize("args, message", [
+    (["eval", "{run}", "--max-steps", "-5"], "--max-steps must be an integer >= 1"),
+    (["eval", "{run}", "--episodes", "0"], "--episodes must be an integer >= 1"),
+    (["eval", "{run}", "--episodes", "-1"], "--episodes must be an integer >= 1, got -1"),
+    (["eval", "{run}", "--clips", "CMU_999_99"], "unknown clip id(s) ['CMU_999_99']"),
+    (["eval", "{run}", "--json", "{run}"], "is a folder"),
+    (["eval", "{run}/nope"], "is not a run folder"),
+    (["render", "{run}", "--steps", "-1"], "--steps must be an integer >= 1, got -1"),
+    (["render", "{run}", "--steps", "0"], "--steps must be an integer >= 1, got 0"),
+    (["render", "{run}", "--clip", "CMU_999_99"], "unknown clip id(s) ['CMU_999_99']"),
+    (["render", "{run}", "--out", "{run}/media"], "holds the film strips report.md shows"),
+])
+def test_cli_eval_and_render_options_are_checked(smoke_run, capsys, args, message):
+    from torchrl_mmppo.__main__ import main
+
+    before = {p: p.stat().st_mtime_ns for p in smoke_run.rglob("*") if p.is_file()}
+    assert main([a.replace("{run}", str(smoke_run)) for a in args]) == 2
+    assert message in capsys.readouterr().err
+    assert {p: p.stat().st_mtime_ns for p in smoke_run.rglob("*") if p.is_file() and p in before} == before
+
+
+def test_cli_render_writes_next_to_the_report_media_and_says_what_it_replaced(smoke_run, capsys):
+    from torchrl_mmppo.__main__ import main
+    from torchrl_mmppo.envs.render import gl_backend_error
+
+    if gl_backend_error() is not None:
+        pytest.skip(gl_backend_error())
+    media = {p: p.read_bytes() for p in (smoke_run / "media").iterdir()}
+    args = ["render", str(smoke_run), "--clip", "CMU_016_27", "--stage", "1", "--steps", "3"]
+    assert main(args) == 0
+    first = capsys.readouterr().out
+    strip = smoke_run / "renders" / "filmstrip_stage1_CMU_016_27.png"
+    assert f"wrote {strip}" in first and "replaced" not in first
+    assert main(args) == 0
+    assert f"replaced {strip}" in capsys.readouterr().out
+    assert {p: p.read_bytes() for p in (smoke_run / "media").iterdir()} == media
+
+
+def test_cli_help_and_clips(capsys):
+    from torchrl_mmppo.__main__ import build_parser, main
+
+    for argv in ([], ["train"], ["eval"], ["render"]):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([*argv, "--help"])
+        text = capsys.readouterr().out
+        assert "``" not in text, argv
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--help"])
+    assert "env.eval_clips" in capsys.readouterr().out
+    assert main(["clips"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[1].split() == ["CMU_016_22", "83", "2.46"] and lines[-1].startswith("36 clips, 4409 frames")
 
 
 @pytest.mark.parametrize(

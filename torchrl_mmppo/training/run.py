@@ -242,8 +242,10 @@ def _check_run_folder(run) -> Path:
 def _check_option(value, name: str, allow_none: bool = True):
     from torchrl_mmppo.training.evaluate import check_positive_int
 
+    if value is None and allow_none:
+        return None
     try:
-        return check_positive_int(value, name, allow_none=allow_none)
+        return check_positive_int(value, name)
     except ValueError as err:
         raise RunError(str(err)) from None
 
@@ -278,6 +280,8 @@ def evaluate_run(run, *, stage: int | None = None, clips=None, episodes: int | N
     max_steps = _check_option(max_steps, "--max-steps")
     if clips is not None and not list(clips):
         raise RunError("--clips needs at least one clip id (python -m torchrl_mmppo clips lists them)")
+    if json_path is not None and Path(json_path).is_dir():
+        raise RunError(f"--json {str(json_path)!r} is a folder; give a file path")
     s = _last_stage(run, stage)
     ckpt = find_stage_checkpoint(run / f"stage{s}", stage=s, what="eval")
     cfg = load_config(run / "config.yaml") if (run / "config.yaml").is_file() else None
@@ -294,8 +298,6 @@ def evaluate_run(run, *, stage: int | None = None, clips=None, episodes: int | N
         path = _fresh_path(run / "eval", f"stage{s}_{time.strftime('%Y%m%d-%H%M%S')}", ".json")
     else:
         path = Path(json_path)
-        if path.is_dir():
-            raise RunError(f"--json {str(path)!r} is a folder; give a file path")
         if path.exists():
             note = f"replaced {path}"
     _write_json_atomic(path, results)
