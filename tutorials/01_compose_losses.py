@@ -73,6 +73,7 @@ def main(args: Args) -> None:
                                     sampler=SamplerWithoutReplacement(drop_last=True),
                                     batch_size=frames_per_batch // args.minibatches)
 
+    rewards = []
     for k, batch in enumerate(collector):
         flags = schedule.apply(k, loss, dagger_loss)  # rho -> dagger_loss, lambda_I (or 0) -> loss
         with torch.no_grad():
@@ -97,11 +98,28 @@ def main(args: Args) -> None:
                 if flags["dagger_update"]:
                     dagger_optim.step()
         collector.update_policy_weights_()
+        rewards.append(float(batch["next", "reward"].mean()))
         print(f"iter {k}: reward {batch['next', 'reward'].mean():.3f}  tracking error "
               f"{batch['next', 'tracking_error'].mean():.3f}  imitation {float(out['imitation']):.2f} "
               f"(applied: {flags['imitation_applies']})  rho {flags['teacher_coef']:.2f}  "
               f"loss_dagger {float(d['loss_dagger'].detach()) if flags['dagger_update'] else float('nan'):.2e}")
     collector.shutdown()
+    print(f"\nmean step reward, first -> last iteration: {rewards[0]:.3f} -> {rewards[-1]:.3f}")
+    print(WHAT_THE_NUMBERS_MEAN)
+
+
+WHAT_THE_NUMBERS_MEAN = """What the numbers mean:
+- reward is the env's mean per-step reward (dm_control's comic tracking reward, in [0, 1], plus small
+  task terms); tracking error is the comic error that ends an episode above 0.3.
+- The actor here is random and acts on ABSOLUTE joint targets (the bare env; the recipe's residual
+  actions come in tutorial 02), and a few thousand frames are far too few to learn anything: the
+  reward staying flat or even falling (e.g. 0.260 -> 0.223 at the default 8192 frames) is expected. The
+  tutorial shows the wiring, not learning.
+- imitation is the student's negative log-likelihood of the DAgger network's sampled action (mode
+  "kl"), added to the PPO loss with weight lambda_I only when "applied" is True (every 2nd iteration);
+  rho is the DAgger target mix, annealing from 0.9 by the schedule.
+- loss_dagger is tiny because the DAgger network starts as an exact copy of the student (LoRA B = 0):
+  it grows as the student moves away from its stage-1 copy."""
 
 
 if __name__ == "__main__":

@@ -53,8 +53,26 @@ def main(args: Args) -> None:
     finally:
         trainer.close()
     ckpt = trainer.checkpoints.latest()
-    ev = evaluate_checkpoint(ckpt, episodes=1, max_steps=60)
-    print(f"eval of {ckpt}: " + ", ".join(f"{k} {v:.3f}" for k, v in ev["overall"].items()))
+    # two short clips, each from its first frame to its end, deterministic actions; beside the policy,
+    # the zero-residual control (holds the next reference pose) that every result needs next to it
+    ev = evaluate_checkpoint(ckpt, clips=["CMU_016_27", "CMU_016_22"], episodes=1)
+    for name, res in (("policy", ev["overall"]), ("zero-residual control", ev["baseline"]["overall"])):
+        print(f"eval {name}: success {res['success_rate']:.2f}, {res['episode_s']:.2f} s of "
+              f"{res['full_episode_s']:.2f} s, joint error {res['joint_error_rad']:.3f} rad, "
+              f"MPJPE {res['mpjpe_mm']:.1f} mm")
+    print(WHAT_THE_NUMBERS_MEAN)
+
+
+WHAT_THE_NUMBERS_MEAN = """What the numbers mean:
+- step reward (comic, in [0, 1]) and tracking error are averages over the collected steps, with the
+  exploration noise; the action std is the mean std of the policy's Gaussian (in residual units).
+- lr is the rate the adaptive schedule used: it divides by 1.5 whenever the KL of an update exceeds
+  twice desired_kl, so sitting at the floor (min_lr) means the policy moves more than the target asks.
+- eval success: the fraction of clips tracked from the first frame to the end without the tracking
+  error crossing 0.3. With the root held on the reference the zero-residual control already reaches
+  the end of every clip (success 1.00), so stage-1 success alone says nothing; compare joint error and
+  MPJPE with the control's instead. A few iterations do not beat it; stage 1's value is the prior it
+  hands to stage 2 (tutorial 03)."""
 
 
 if __name__ == "__main__":

@@ -67,6 +67,20 @@ def main(args: Args) -> None:
     moved = sum(float((a - b.detach()).abs().sum()) for a, b in zip(lora_start, lora))
     still = all(torch.equal(frozen[n], p) for n, p in trainer.dagger.named_parameters() if n in frozen)
     print(f"LoRA parameters moved by {moved:.4f} in total; frozen base weights unchanged: {still}")
+    print(WHAT_THE_NUMBERS_MEAN)
+
+
+WHAT_THE_NUMBERS_MEAN = """What the numbers mean:
+- On full physics the humanoid can fall: episodes end when the tracking error crosses 0.3, so the
+  episode return (sum of step rewards) is the first number to watch; nan means no episode ended in
+  that batch. The step reward drops from stage 1's because balance is now the policy's job.
+- rho anneals (0.9 down by 0.016 per iteration here) so the DAgger target leans more on the student;
+  lambda_I, the imitation weight, decays by 2% per iteration; "imitation applied" is True every 2nd
+  iteration (teacher_apply_interval=2).
+- |mu_D - mu_S| is the mean distance between the DAgger network's and the student's action means: 0
+  at the start (both are copies of the stage-1 actor), it grows as the student adapts to physics and
+  the LoRA adapters follow it.
+- The last line checks the construction: only LoRA parameters moved, the frozen base is bit-identical."""
 
 
 if __name__ == "__main__":

@@ -72,6 +72,17 @@ def main(args: Args) -> None:
               f"style reward {batch['next', 'style_reward'].mean():.3f}  reward task {task:.3f} -> mixed "
               f"{batch['next', 'reward'].mean():.3f}  advantage std {batch['advantage'].std():.3f}")
     collector.shutdown()
+    print(WHAT_THE_NUMBERS_MEAN)
+
+
+WHAT_THE_NUMBERS_MEAN = """What the numbers mean:
+- D accuracy: the share of expert (mocap) and policy pairs the discriminator classifies correctly;
+  with a random stand-in policy both rise toward 1 within a few iterations (the policy is easy to tell).
+- penalty: the gradient penalty on expert pairs, which keeps D smooth around the data.
+- style reward max(0, 1 - 0.25 (D - 1)^2) is in [0, 1]: near 0 for pairs D calls "policy", so it
+  falls as D gets better at spotting this policy.
+- mixed reward = (1 - style_weight) * task + style_weight * style, computed before GAE, which is why
+  the advantage (and its std) changes with the style reward."""
 
 
 if __name__ == "__main__":

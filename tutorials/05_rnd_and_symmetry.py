@@ -96,6 +96,19 @@ def main(args: Args) -> None:
                       f"loss_rnd {m['loss/rnd']:.4f}  loss_mirror {m['loss/mirror']:.4f}")
         finally:
             trainer.close()
+    print(WHAT_THE_NUMBERS_MEAN)
+
+
+WHAT_THE_NUMBERS_MEAN = """What the numbers mean:
+- RND: the intrinsic reward on the batch the predictor was trained on falls below its first value,
+  while a fresh batch keeps a higher one: the bonus marks states seen rarely. The target network
+  never trains.
+- SymmetryAugment doubles the mini-batch; the second half is the mirror image, flagged so the
+  imitation and DAgger terms skip it.
+- The mirror loss of an untrained actor falls as its steps make the policy equivariant (mirrored
+  observations give mirrored actions); an exactly equivariant policy has zero mirror loss.
+- In the trainer, intrinsic is the mean RND bonus added to the reward before GAE, loss_rnd the
+  predictor's loss, loss_mirror the mirror term inside MMPPOLoss."""
 
 
 if __name__ == "__main__":
