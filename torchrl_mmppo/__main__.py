@@ -35,10 +35,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--init-from", type=Path, default=None, metavar="RUN",
                        help="stage 2: a run (or its stage1 folder) whose stage-1 actor, critic and normaliser to start from")
     train.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (default runs/<timestamp>)")
-    train.add_argument("--preset", default="quickstart", help="quickstart (default, ~10-15 min on 2 CPU cores) or smoke (< 60 s)")
+    train.add_argument("--preset", default=None, help="quickstart (default, ~10-15 min on 2 CPU cores) or smoke (< 60 s)")
     train.add_argument("--config", type=Path, default=None, metavar="YAML", help="YAML overrides (same nesting as config.yaml)")
     train.add_argument("--resume", type=Path, default=None, metavar="RUN",
-                       help="continue RUN from its last checkpoints (its config.yaml is used; --set still applies)")
+                       help="continue RUN from its last checkpoints with its own config.yaml; --set / --config / "
+                            "--precision changes are checked and recorded in RUN/run.json's history")
+    train.add_argument("--overwrite", action="store_true",
+                       help="with --out DIR holding a run: delete that run first (without it, train refuses the folder)")
     train.add_argument("--precision", choices=("fp32", "bf16"), default=None, help="network forward precision")
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="dotted override, repeatable (e.g. --set ppo.lr=3e-4 --set stage2.iterations=50)")
@@ -79,6 +82,7 @@ def _train(args) -> int:
         init_from=args.init_from,
         out=args.out,
         resume=args.resume,
+        overwrite=args.overwrite,
     )
     if report is not None:
         print(f"report: {report}")

@@ -173,14 +173,17 @@ def test_cli_help_and_clips(capsys):
         (["--stage", "2", "--init-from", "{tmp}"], "no stage-1 checkpoint found"),
         (["--preset", "smoke", "--set", "ppo.clip_epsilon=2"], "stage1.ppo.clip_epsilon=2.0: must be in (0, 1)"),
         (["--preset", "tiny"], "preset='tiny': must be one of ['quickstart', 'smoke']"),
-        (["--resume", "{tmp}"], "no config.yaml"),
+        (["--resume", "{tmp}"], "run.json' does not exist"),
+        (["--resume", "{tmp}/missing"], "does not exist"),
+        (["--resume", "{tmp}", "--out", "{tmp}/r"], "drop --out"),
     ],
 )
 def test_cli_errors_are_clear(tmp_path, capsys, args, message):
     from torchrl_mmppo.__main__ import main
 
     args = [a.replace("{tmp}", str(tmp_path)) for a in args]
-    assert main(["train", "--out", str(tmp_path / "r"), *args]) == 2
+    out = [] if "--resume" in args else ["--out", str(tmp_path / "r")]
+    assert main(["train", *out, *args]) == 2
     assert message in capsys.readouterr().err
 
 

@@ -23,6 +23,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -448,6 +449,7 @@ class TrainConfig:
     stage2: StageConfig = field(default_factory=lambda: StageConfig(teacher=TeacherConfig(enabled=True)))
 
     def validate(self) -> "TrainConfig":
+        _check_finite(self, "")
         self.run.validate("run")
         self.network.validate("network")
         self.stage1.validate("stage1")
@@ -458,6 +460,20 @@ class TrainConfig:
         if index not in (1, 2):
             raise ConfigError(f"stage={index!r}: must be 1 or 2")
         return self.stage1 if index == 1 else self.stage2
+
+
+def _check_finite(obj: Any, path: str) -> None:
+    """Every float field (and float in a tuple/list field) of a config tree is finite: ``inf`` and ``nan``
+    pass the range checks of the ``validate`` methods (``inf > 0``) but never make a sensible setting."""
+    for f in dataclasses.fields(obj):
+        value, key = getattr(obj, f.name), f"{path}{f.name}"
+        if _is_config(value):
+            _check_finite(value, key + ".")
+            continue
+        items = value if isinstance(value, (list, tuple)) else [value]
+        for item in items:
+            if isinstance(item, float) and not math.isfinite(item):
+                raise ConfigError(f"{key}={value!r}: must be a finite number")
 
 
 def _quickstart() -> TrainConfig:
@@ -539,7 +555,10 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
         inner = [a for a in args if a is not type(None)]
         return _coerce(value, inner[0], path)
     if isinstance(value, str) and tp is not str:
-        parsed = yaml.safe_load(value) if value.strip() else value
+        try:
+            parsed = yaml.safe_load(value) if value.strip() else value
+        except yaml.YAMLError as err:
+            raise ConfigError(f"{path}={value!r}: not a valid YAML value ({_yaml_problem(err)})") from err
         if tp is float and isinstance(parsed, str):
             try:
                 parsed = float(parsed)
@@ -642,12 +661,28 @@ def make_config(preset: str = "quickstart", *, yaml_path: str | Path | None = No
     return cfg.validate()
 
 
+def _yaml_problem(err: yaml.YAMLError) -> str:
+    """``"line L, column C: problem"`` of a YAML parser error (1-based, as editors count)."""
+    mark = getattr(err, "problem_mark", None) or getattr(err, "context_mark", None)
+    problem = getattr(err, "problem", None) or str(err)
+    if mark is None:
+        return problem
+    return f"line {mark.line + 1}, column {mark.column + 1}: {problem}"
+
+
 def read_yaml(path: str | Path) -> dict:
     """The mapping of a YAML config file (clear errors for a missing file or a non-mapping)."""
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"config file {str(path)!r} is a directory; pass a YAML file (e.g. configs/amp_rnd_symmetry.yaml)")
     if not path.is_file():
         raise ConfigError(f"config file {str(path)!r} does not exist")
-    data = yaml.safe_load(path.read_text()) or {}
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {_yaml_problem(err)}") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"config file {str(path)!r} is not a text file ({err})") from err
     if not isinstance(data, dict):
         raise ConfigError(f"config file {str(path)!r}: expected a mapping at the top level, got {type(data).__name__}")
     return data
@@ -661,9 +696,21 @@ def config_from_dict(data: dict) -> TrainConfig:
 
 
 def save_config(cfg: TrainConfig, path: str | Path) -> None:
-    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    """Write ``cfg`` as YAML, atomically (a crash leaves the previous file or the new one, never a torn one)."""
+    from torchrl_mmppo.training.atomic import atomic_write
+
+    atomic_write(path, yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
 
 
 def load_config(path: str | Path) -> TrainConfig:
-    """Load a resolved ``config.yaml`` written by :func:`save_config`."""
-    return config_from_dict(read_yaml(path))
+    """Load a resolved ``config.yaml`` written by :func:`save_config`.
+
+    Every section must be there: an empty or cut-short file would otherwise fill the missing
+    sections from a preset and silently describe another run.
+    """
+    data = read_yaml(path)
+    missing = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in data]
+    if missing:
+        what = "is empty" if not data else f"lacks the section(s) {missing}"
+        raise ConfigError(f"config file {str(path)!r} {what}: not a complete config.yaml written by `train`")
+    return config_from_dict(data)

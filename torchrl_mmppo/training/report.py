@@ -34,14 +34,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from torchrl_mmppo.training.atomic import atomic_write
+
 __all__ = ["MetricsLogger", "read_metrics", "make_plots", "write_report", "PLOT_PANELS", "stage_facts",
            "describe_evaluation", "StageReport"]
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def read_metrics(path: str | Path) -> list[dict[str, float]]:
@@ -93,7 +89,7 @@ class MetricsLogger:
             return
         for path in folder.rglob("*.csv"):
             kept = [line for line in path.read_text().splitlines() if line and int(line.split(",")[0]) <= iteration]
-            _write_text_atomic(path, "".join(line + "\n" for line in kept))
+            atomic_write(path, "".join(line + "\n" for line in kept))
 
     def log(self, metrics: Mapping[str, float], step: int) -> None:
         """Log one iteration's scalars to every sink and rewrite ``metrics.csv``."""
@@ -114,7 +110,7 @@ class MetricsLogger:
         lines = [",".join(columns)]
         for row in self.rows:
             lines.append(",".join("" if k not in row else repr(row[k]) for k in columns))
-        _write_text_atomic(self.path, "\n".join(lines) + "\n")
+        atomic_write(self.path, "\n".join(lines) + "\n")
 
     def close(self) -> None:
         if self.tb is not None:
@@ -475,5 +471,5 @@ def write_report(path: str | Path, *, title: str, summary: Mapping[str, Any], st
                 lines += [f"**{caption}**", "", f"![{caption}]({os.path.relpath(p, root)})", ""]
     if notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
-    _write_text_atomic(path, "\n".join(lines))
+    atomic_write(path, "\n".join(lines))
     return path

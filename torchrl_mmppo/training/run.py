@@ -3,18 +3,27 @@
 Layout of ``runs/<timestamp>/``::
 
     config.yaml         the resolved configuration
-    run.json            what was asked (stages, --init-from), for --resume
+    run.json            what was asked (stages, --init-from) and the history of changes made on --resume
+    run.lock            while a process trains into the folder: its pid (a stale lock is cleared)
     stage1/, stage2/    checkpoints/, metrics.csv, csv/, tensorboard/, eval.json
     plots/              return, tracking error, success, losses, lr, rho, lambda_I
     media/              film strip (PNG) and clip (MP4 or GIF) of the agent beside the reference ghost
     report.md           what happened in words, per-stage facts, per-clip evaluation, plots, film strips
     eval/, renders/     results of later ``eval RUN`` / ``render RUN`` calls (never over the above)
 
+Every file is written atomically (:mod:`~torchrl_mmppo.training.atomic`). ``train`` refuses a folder
+that already holds a run (``--resume`` continues it, ``--overwrite`` clears it). ``--resume`` checks
+``config.yaml`` against the configuration stored in the latest checkpoint (an unreadable
+``config.yaml`` is recovered from it, an unexplained difference is refused), refuses changes to what
+the checkpoint was built for (``network.*``, a started stage's ``env.*``, ...) and records every
+other change in ``run.json``'s ``history``. Nothing is written before all of this is checked.
+
 Example:
     >>> report = train_run(preset="smoke", out="runs/smoke")   # doctest: +SKIP
 """
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import os
@@ -22,10 +31,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+from torchrl_mmppo.training.atomic import atomic_write
 from torchrl_mmppo.training.checkpoint import CheckpointManager
 from torchrl_mmppo.training.config import (
+    ConfigError,
     TrainConfig,
     apply_overrides,
+    config_from_dict,
+    config_to_dict,
     load_config,
     make_config,
     read_yaml,
@@ -33,9 +46,18 @@ from torchrl_mmppo.training.config import (
 )
 from torchrl_mmppo.training.distributed import DistContext
 from torchrl_mmppo.training.report import make_plots, read_metrics, write_report
+from torchrl_mmppo.training.run_folder import (
+    RunLock,
+    clear_run_folder,
+    is_run_folder,
+    read_run_json,
+    write_run_json,
+)
 from torchrl_mmppo.training.trainer import RunError, StageTrainer, find_stage_checkpoint
 
 __all__ = ["train_run", "evaluate_run", "render_run", "RunError", "describe_stage"]
+
+logger = logging.getLogger(__name__)
 
 logger = logging.getLogger(__name__)
 
@@ -49,22 +71,152 @@ def _timestamp_dir(ctx: DistContext) -> Path:
     return Path(name[0])
 
 
-def _resolve_config(preset, yaml_path, overrides, precision, resume: Path | None) -> TrainConfig:
-    if resume is not None:
-        path = Path(resume) / "config.yaml"
-        if not path.is_file():
-            raise RunError(f"--resume {str(resume)!r}: no config.yaml there (is it a run folder?)")
-        cfg = load_config(path)
-        if yaml_path is not None or overrides:
-            if yaml_path is not None:
-                apply_overrides(cfg, read_yaml(yaml_path))
-            if overrides:
-                apply_overrides(cfg, overrides)
-    else:
-        cfg = make_config(preset, yaml_path=yaml_path, overrides=overrides)
-    if precision is not None:
-        cfg.run.precision = precision
-    return cfg.validate()
+def _on_rank0(ctx: DistContext, fn):
+    """Run ``fn`` on rank 0 only; a :class:`RunError` there is raised on every rank (none waits forever)."""
+    error, result = None, None
+    if ctx.is_rank0:
+        try:
+            result = fn()
+        except RunError as err:
+            error = err
+    if ctx.active:
+        import torch.distributed as dist
+
+        message = [None if error is None else str(error)]
+        dist.broadcast_object_list(message, src=0)
+        if message[0] is not None and error is None:
+            error = RunError(message[0])
+    if error is not None:
+        raise error
+    return result
+
+
+def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _config_diff(old: dict, new: dict) -> dict[str, list]:
+    """``{dotted key: [old, new]}`` of every leaf that differs between two ``config_to_dict`` trees."""
+    a, b = _flat(old), _flat(new)
+    return {k: [a.get(k), b.get(k)] for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+
+
+# A started stage's checkpoint restores its weights, optimisers (with their learning rates), loss
+# coefficients and schedules, and its networks, normaliser and episodes were built for its env: only
+# these settings take effect when changed on --resume (the trainer re-applies ppo.lr and entropy_coeff
+# over the checkpoint's); any other change to a started stage is refused. network.* is
+# shared by both stages and never changes.
+_RESUMABLE_IN_STARTED_STAGE = frozenset(
+    ["iterations"] + [f"ppo.{k}" for k in ("lr", "entropy_coeff", "max_grad_norm", "num_epochs",
+                                            "num_minibatches", "gamma", "lmbda", "desired_kl", "min_lr", "max_lr",
+                                            "normalize_advantage", "reward_scale")]
+    + ["teacher.max_grad_norm"]
+)
+
+
+def _frozen(key: str, started: list[int]) -> bool:
+    head, _, rest = key.partition(".")
+    if head == "network":
+        return True
+    return head in {f"stage{s}" for s in started} and rest not in _RESUMABLE_IN_STARTED_STAGE
+
+
+def _stage_checkpoints(root: Path, stages: list[int]) -> dict[int, Path]:
+    found = {}
+    for s in stages:
+        latest = CheckpointManager(root / f"stage{s}" / "checkpoints").latest()
+        if latest is not None:
+            found[s] = latest
+    return found
+
+
+def _check_init_from(init_from) -> str:
+    """A stage-1 checkpoint for ``--init-from`` (a stage-2 one is refused); returns the path as given."""
+    ckpt = find_stage_checkpoint(init_from, stage=1)
+    stage = CheckpointManager.load(ckpt).get("stage")
+    if stage != 1:
+        raise RunError(
+            f"--init-from {str(init_from)!r}: {str(ckpt)!r} is a stage-{stage} checkpoint, but stage 2 starts from "
+            "the stage-1 actor: pass the run folder (its stage1/checkpoints are used) or a stage1/checkpoints/ckpt_*.pt file"
+        )
+    return str(init_from)
+
+
+class _Resume:
+    """Everything ``--resume`` decides before it writes anything: the config, run.json, what changed."""
+
+    def __init__(self, root: Path, yaml_path, overrides: list[str], precision: str | None):
+        if not root.is_dir():
+            raise RunError(f"--resume {str(root)!r}: " + ("is not a folder" if root.exists() else "does not exist"))
+        RunLock(root).check()
+        self.info = read_run_json(root)
+        ckpts = _stage_checkpoints(root, self.info["stages"])
+        self.started = sorted(ckpts)
+        states = {s: CheckpointManager.load(p) for s, p in ckpts.items()}
+        self.progress = {f"stage{s}": int(state["iteration"]) for s, state in states.items()}
+        ckpt = ckpts[self.started[-1]] if ckpts else None
+        stored = states[self.started[-1]].get("config") if ckpts else None
+        path = root / "config.yaml"
+        self.recovered = None
+        try:
+            cfg = load_config(path)
+        except ConfigError as err:
+            if stored is None:
+                raise RunError(
+                    f"--resume {str(root)!r}: {err}; no checkpoint holds a copy of the run's configuration: "
+                    "restore config.yaml or start a new run"
+                ) from err
+            cfg = config_from_dict(stored)
+            self.recovered = f"{err}; recovered from {str(ckpt)!r}"
+            logger.warning("config.yaml of %s: %s", root, self.recovered)
+        if stored is not None and self.recovered is None:
+            explained = {k for entry in self.info["history"] for k in entry.get("changes", {})}
+            diff = {k: v for k, v in _config_diff(stored, config_to_dict(cfg)).items() if k not in explained}
+            if diff:
+                shown = "; ".join(f"{k}: config.yaml {new!r}, checkpoint {old!r}" for k, (old, new) in diff.items())
+                raise RunError(
+                    f"--resume {str(root)!r}: {str(path)!r} differs from the configuration stored in {str(ckpt)!r} "
+                    f"({shown}), and run.json's history records no such change: the file was edited or damaged. "
+                    "Restore it, or delete it to recover the checkpoint's configuration; to change settings on "
+                    "resume use --set (the change is recorded in run.json's history)"
+                )
+        new = copy.deepcopy(cfg)
+        if yaml_path is not None:
+            apply_overrides(new, read_yaml(yaml_path))
+        if overrides:
+            apply_overrides(new, overrides)
+        if precision is not None:
+            new.run.precision = precision
+        new.validate()
+        self.changes = _config_diff(config_to_dict(cfg), config_to_dict(new))
+        refused = [k for k in self.changes if _frozen(k, self.started)]
+        if refused:
+            shown = ", ".join(f"{k} ({self.changes[k][0]!r} -> {self.changes[k][1]!r})" for k in refused)
+            raise RunError(
+                f"--resume {str(root)!r}: {shown} cannot change on resume once the stage has a checkpoint (the "
+                "checkpoint restores it, or its networks, normaliser and episodes were built for the old value); "
+                f"what can change there: {sorted(_RESUMABLE_IN_STARTED_STAGE)} and run.*. Nothing was written; start "
+                "a new run with the new setting instead (--stage 2 --init-from RUN reuses a finished stage 1)"
+            )
+        self.cfg = new
+
+    def commit(self, root: Path) -> None:
+        """Write the (changed or recovered) config and its history entry; called once a trainer accepted them."""
+        if not self.changes and self.recovered is None:
+            return
+        entry = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": "--resume", "progress": self.progress,
+                 "changes": self.changes}
+        if self.recovered is not None:
+            entry["recovered_config"] = self.recovered
+        self.info["history"].append(entry)
+        save_config(self.cfg, root / "config.yaml")
+        write_run_json(root, self.info)
 
 
 def _stage_done(stage_dir: Path, iterations: int) -> bool:
@@ -74,35 +226,78 @@ def _stage_done(stage_dir: Path, iterations: int) -> bool:
     return int(CheckpointManager.load(latest)["iteration"]) >= iterations
 
 
-def train_run(*, preset: str = "quickstart", yaml_path=None, overrides=(), precision: str | None = None,
-              stage: int | None = None, init_from=None, out=None, resume=None) -> Path | None:
-    """Train the requested stage(s) into a run folder; return the path of ``report.md`` (rank 0) or None."""
-    cfg = _resolve_config(preset, yaml_path, list(overrides or ()), precision, resume)
-    ctx = DistContext.from_env(cfg.run.device)
+def _start_folder(root: Path, overwrite: bool, cfg: TrainConfig, info: dict) -> RunLock:
+    """Rank 0 of a new run: take the lock, clear an old run if ``overwrite``, write config and run.json."""
+    lock = RunLock(root).acquire()
     try:
-        if resume is not None:
-            root = Path(resume)
-            asked = json.loads((root / "run.json").read_text()) if (root / "run.json").is_file() else {}
-            stages = asked.get("stages", [1, 2])
-            init_from = asked.get("init_from")
-        else:
+        if is_run_folder(root):
+            if not overwrite:
+                raise RunError(_EXISTING.format(root=str(root)))
+            logger.warning("--overwrite: deleting %s from %s", ", ".join(clear_run_folder(root)), root)
+        save_config(cfg, root / "config.yaml")
+        write_run_json(root, info)
+    except BaseException:
+        lock.release()
+        raise
+    return lock
+
+
+_EXISTING = ("--out {root!r} already holds a run: continue it with --resume {root}, choose a new --out folder, "
+             "or pass --overwrite to delete it and start over")
+
+
+def train_run(*, preset: str | None = None, yaml_path=None, overrides=(), precision: str | None = None,
+              stage: int | None = None, init_from=None, out=None, resume=None, overwrite: bool = False) -> Path | None:
+    """Train the requested stage(s) into a run folder; return the path of ``report.md`` (rank 0) or None.
+
+    A new run refuses a folder that already holds one unless ``overwrite``; ``resume`` continues a run
+    folder (its own stages and ``--init-from``) and takes ``yaml_path`` / ``overrides`` / ``precision``
+    as recorded changes. Everything is validated before the folder is written; the folder is locked
+    while the run trains.
+    """
+    overrides = list(overrides or ())
+    plan = None
+    if resume is not None:
+        given = [name for name, v in (("--preset", preset), ("--stage", stage), ("--init-from", init_from),
+                                      ("--out", out), ("--overwrite", overwrite or None)) if v is not None]
+        if given:
+            raise RunError(f"--resume continues a run with its own settings: drop {', '.join(given)} "
+                           "(change values with --set; they are recorded in run.json's history)")
+        root = Path(resume)
+        plan = _Resume(root, yaml_path, overrides, precision)
+        cfg, stages, init_from = plan.cfg, plan.info["stages"], plan.info["init_from"]
+    else:
+        cfg = make_config(preset or "quickstart", yaml_path=yaml_path, overrides=overrides)
+        if precision is not None:
+            cfg.run.precision = precision
+            cfg.validate()
+        stages = [1, 2] if stage is None else [stage]
+        if init_from is not None:
+            if stages != [2]:
+                raise RunError("--init-from starts stage 2 from another run's stage 1: use it with --stage 2 "
+                               "(a two-stage run starts stage 2 from its own stage 1)")
+            init_from = _check_init_from(init_from)
+        elif stages == [2] and cfg.stage2.teacher.enabled:
+            raise RunError("--stage 2 needs --init-from RUN (a run whose stage1/checkpoints hold the stage-1 actor)")
+        if out is not None and Path(out).exists() and not Path(out).is_dir():
+            raise RunError(f"--out {str(out)!r} is a file, not a folder")
+        if out is not None and is_run_folder(out) and not overwrite:
+            raise RunError(_EXISTING.format(root=str(out)))
+    ctx = DistContext.from_env(cfg.run.device)
+    lock = None
+    try:
+        if plan is None:
             root = Path(out) if out is not None else _timestamp_dir(ctx)
-            stages = [1, 2] if stage is None else [stage]
-            if stages == [2] and init_from is None and cfg.stage2.teacher.enabled:
-                raise RunError("--stage 2 needs --init-from RUN (a run whose stage1/checkpoints hold the stage-1 actor)")
-            if init_from is not None:
-                find_stage_checkpoint(init_from, stage=1)
-                init_from = str(init_from)
-        if ctx.is_rank0:
-            root.mkdir(parents=True, exist_ok=True)
-            save_config(cfg, root / "config.yaml")
-            (root / "run.json").write_text(json.dumps({"stages": stages, "init_from": init_from,
-                                                       "world_size": ctx.world_size}, indent=2))
-        ctx.barrier()
+            info = {"stages": stages, "init_from": init_from, "world_size": ctx.world_size, "history": []}
+            ctx.barrier()  # every rank has checked the folder before rank 0 writes into it
+            lock = _on_rank0(ctx, lambda: _start_folder(root, overwrite, cfg, info))
+        else:
+            lock = _on_rank0(ctx, lambda: RunLock(root).acquire())
         if ctx.is_rank0:
             logger.info("run folder: %s", root)
             for s in stages:
                 logger.info("  %s", describe_stage(cfg, s))
+        committed = plan is None
         for s in stages:
             stage_dir = root / f"stage{s}"
             if _stage_done(stage_dir, cfg.stage(s).iterations):
@@ -111,16 +306,23 @@ def train_run(*, preset: str = "quickstart", yaml_path=None, overrides=(), preci
             src = None
             if s == 2:
                 src = root / "stage1" if 1 in stages else init_from
-            trainer = StageTrainer(cfg, s, stage_dir, ctx=ctx, init_from=src, resume=resume is not None and has_ckpt)
+            trainer = StageTrainer(cfg, s, stage_dir, ctx=ctx, init_from=src, resume=plan is not None and has_ckpt)
             try:
+                if not committed and ctx.is_rank0:
+                    plan.commit(root)
+                committed = True
                 trainer.train()
             finally:
                 trainer.close()
             ctx.barrier()
         if not ctx.is_rank0:
             return None
+        if not committed:
+            plan.commit(root)
         return finish_run(root, cfg, stages)
     finally:
+        if lock is not None:
+            lock.release()
         ctx.close()
 
 
@@ -146,10 +348,7 @@ def describe_stage(cfg: TrainConfig, s: int) -> str:
 
 
 def _write_json_atomic(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
+    atomic_write(path, json.dumps(data, indent=2))
 
 
 def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
@@ -210,7 +409,7 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
                 break
             notes += [f"{_stage_label(cfg, s)} video: [{f.name}]({os.path.relpath(f, root)})"
                       for f in files if f.suffix != ".png"]
-    asked = json.loads((root / "run.json").read_text()) if (root / "run.json").is_file() else {}
+    asked = read_run_json(root)
     e = cfg.stage(stages[-1]).env
     summary = {"preset": cfg.preset, "stages": ", ".join(str(s) for s in stages), "seed": cfg.run.seed,
                "processes": asked.get("world_size", 1),

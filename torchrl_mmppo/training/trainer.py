@@ -32,6 +32,7 @@ Example:
 """
 from __future__ import annotations
 
+import math
 import random
 import time
 from pathlib import Path
@@ -63,11 +64,15 @@ from torchrl_mmppo.training.precision import autocast_forward
 from torchrl_mmppo.training.report import MetricsLogger
 from torchrl_mmppo.training.threads import learner_threads, torch_threads
 
-__all__ = ["StageTrainer", "RunError", "seed_everything", "find_stage_checkpoint"]
+__all__ = ["StageTrainer", "RunError", "DivergenceError", "seed_everything", "find_stage_checkpoint"]
 
 
 class RunError(RuntimeError):
     """A run-level problem: a missing or incompatible ``--init-from``, a bad ``--resume`` folder."""
+
+
+class DivergenceError(RunError):
+    """Training diverged: a non-finite loss, gradient norm or parameter (nothing of it was checkpointed)."""
 
 
 def seed_everything(seed: int) -> None:
@@ -153,6 +158,9 @@ class StageTrainer:
         if init_from is not None:
             ckpt = find_stage_checkpoint(init_from, stage=1)
             init_state = CheckpointManager.load(ckpt)
+            if init_state.get("stage") != 1:
+                raise RunError(f"init_from {str(init_from)!r}: {str(ckpt)!r} is a stage-{init_state.get('stage')} "
+                               "checkpoint; stage 2 starts from a stage-1 checkpoint")
             self.init_from = ckpt
         else:
             self.init_from = None
@@ -226,7 +234,7 @@ class StageTrainer:
                 module.load_state_dict(state[name])
             except (RuntimeError, KeyError) as err:
                 raise RunError(
-                    f"--init-from {str(self.init_from)!r}: its {name} does not fit this stage's networks "
+                    f"stage-1 checkpoint {str(self.init_from)!r}: its {name} does not fit this stage's networks "
                     f"(network config or observation terms differ): {err}"
                 ) from err
 
@@ -402,12 +410,24 @@ class StageTrainer:
         if state.get("stage") != self.stage:
             raise CheckpointError(f"checkpoint {str(latest)!r} is of stage {state.get('stage')}, expected {self.stage}")
         self.load_state_dict(state)
+        self._reapply_settings(state.get("config", {}).get(f"stage{self.stage}", {}).get("ppo", {}))
         ranks = state.get("rng", [])
         if len(ranks) != self.ctx.world_size:
             raise RunError(
                 f"--resume: the checkpoint was written by {len(ranks)} process(es), this run has {self.ctx.world_size}"
             )
         set_rng_state(ranks[self.ctx.rank])
+
+    def _reapply_settings(self, saved_ppo: dict) -> None:
+        """Settings changed on ``--resume`` (recorded by run.py) win over the values the checkpoint restored."""
+        p = self.scfg.ppo
+        if torch.is_tensor(getattr(self.loss, "entropy_coeff", None)):
+            self.loss.entropy_coeff.fill_(p.entropy_coeff)
+        if "lr" in saved_ppo and saved_ppo["lr"] != p.lr:
+            if p.schedule not in ("fixed", "adaptive"):
+                raise RunError(f"stage{self.stage}.ppo.lr cannot change on resume with the {p.schedule!r} schedule "
+                               "(its decay is fixed at the start of the stage); start a new run")
+            self.lr_schedule.load_state_dict({**self.lr_schedule.state_dict(), "lr": p.lr})
 
     def _save(self) -> Path | None:
         rngs = self._gather_rng()
@@ -497,7 +517,10 @@ class StageTrainer:
                 if self.augment is not None:
                     mb = self.augment(mb.exclude("index"))
                 out = self.loss(mb)
-                total = out["loss_objective"] + out["loss_critic"]
+                total = out["loss_objective"]
+                if "loss_critic" in out.keys():  # absent with critic_coeff=0: the critic is not trained
+                    total = total + out["loss_critic"]
+                    add("loss/critic", out["loss_critic"].detach())
                 if "loss_entropy" in out.keys():
                     total = total + out["loss_entropy"]
                 if "loss_imitation" in out.keys():
@@ -508,7 +531,6 @@ class StageTrainer:
                     total = total + out["loss_mirror"]
                     add("loss/mirror", out["loss_mirror"].detach())
                 add("loss/objective", out["loss_objective"].detach())
-                add("loss/critic", out["loss_critic"].detach())
                 if self.lr_schedule.needs_kl:
                     # KL(behaviour || current) from the loss's own forward pass: no extra actor pass
                     kl = self.ctx.mean(float(out["kl_gaussian"]))
@@ -623,6 +645,11 @@ class StageTrainer:
                 k = self.iteration
                 t0 = time.perf_counter()
                 last = self._iteration(k)
+                diverged = self._divergence(last)
+                if diverged is not None and logger is not None:
+                    logger.log(last, step=k)  # the diverged iteration's numbers stay visible in metrics.csv
+                if diverged is not None:
+                    raise DivergenceError(self._divergence_message(k, diverged))
                 self.iteration = k + 1
                 done_here += 1
                 self.wall_time += time.perf_counter() - t0
@@ -646,6 +673,32 @@ class StageTrainer:
             if logger is not None:
                 logger.close()
         return last
+
+    def _divergence(self, metrics: dict[str, float]) -> list[str] | None:
+        """What is non-finite after an update: losses, gradient norms, parameters (None: all finite)."""
+        bad = [f"{name}={value}" for name, value in metrics.items()
+               if name.startswith(("loss/", "grad_norm/")) and not math.isfinite(value)]
+        named = {"actor": self.actor, "critic": self.critic, "dagger": self.dagger,
+                 "discriminator": getattr(self, "discriminator", None) if self.amp_loss is not None else None,
+                 "rnd": self.rnd}
+        for name, module in named.items():
+            params = [q for q in module.parameters()] if module is not None else []
+            if params and not bool(torch.stack([torch.isfinite(q).all() for q in params]).all()):
+                bad.append(f"{name} parameters")
+        return bad or None
+
+    def _divergence_message(self, k: int, bad: list[str]) -> str:
+        latest = self.checkpoints.latest() if self.ctx.is_rank0 else None
+        p = self.scfg.ppo
+        lower = f"stage{self.stage}.ppo.lr={min(p.lr / 10, 1e-3):g}"
+        if latest is not None:
+            then = (f"the last good checkpoint {str(latest)!r} is kept (nothing diverged was saved): resume from it "
+                    f"with a lower learning rate, e.g. --resume RUN --set {lower}")
+        else:
+            then = f"no checkpoint was written: start again with a lower learning rate, e.g. --set {lower}"
+        lr = self.optim.param_groups[0]["lr"]
+        return (f"stage {self.stage} diverged at iteration {k}: non-finite {', '.join(bad)} (learning rate {lr:g}, "
+                f"ppo.max_grad_norm {p.max_grad_norm:g}); {then}")
 
     def check_ranks_in_sync(self) -> float:
         """Max |theta_rank - theta_rank0| over every trained parameter; raises if the ranks diverged."""
