@@ -39,7 +39,12 @@ def write_epmocap(path, clips):
 
 
 def synthetic_fields(T, rng, **override):
-    fields = {k: rng.normal(size=(T, d)).astype(np.float32) for k, d in FIELD_DIMS.items()}
+    """Random fields within the plausible ranges checked on load: small values, unit quaternions, root 1 m up."""
+    fields = {k: (0.1 * rng.normal(size=(T, d))).astype(np.float32) for k, d in FIELD_DIMS.items()}
+    for k in ("quaternion", "body_quaternions"):
+        q = fields[k].reshape(T, -1, 4) + np.array([1, 0, 0, 0], np.float32)
+        fields[k] = (q / np.linalg.norm(q, axis=-1, keepdims=True)).reshape(T, -1).astype(np.float32)
+    fields["position"][:, 2] += 1.0
     fields.update(override)
     return fields
 
@@ -120,6 +125,54 @@ def test_corrupt_files(tmp_path):
         read_epmocap(tmp_path / "missing.bin")
 
 
+@pytest.fixture(scope="module")
+def real_clip():
+    """The first bundled clip's fields, as written in the file."""
+    return read_epmocap(MOCAP_2020)[0]
+
+
+@pytest.mark.parametrize("field, frame, column, change, message", [
+    ("joints", 17, 5, 8.0, r"beyond the plausible 3.14259 rad"),
+    ("joints_velocity", 3, 0, 500.0, "beyond the plausible 100 rad/s"),
+    ("velocity", 9, 1, 80.0, r"beyond the plausible 20 m/s"),
+    ("appendages", 4, 3, 10.0, "beyond the plausible 3 m from the root"),
+    ("position", 2, 2, -5.0, r"a root height outside \[-0.5, 5.0\] m"),
+    ("quaternion", 6, 0, 0.5, "the norm of a quaternion"),
+    ("body_quaternions", 8, 12, 0.5, "the norm of a quaternion"),
+])
+def test_implausible_values_name_clip_field_and_frame(tmp_path, real_clip, field, frame, column, change, message):
+    """Before: a file whose bytes changed (e.g. a joint 8 rad off) but that has no checksum was accepted."""
+    fields = {k: v.copy() for k, v in real_clip.fields.items()}
+    fields[field][frame, column] += change
+    write_epmocap(tmp_path / "bad.bin", [(real_clip.name, real_clip.dt, fields)])
+    col = column if field not in ("velocity", "appendages", "quaternion", "body_quaternions") else \
+        column - column % (4 if "quaternion" in field else 3)
+    pattern = (rf"field '{field}' of clip 0 \('{real_clip.name}'\), frame {frame}, column {col}: .* is {message}")
+    with pytest.raises(ValueError, match=pattern):
+        MotionLibrary.from_file(tmp_path / "bad.bin")
+
+
+def test_joint_range_is_checked_when_given(tmp_path, real_clip, walker):
+    write_epmocap(tmp_path / "ok.bin", [(real_clip.name, real_clip.dt, real_clip.fields)])
+    assert MotionLibrary.from_file(tmp_path / "ok.bin", joint_range=walker.joint_range).num_clips == 1
+    fields = {k: v.copy() for k, v in real_clip.fields.items()}
+    c = int(np.argmin(walker.joint_range[:, 1]))  # the joint with the tightest upper limit
+    assert walker.joint_range[c, 1] + 0.2 < np.pi
+    fields["joints"][5, c] = walker.joint_range[c, 1] + 0.2  # within +-pi, outside the joint's own range
+    write_epmocap(tmp_path / "bad.bin", [(real_clip.name, real_clip.dt, fields)])
+    MotionLibrary.from_file(tmp_path / "bad.bin")  # no range given: only the +-pi bound applies
+    with pytest.raises(ValueError, match=rf"'joints' of clip 0 .*, frame 5, column {c}: .* is outside the joint's range"):
+        MotionLibrary.from_file(tmp_path / "bad.bin", joint_range=walker.joint_range)
+
+
+def test_non_finite_value_names_the_frame(tmp_path, real_clip):
+    fields = {k: v.copy() for k, v in real_clip.fields.items()}
+    fields["end_effectors"][7, 2] = np.nan
+    write_epmocap(tmp_path / "nan.bin", [(real_clip.name, real_clip.dt, fields)])
+    with pytest.raises(ValueError, match="'end_effectors' of clip 0 .* non-finite values \\(first at frame 7, column 2\\)"):
+        read_epmocap(tmp_path / "nan.bin")
+
+
 # ---- lookup, interpolation, sampling on a small synthetic file with hand-computable values
 
 
@@ -128,7 +181,7 @@ def tiny(tmp_path):
     rng = np.random.default_rng(1)
     half = np.sqrt(0.5)
     quat = np.array([[1, 0, 0, 0], [half, 0, 0, half], [0, 0, 0, 1]], np.float32)  # 0, 90, 180 deg about z
-    a = synthetic_fields(3, rng, quaternion=quat, joints=np.arange(3 * 56, dtype=np.float32).reshape(3, 56))
+    a = synthetic_fields(3, rng, quaternion=quat, joints=np.arange(3 * 56, dtype=np.float32).reshape(3, 56) / 100)
     b = synthetic_fields(5, rng)
     write_epmocap(tmp_path / "tiny.bin", [("a", 0.1, a), ("b", 0.1, b)])
     return MotionLibrary.from_file(tmp_path / "tiny.bin"), a, b

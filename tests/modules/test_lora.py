@@ -174,3 +174,12 @@ def test_loading_an_unmerged_checkpoint_into_a_merged_layer_clears_the_flag():
     net.load_state_dict(state)
     assert not any(m.merged for m in net.modules() if isinstance(m, LoRALinear))
     torch.testing.assert_close(net(obs, ref, mask), adapted, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("alpha", [0, -16.0, float("nan"), float("inf")])
+def test_lora_alpha_must_be_positive_and_finite(alpha):
+    """Before: alpha <= 0 was accepted (a zero or sign-flipped update, silently)."""
+    with pytest.raises(ValueError, match=r"LoRA alpha must be a finite number > 0 \(the update is scaled by alpha / r\)"):
+        LoRALinear(nn.Linear(2, 2), r=2, alpha=alpha)
+    with pytest.raises(ValueError, match="LoRA alpha"):
+        inject_lora(nn.Sequential(nn.Linear(2, 2)), r=2, alpha=alpha, target_modules=("0",))

@@ -223,3 +223,29 @@ def test_mirrored_rows_never_reach_the_imitation_term():
         # The PPO terms see both halves; for an equivariant actor the mirrored half has the same ratio.
         torch.testing.assert_close(out["loss_objective"], ref["loss_objective"])
         assert out["loss_mirror"].item() == pytest.approx(0.0, abs=1e-10)
+
+
+# --- issue 14: a batch without the keys the operator mirrors is refused, naming the key ----------------
+
+
+@pytest.mark.parametrize("missing", ["action", "observation", "ref_observation", "privileged"])
+def test_missing_mirrored_key_is_named(missing):
+    """Before: the missing part was skipped and the "mirrored" half kept it un-mirrored."""
+    batch = ppo_batch().exclude(missing)
+    with pytest.raises(KeyError, match=f"the batch has no '{missing}'"):
+        SymmetryAugment(operator())(batch)
+
+
+def test_action_under_another_key_is_refused_then_accepted_when_named():
+    batch = ppo_batch()
+    batch.rename_key_("action", "act")
+    with pytest.raises(KeyError, match="the batch has no 'action' to mirror.*pass it first in action_keys"):
+        SymmetryAugment(operator())(batch)
+    out = SymmetryAugment(operator(), action_keys=("act", "loc"))(batch)
+    torch.testing.assert_close(out[6:]["act"], operator().action(batch["act"]))
+
+
+def test_optional_action_keys_may_be_absent():
+    batch = ppo_batch().exclude("loc")
+    out = SymmetryAugment(operator())(batch)
+    assert out.batch_size == (12,) and "loc" not in out.keys()

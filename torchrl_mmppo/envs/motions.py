@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import os
 import struct
 from collections.abc import Sequence
@@ -138,10 +139,70 @@ class _Reader:
             raise ValueError(f"corrupt EPMOCAP1 file {self.path!r}: {what} is not UTF-8 (byte offset {self.offset - n})") from err
 
 
-def read_epmocap(path: str, sha256: str | None = None) -> list[MotionClip]:
-    """Parse an EPMOCAP1 file, checking magic, sizes, field names and dims (and ``sha256`` if given).
+#: Plausible magnitudes of the CMU humanoid's mocap fields, checked on load (the bundled clips stay
+#: well inside: joints within +-1.58 rad, joint velocities 20 rad/s, root speed 2.1 m/s, end effectors
+#: and bodies within 1.2 m of the root). ``(field, points of dim, bound, what)``: the absolute value of
+#: each entry (points of dim 1) or the norm of each point (dim 3) must not exceed the bound.
+PLAUSIBLE_RANGES = (
+    ("joints", 1, math.pi + 1e-3, "rad (every CMU humanoid joint range lies within +-pi)"),
+    ("joints_velocity", 1, 100.0, "rad/s"),
+    ("angular_velocity", 1, 100.0, "rad/s"),
+    ("velocity", 3, 20.0, "m/s (root speed)"),
+    ("end_effectors", 3, 3.0, "m from the root"),
+    ("appendages", 3, 3.0, "m from the root"),
+)
+#: Root height range (m) and the tolerance on unit quaternions.
+ROOT_HEIGHT_RANGE = (-0.5, 5.0)
+QUATERNION_NORM_TOLERANCE = 1e-3
 
-    Raises ``ValueError`` naming the clip, field and byte offset of any inconsistency.
+
+def _check_values(path: str, where: str, fields: dict, joint_range: np.ndarray | None, tol: float = 1e-3) -> None:
+    """Value-range checks of one clip; the first violation raises ``ValueError`` naming field, frame, column."""
+
+    def fail(fname: str, index, value: float, what: str):
+        t, c = int(index[0]), int(index[1])
+        raise ValueError(
+            f"{path!r}: field {fname!r} of {where}, frame {t}, column {c}: {value:.6g} is {what}; the file is "
+            "damaged or not motion capture of the CMU humanoid"
+        )
+
+    for fname, dim, bound, unit in PLAUSIBLE_RANGES:
+        x = fields[fname].astype(np.float64)
+        size = np.abs(x) if dim == 1 else np.linalg.norm(x.reshape(len(x), -1, dim), axis=-1)
+        if (size > bound).any():
+            t, c = np.unravel_index(int(np.argmax(size)), size.shape)
+            col = c if dim == 1 else c * dim
+            fail(fname, (t, col), float(x[t, col] if dim == 1 else size[t, c]), f"beyond the plausible {bound:g} {unit}")
+    z = fields["position"][:, 2]
+    lo, hi = ROOT_HEIGHT_RANGE
+    if ((z < lo) | (z > hi)).any():
+        t = int(np.argmax((z < lo) | (z > hi)))
+        fail("position", (t, 2), float(z[t]), f"a root height outside [{lo}, {hi}] m")
+    for fname in ("quaternion", "body_quaternions"):
+        q = fields[fname].astype(np.float64)
+        err = np.abs(np.linalg.norm(q.reshape(len(q), -1, 4), axis=-1) - 1.0)
+        if (err > QUATERNION_NORM_TOLERANCE).any():
+            t, c = np.unravel_index(int(np.argmax(err)), err.shape)
+            fail(fname, (t, 4 * c), float(err[t, c] + 1.0), "the norm of a quaternion that should have norm 1")
+    if joint_range is not None:
+        joints = fields["joints"]
+        lo, hi = np.asarray(joint_range, dtype=np.float64).T
+        if lo.shape != (joints.shape[1],):
+            raise ValueError(f"joint_range must have shape [{joints.shape[1]}, 2], got {np.shape(joint_range)}")
+        outside = (joints < lo - tol) | (joints > hi + tol)
+        if outside.any():
+            t, c = np.unravel_index(int(np.argmax(outside)), outside.shape)
+            fail("joints", (t, c), float(joints[t, c]), f"outside the joint's range [{lo[c]:.4g}, {hi[c]:.4g}] rad")
+
+
+def read_epmocap(path: str, sha256: str | None = None, joint_range: np.ndarray | None = None) -> list[MotionClip]:
+    """Parse an EPMOCAP1 file, checking magic, sizes, field names and dims (and ``sha256`` if given),
+    then every clip's values: finite, within :data:`PLAUSIBLE_RANGES`, unit quaternions, a plausible
+    root height and, with ``joint_range`` (``[56, 2]``, rad, mocap order, e.g. ``WalkerModel.joint_range``),
+    every joint angle within its range (1e-3 rad tolerance).
+
+    Raises ``ValueError`` naming the clip, field and byte offset of a format error, or the clip,
+    field, frame and column of an implausible value.
     """
     path = os.fspath(path)
     with open(path, "rb") as f:
@@ -177,7 +238,10 @@ def read_epmocap(path: str, sha256: str | None = None) -> list[MotionClip]:
             raise ValueError(f"{path!r}: {where} lacks fields {missing}")
         for fname, value in fields.items():
             if not np.isfinite(value).all():
-                raise ValueError(f"{path!r}: field {fname!r} of {where} holds non-finite values")
+                t, col = np.argwhere(~np.isfinite(value))[0]
+                raise ValueError(f"{path!r}: field {fname!r} of {where} holds non-finite values (first at frame {t}, "
+                                 f"column {col})")
+        _check_values(path, where, fields, joint_range)
         clips.append(MotionClip(name=name, dt=float(dt), fields=fields))
     if r.offset != len(buf):
         raise ValueError(f"{path!r}: {len(buf) - r.offset} unexpected trailing bytes after {n_clips} clips (byte offset {r.offset})")
@@ -317,9 +381,11 @@ class MotionLibrary:
         self._init(chosen, device)
 
     @classmethod
-    def from_file(cls, path, clips: Sequence[str] | None = None, sha256: str | None = None, device="cpu") -> "MotionLibrary":
-        """A library of the clips of any EPMOCAP1 file (all, or those named in ``clips``); ``sha256`` is checked if given."""
-        all_clips = read_epmocap(path, sha256=sha256)
+    def from_file(cls, path, clips: Sequence[str] | None = None, sha256: str | None = None, device="cpu",
+                  joint_range=None) -> "MotionLibrary":
+        """A library of the clips of any EPMOCAP1 file (all, or those named in ``clips``); ``sha256`` is checked
+        if given, values always (``joint_range``: see :func:`read_epmocap`)."""
+        all_clips = read_epmocap(path, sha256=sha256, joint_range=joint_range)
         self = cls.__new__(cls)
         self._init(all_clips if clips is None else cls._select(all_clips, clips), device)
         return self

@@ -60,6 +60,8 @@ class LoRALinear(nn.Module):
             raise ValueError(f"LoRA rank r must be a positive int, got {r!r}")
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"LoRA dropout must be in [0, 1), got {dropout!r}")
+        if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0 < alpha < float("inf"):
+            raise ValueError(f"LoRA alpha must be a finite number > 0 (the update is scaled by alpha / r), got {alpha!r}")
         self.base = base
         self.base.requires_grad_(False)
         self.r = r

@@ -147,6 +147,12 @@ class DAggerLoRALoss(LossModule):
         self.smooth_l2 = SmoothL2Loss(delta, reduction="none")
         self.reduction = reduction
 
+    def __setattr__(self, name: str, value) -> None:
+        # ``loss.teacher_coef = 5.0`` after construction is checked like the constructor's argument
+        if name == "teacher_coef" and isinstance(value, (int, float)) and not 0.0 <= float(value) <= 1.0:
+            raise ValueError(f"teacher_coef must be in [0, 1], got {value}")
+        super().__setattr__(name, value)
+
     @property
     def functional(self) -> bool:
         """False: the networks are used as they are (no functional parameter copies)."""

@@ -6,6 +6,9 @@ Also the seed's :class:`SmoothL2Loss` (Huber) and :class:`L2Loss` (MSE), used by
 from __future__ import annotations
 
 import contextlib
+import math
+import numbers
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -31,6 +34,15 @@ _MODE_KEYS = {
     "mse": ("dagger_loc",),
     "huber": ("dagger_loc",),
 }
+
+
+# coefficients that must be finite and >= 0, in the constructor and when assigned later
+_NON_NEGATIVE = ("teacher_loss_coef", "mirror_loss_coeff", "entropy_coeff", "critic_coeff")
+
+
+def _check_non_negative(name: str, value) -> None:
+    if isinstance(value, numbers.Real) and not isinstance(value, bool) and not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"MMPPOLoss {name} must be a finite number >= 0, got {value}")
 
 
 class SmoothL2Loss(nn.HuberLoss):
@@ -208,6 +220,12 @@ class MMPPOLoss(ClipPPOLoss):
             )
         if teacher_loss_coef is not None and not float(teacher_loss_coef) >= 0:
             raise ValueError(f"teacher_loss_coef must be >= 0 (or None to disable), got {teacher_loss_coef}")
+        for name, value in (("teacher_loss_coef", teacher_loss_coef), ("mirror_loss_coeff", mirror_loss_coeff),
+                            ("entropy_coeff", entropy_coeff), ("critic_coeff", critic_coeff)):
+            _check_non_negative(name, value)
+        for eps in clip_epsilon if isinstance(clip_epsilon, (tuple, list)) else (clip_epsilon,):
+            if not (isinstance(eps, numbers.Real) and 0 < eps < 1):
+                raise ValueError(f"MMPPOLoss clip_epsilon must be in (0, 1), got {clip_epsilon}")
         if (mirror_loss_coeff is None) != (mirror is None):
             raise ValueError(
                 "mirror_loss_coeff and mirror must be given together (got "
@@ -240,6 +258,18 @@ class MMPPOLoss(ClipPPOLoss):
         self._student_dist = None
         self._in_keys = None
         self._out_keys = None
+        self._warned_nonfinite: set = set()
+
+    def __setattr__(self, name: str, value) -> None:
+        # ``loss.teacher_loss_coef = 5.0`` after construction is checked like the constructor's argument
+        if name in _NON_NEGATIVE and isinstance(value, numbers.Real) and "_buffers" in self.__dict__:
+            _check_non_negative(name, value)
+            if name not in self._buffers and self.__dict__.get(name, 0) is None:
+                raise ValueError(
+                    f"MMPPOLoss {name} is disabled (None at construction), so setting it to {value} would do "
+                    f"nothing; build the loss with {name}=<a number> to enable the term"
+                )
+        super().__setattr__(name, value)
 
     # ----------------------------------------------------------------------------------- keys
     @property
@@ -302,6 +332,7 @@ class MMPPOLoss(ClipPPOLoss):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._student_dist = None
+        self._check_advantage(tensordict)
         try:
             td_out = super().forward(tensordict)
             dist = self._student_dist
@@ -325,7 +356,43 @@ class MMPPOLoss(ClipPPOLoss):
             td_out.set("loss_mirror", self.mirror_loss_coeff * self._mirror_loss(tensordict, rows, dist))
         if self.return_student_loc:
             td_out.set("student_loc", gaussian_loc_scale(dist)[0].detach())
+        self._warn_nonfinite(tensordict, td_out)
         return td_out
+
+    def _check_advantage(self, tensordict: TensorDictBase) -> None:
+        key = self.tensor_keys.advantage
+        adv = tensordict.get(key, None)
+        if adv is None:
+            return
+        expected = (*tensordict.batch_size, 1)
+        if adv.ndim == len(expected) and tuple(adv.shape) != expected:
+            raise ValueError(
+                f"{key!r} has shape {tuple(adv.shape)}; expected the batch shape + (1,) = {expected} (one "
+                "advantage per sample), which the PPO ratio would otherwise broadcast against"
+            )
+
+    def _warn_nonfinite(self, tensordict: TensorDictBase, td_out: TensorDictBase) -> None:
+        """One check of the loss terms; when one is not finite, warn once per input key that holds NaN/inf."""
+        terms = [v.detach() for k, v in td_out.items() if isinstance(k, str) and k.startswith("loss_")]
+        if not terms or bool(torch.stack([t.float().sum() for t in terms]).isfinite().all()):
+            return
+        culprits = []
+        stored = [getattr(self.tensor_keys, name) for name in ("advantage", "value_target")]
+        for key in dict.fromkeys([*self.in_keys, *stored]):
+            value = tensordict.get(key, None)
+            if torch.is_tensor(value) and value.is_floating_point():
+                bad = int((~torch.isfinite(value)).sum())
+                if bad:
+                    culprits.append(key)
+                    if key not in self._warned_nonfinite:
+                        self._warned_nonfinite.add(key)
+                        warnings.warn(f"MMPPOLoss: input {key!r} holds {bad} non-finite value(s) of "
+                                      f"{value.numel()}, so the loss is not finite", RuntimeWarning, stacklevel=3)
+        if not culprits and "<parameters>" not in self._warned_nonfinite:
+            self._warned_nonfinite.add("<parameters>")
+            warnings.warn("MMPPOLoss: the loss is not finite although every input is: the actor's or critic's "
+                          "parameters or outputs are (the training diverged; lower the learning rate)",
+                          RuntimeWarning, stacklevel=3)
 
     def _used_rows(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         """Bool mask ``[*B]`` of the rows the imitation / mirror terms use (``None``: all of them)."""
@@ -395,6 +462,15 @@ class MMPPOLoss(ClipPPOLoss):
         mode = self.teacher_coef_mode
         if mode == "kl":
             action = self._read(tensordict, "dagger_action")
+            try:
+                shape = gaussian_loc_scale(dist)[0].shape
+            except TypeError:  # not a Gaussian actor: its sample shape is the action shape
+                shape = dist.sample().shape
+            if action.shape != shape:
+                raise ValueError(
+                    f"{self.tensor_keys.dagger_action!r} has shape {tuple(action.shape)} but the student's actions "
+                    f"have shape {tuple(shape)} (batch + action dims): it would broadcast into a wrong loss"
+                )
             log_prob = dist.log_prob(action)
             if log_prob.shape == action.shape:  # a plain (non-Independent) Normal
                 log_prob = log_prob.sum(-1)

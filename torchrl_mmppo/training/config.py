@@ -275,6 +275,7 @@ class TeacherConfig:
         _check(self.teacher_lr > 0, f"{path}.teacher_lr", self.teacher_lr, "must be > 0")
         _check(self.max_grad_norm > 0, f"{path}.max_grad_norm", self.max_grad_norm, "must be > 0")
         _check(0.0 <= self.lora_dropout < 1.0, f"{path}.lora_dropout", self.lora_dropout, "must be in [0, 1)")
+        _check(self.lora_alpha > 0, f"{path}.lora_alpha", self.lora_alpha, "must be > 0")
 
 
 @dataclass

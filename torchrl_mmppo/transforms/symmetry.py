@@ -36,6 +36,10 @@ class SymmetryAugment(Transform):
     fails on a doubled batch; with that buffer, call the augment on the sample instead. As an env
     transform it is meaningless and raises.
 
+    The action (``action_keys[0]``) and every observation group the operator has terms for must be in
+    the batch (``KeyError`` naming the missing one otherwise); the other action keys are mirrored when
+    present.
+
     Args:
         mirror: the embodiment's :class:`~torchrl_mmppo.envs.mirror.MirrorOperator` (``env.mirror``).
         action_keys: keys mirrored with ``M_a`` (default ``("action", "loc")``).
@@ -87,9 +91,26 @@ class SymmetryAugment(Transform):
         flag = tensordict.get(self.flag_key, None)
         if flag is not None and bool(flag.any()):
             raise ValueError(f"batch already holds mirrored rows ({self.flag_key!r} True); refusing to augment twice")
+        self._check_keys(tensordict)
         original = tensordict.copy()
         original.set(self.flag_key, torch.zeros(tensordict.batch_size, dtype=torch.bool, device=tensordict.device))
         return torch.cat([original, self.mirrored(tensordict)], dim=0)
+
+    def _check_keys(self, tensordict: TensorDictBase) -> None:
+        """Every action key and every observation group the operator mirrors must be in the batch:
+        a missing one would leave that part of the "mirrored" half un-mirrored."""
+        keys = set(tensordict.keys(True))
+        if self.action_keys and self.action_keys[0] not in keys:
+            raise KeyError(
+                f"SymmetryAugment: the batch has no {self.action_keys[0]!r} to mirror (action_keys="
+                f"{list(self.action_keys)}); if the action lives under another key, pass it first in action_keys"
+            )
+        for group, terms in self.mirror.terms.items():
+            if terms and group not in keys:
+                raise KeyError(
+                    f"SymmetryAugment: the batch has no {group!r} entries, but the mirror operator mirrors "
+                    f"({group!r}, term) for the terms {sorted(terms)}"
+                )
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         raise RuntimeError("SymmetryAugment changes the batch size; use it on training batches, not as an env transform")
