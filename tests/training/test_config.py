@@ -52,6 +52,15 @@ def test_dotted_overrides_typed_and_stage_shorthand():
         ("env.reward_weights={speed: 1}", "unknown term 'speed'"),
         ("ppo.lr", "expected key=value"),
         ("ppo=3", "is a section"),
+        # issue 14: non-finite and negative values the range checks used to let through
+        ("ppo.reward_scale=inf", "stage1.ppo.reward_scale=inf: must be a finite number"),
+        ("ppo.gamma=nan", "stage1.ppo.gamma=nan: must be a finite number"),
+        ("stage2.teacher.teacher_coef_range=[0.1, .inf]", "stage2.teacher.teacher_coef_range=(0.1, inf): must be a finite"),
+        ("ppo.max_lr=-1", "stage1.ppo.max_lr=-1.0: must be > 0"),
+        ("stage2.amp.reward_scale=-1", "stage2.amp.reward_scale=-1.0: must be >= 0"),
+        ("stage2.rnd.final_weight=-1", "stage2.rnd.final_weight=-1.0: must be >= 0"),
+        ("stage2.teacher.lora_alpha=0", "stage2.teacher.lora_alpha=0.0: must be > 0"),
+        ("ppo.lr={a: [", "stage1.ppo.lr='{a: [': not a valid YAML value (line 1"),
     ],
 )
 def test_bad_values_name_the_key_and_value(override, message):

@@ -196,6 +196,7 @@ class PPOConfig:
         _check(self.desired_kl > 0, f"{path}.desired_kl", self.desired_kl, "must be > 0")
         _check(self.adaptive_decide in AdaptiveKLLR.DECISIONS, f"{path}.adaptive_decide", self.adaptive_decide,
                f"must be one of {list(AdaptiveKLLR.DECISIONS)}")
+        _check(self.max_lr > 0, f"{path}.max_lr", self.max_lr, "must be > 0")
         _check(0 < self.min_lr <= self.max_lr, f"{path}.min_lr", self.min_lr, f"must be in (0, max_lr={self.max_lr}]")
         if self.schedule == "adaptive":
             _check(self.min_lr <= self.lr <= self.max_lr, f"{path}.lr", self.lr,
@@ -310,6 +311,7 @@ class AMPConfig:
         _check(self.gradient_penalty_coeff is None or self.gradient_penalty_coeff >= 0,
                f"{path}.gradient_penalty_coeff", self.gradient_penalty_coeff, "must be >= 0 or None")
         _check(0.0 <= self.style_weight <= 1.0, f"{path}.style_weight", self.style_weight, "must be in [0, 1]")
+        _check(self.reward_scale >= 0, f"{path}.reward_scale", self.reward_scale, "must be >= 0")
         _check(self.mix in ("interpolate", "add"), f"{path}.mix", self.mix, "must be one of ['interpolate', 'add']")
         _check(self.lr > 0, f"{path}.lr", self.lr, "must be > 0")
         for name in ("update_interval", "num_minibatches"):
@@ -336,6 +338,7 @@ class RNDConfig:
 
     def validate(self, path: str) -> None:
         _check(self.weight >= 0, f"{path}.weight", self.weight, "must be >= 0")
+        _check(self.final_weight >= 0, f"{path}.final_weight", self.final_weight, "must be >= 0")
         _check(self.weight_schedule in ("constant", "step", "linear"), f"{path}.weight_schedule",
                self.weight_schedule, "must be one of ['constant', 'step', 'linear']")
         _check(self.schedule_steps >= 1, f"{path}.schedule_steps", self.schedule_steps, "must be >= 1")
