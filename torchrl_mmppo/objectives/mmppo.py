@@ -221,8 +221,9 @@ class MMPPOLoss(ClipPPOLoss):
         if teacher_loss_coef is not None and not float(teacher_loss_coef) >= 0:
             raise ValueError(f"teacher_loss_coef must be >= 0 (or None to disable), got {teacher_loss_coef}")
         for name, value in (("teacher_loss_coef", teacher_loss_coef), ("mirror_loss_coeff", mirror_loss_coeff),
-                            ("entropy_coeff", entropy_coeff), ("critic_coeff", critic_coeff)):
+                            ("entropy_coeff", kwargs.get("entropy_coeff")), ("critic_coeff", kwargs.get("critic_coeff"))):
             _check_non_negative(name, value)
+        clip_epsilon = kwargs.get("clip_epsilon", 0.2)
         for eps in clip_epsilon if isinstance(clip_epsilon, (tuple, list)) else (clip_epsilon,):
             if not (isinstance(eps, numbers.Real) and 0 < eps < 1):
                 raise ValueError(f"MMPPOLoss clip_epsilon must be in (0, 1), got {clip_epsilon}")
@@ -339,6 +340,7 @@ class MMPPOLoss(ClipPPOLoss):
         finally:
             self._student_dist = None
         if not (self.imitation_enabled or self.mirror is not None or self.return_behavior_kl):
+            self._warn_nonfinite(tensordict, td_out)
             return td_out  # plain ClipPPOLoss: nothing else is read from the input
         rows = self._used_rows(tensordict)
         if self.return_behavior_kl:

@@ -97,7 +97,7 @@ def read_run_json(root: str | Path) -> dict[str, Any]:
         >>> try:
         ...     read_run_json(root)
         ... except RunError as err:
-        ...     print(str(err).split(":")[0].endswith("run.json'"))
+        ...     print("run.json' is empty" in str(err))
         True
     """
     path = Path(root) / "run.json"
