@@ -63,13 +63,13 @@ def _stage_split(rows: list[dict], wall_s: float, skip: int) -> dict:
     }
 
 
-def run(preset: str, iterations: int, overrides: list[str], skip: int, out: Path) -> dict:
-    """Train both stages for ``iterations`` each under ``out``; return the JSON payload."""
+def run(preset: str, iterations: int, overrides: list[str], skip: int, out: Path, config: Path | None = None) -> dict:
+    """Train both stages for ``iterations`` each under ``out`` (``config``: a YAML file applied over the preset); return the JSON payload."""
     from torchrl_mmppo.training import StageTrainer, make_config
     from torchrl_mmppo.training.report import read_metrics
 
     load_start = load_average()
-    cfg = make_config(preset, overrides=[f"iterations={iterations}", "run.progress=false",
+    cfg = make_config(preset, yaml_path=config, overrides=[f"iterations={iterations}", "run.progress=false",
                                          f"run.checkpoint_interval={iterations}", *overrides])
     stages = {}
     for stage in (1, 2):
@@ -98,7 +98,8 @@ def run(preset: str, iterations: int, overrides: list[str], skip: int, out: Path
         },
         "machine": machine_info(load_start),
         "config": {
-            "preset": preset, "iterations_per_stage": iterations, "overrides": overrides,
+            "preset": preset, "config_file": None if config is None else str(config),
+            "iterations_per_stage": iterations, "overrides": overrides, "device": str(trainer.device),
             "backbone": cfg.network.backbone, "precision": cfg.run.precision,
             "num_threads": cfg.run.num_threads, "update_threads": trainer.update_threads, "env_nthread": s1.env.nthread, "num_envs": s1.env.num_envs,
             "steps_per_env": s1.ppo.steps_per_env, "epochs": s1.ppo.num_epochs,
@@ -130,6 +131,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--skip", type=int, default=2, help="warm-up iterations per stage left out of the split")
     parser.add_argument("--preset", default="quickstart")
     parser.add_argument("--quick", action="store_true", help="smoke preset, 3 iterations per stage, skip 1")
+    parser.add_argument("--config", type=Path, default=None, help="a YAML config applied over the preset (e.g. configs/gpu.yaml)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one)")
     args = parser.parse_args(argv)
@@ -138,7 +140,7 @@ def main(argv=None) -> dict:
         preset, iterations, skip = "smoke", 3, 1
     with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
         out = args.out if args.out is not None else Path(tmp)
-        result = run(preset, iterations, args.overrides, skip, out)
+        result = run(preset, iterations, args.overrides, skip, out, config=args.config)
     print(format_result(result))
     if args.json is not None:
         write_json(args.json, result)

@@ -58,6 +58,7 @@ from benchmarks.common import (  # noqa: E402
     load_average,
     machine_info,
     set_threads,
+    synchronized,
     write_json,
 )
 from torchrl_mmppo.training.config import PPOConfig, RunConfig, TeacherConfig  # noqa: E402
@@ -131,6 +132,7 @@ class BenchConfig:
     transformer_repeats: int = 3
     layout: str = "auto"
     seed: int = 0
+    device: str = "cpu"
 
     @property
     def frames(self) -> int:
@@ -303,7 +305,7 @@ def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable):
     from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 
     buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(cfg.frames),
+        storage=LazyTensorStorage(cfg.frames, device=cfg.device),
         sampler=SamplerWithoutReplacement(),
         batch_size=cfg.frames // cfg.mini_batches,
     )
@@ -410,7 +412,7 @@ def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
     if imitation:
         dagger = make_dagger_network(actor, r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout)
     if bf16:  # the trainer's run.precision=bf16 path: network forwards under bf16 autocast
-        autocast_forward([m for m in (actor, critic, dagger) if m is not None], "cpu")
+        autocast_forward([m for m in (actor, critic, dagger) if m is not None], torch.device(cfg.device).type)
     loss_module = MMPPOLoss(
         actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coef,
         critic_coeff=cfg.value_coef, loss_critic_type="l2", clip_value=True, normalize_advantage=False,
@@ -469,7 +471,7 @@ def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
     dagger = parts["dagger"]
     with torch.no_grad():
         data = parts["gae"](parts["rollout"]).exclude("next").reshape(-1)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.frames), sampler=SamplerWithoutReplacement(),
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.frames, device=cfg.device), sampler=SamplerWithoutReplacement(),
                                     batch_size=cfg.frames // cfg.mini_batches)
     buffer.extend(data)
     mini_batch = buffer.sample()
@@ -483,6 +485,7 @@ def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
     }
     ms = {}
     for name, fn in pieces.items():
+        fn = synchronized(fn, cfg.device)
         fn()
         best = float("inf")
         for _ in range(repeats):
@@ -553,12 +556,12 @@ def build_rsl_rl(cfg: BenchConfig, layout, rollout, bf16: bool = False):
                      distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0,
                                        "std_type": "log"})
     critic = MLPModel(obs0, obs_groups, "critic", 1, hidden_dims=cfg.hidden, activation="elu")
-    storage = RolloutStorage("rl", cfg.num_envs, cfg.num_steps, obs0, [cfg.action_dim])
+    storage = RolloutStorage("rl", cfg.num_envs, cfg.num_steps, obs0, [cfg.action_dim], device=cfg.device)
     alg = PPO(actor, critic, storage, num_learning_epochs=cfg.epochs, num_mini_batches=cfg.mini_batches,
               clip_param=cfg.clip_epsilon, gamma=cfg.gamma, lam=cfg.lam, value_loss_coef=cfg.value_coef,
               entropy_coef=cfg.entropy_coef, learning_rate=cfg.lr, max_grad_norm=cfg.max_grad_norm,
               use_clipped_value_loss=True, schedule="fixed", normalize_advantage_per_mini_batch=False,
-              use_mixed_precision=bf16)
+              use_mixed_precision=bf16, device=cfg.device)
     alg.train_mode()
     with torch.no_grad():
         for t in range(cfg.num_steps):
@@ -601,11 +604,12 @@ def run(cfg: BenchConfig, variants=VARIANTS, *, with_breakdown: bool = False) ->
     load_start = load_average()
     threads = set_threads(cfg.threads)
     layout, layout_source = observation_layout(cfg.layout)
-    rollout = make_rollout(cfg, layout)
+    rollout = make_rollout(cfg, layout).to(cfg.device)
     updates, errors = {}, {}
     for name in variants:
         try:
-            updates[name] = BUILDERS[name](cfg, layout, rollout)
+            with torch.device(cfg.device):  # every network, optimiser state and buffer on the device
+                updates[name] = synchronized(BUILDERS[name](cfg, layout, rollout), cfg.device)
         except ImportError as err:  # an optional dependency (rsl_rl) or a module not built yet
             errors[name] = f"{type(err).__name__}: {err}"
 
@@ -618,7 +622,8 @@ def run(cfg: BenchConfig, variants=VARIANTS, *, with_breakdown: bool = False) ->
         repeats={n: pick(n, cfg.repeats, cfg.transformer_repeats) for n in updates},
     )
     seconds = {name: stats["median_s"] / cfg.frames * 1000.0 for name, stats in raw.items()}
-    profile = breakdown(cfg, layout, rollout) if with_breakdown else None
+    with torch.device(cfg.device):
+        profile = breakdown(cfg, layout, rollout) if with_breakdown else None
     ratios = {key: seconds[a] / seconds[b] for key, (a, b) in RATIOS.items() if a in seconds and b in seconds}
     d_policy, d_critic = flat_dims(layout)
     config = dataclasses.asdict(cfg)
@@ -670,13 +675,16 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--warmup", type=int, default=None)
     parser.add_argument("--layout", choices=("auto", "env", "synthetic"), default=None)
+    parser.add_argument("--device", default=None, help="cpu (default) or cuda: rollout, networks and updates on it")
     parser.add_argument("--breakdown", action=argparse.BooleanOptionalAction, default=True,
                         help="also time the pieces of the full MMPPO update per mini-batch (default on)")
     args = parser.parse_args(argv)
     cfg = BenchConfig.quick() if args.quick else BenchConfig()
-    for field in ("threads", "repeats", "warmup", "layout"):
+    for field in ("threads", "repeats", "warmup", "layout", "device"):
         if getattr(args, field) is not None:
             setattr(cfg, field, getattr(args, field))
+    if torch.device(cfg.device).type == "cuda" and not torch.cuda.is_available():
+        parser.error(f"--device {cfg.device}: torch {torch.__version__} sees no CUDA GPU")
     result = run(cfg, args.variants, with_breakdown=args.breakdown)
     print(format_result(result))
     if args.json is not None:

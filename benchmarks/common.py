@@ -34,6 +34,7 @@ __all__ = [
     "write_json",
     "set_threads",
     "repo_root",
+    "synchronized",
 ]
 
 
@@ -58,6 +59,25 @@ def set_threads(threads: int) -> int:
         # inter-op threads can only be set before the first parallel op; intra-op is what matters here
         pass
     return torch.get_num_threads()
+
+
+def synchronized(fn: Callable[[], object], device) -> Callable[[], object]:
+    """``fn`` followed by a wait for the GPU when ``device`` is CUDA, so wall-clock timings include its work.
+
+    Example:
+        >>> synchronized(lambda: 1, "cpu")() is None
+        True
+    """
+    import torch
+
+    device = torch.device(device)
+
+    def call():
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
+    return call
 
 
 def median_time(fn: Callable[[], object], *, warmup: int, repeats: int,
@@ -155,6 +175,15 @@ def machine_info(load_at_start: list[float] | None = None) -> dict:
         "tensordict": tensordict.__version__,
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name()
+        info["cuda"] = torch.version.cuda
+    try:
+        import warp
+
+        info["warp"] = warp.config.version
+    except ImportError:
+        info["warp"] = None
     info["load_average_1_5_15"] = load_average()
     info["load_average_at_start"] = load_at_start
     try:

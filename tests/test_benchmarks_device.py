@@ -1,0 +1,55 @@
+"""The GPU benchmark options, checked on the CPU: ``--device`` of bench_update, ``--config`` of bench_train,
+and the GPU check script's syntax. The GPU numbers themselves come from ``benchmarks/gpu_check.sh``."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _run(script: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    if check:
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def test_bench_update_device_cpu_records_the_device(tmp_path):
+    out = tmp_path / "update.json"
+    _run("bench_update.py", "--quick", "--device", "cpu", "--variants", "clip_ppo", "mmppo_full",
+         "--no-breakdown", "--json", str(out))
+    result = json.loads(out.read_text())
+    assert result["config"]["device"] == "cpu"
+    assert set(result["seconds_per_1k_frames"]) == {"clip_ppo", "mmppo_full"}
+    assert all(v > 0 for v in result["seconds_per_1k_frames"].values())
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error where no GPU is visible")
+def test_bench_update_cuda_without_gpu_is_a_clear_error():
+    proc = _run("bench_update.py", "--quick", "--device", "cuda", check=False)
+    assert proc.returncode == 2
+    assert "--device cuda" in proc.stderr and "no CUDA GPU" in proc.stderr
+
+
+def test_bench_train_reads_a_config_file(tmp_path):
+    config = tmp_path / "tiny.yaml"
+    config.write_text("env:\n  num_envs: 4\nppo:\n  steps_per_env: 8\n  num_minibatches: 2\n")
+    out = tmp_path / "train.json"
+    _run("bench_train.py", "--preset", "smoke", "--iterations", "1", "--skip", "0", "--config", str(config),
+         "--json", str(out))
+    result = json.loads(out.read_text())
+    assert result["config"]["config_file"] == str(config)
+    assert result["config"]["num_envs"] == 4 and result["config"]["device"] == "cpu"
+    assert result["stages"]["stage1"]["frames_per_iteration"] == 32
+
+
+def test_gpu_check_script_parses():
+    proc = subprocess.run(["bash", "-n", str(ROOT / "benchmarks" / "gpu_check.sh")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    proc = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_check.sh")], capture_output=True, text=True)
+    assert proc.returncode != 0 and "usage" in proc.stderr
