@@ -175,7 +175,24 @@ def test_views_share_memory(physics):
     ptr = physics.qpos.data_ptr()
     physics.step(physics.ctrl.clone())
     assert physics.qpos.data_ptr() == ptr
-    assert physics.xmat.shape == (N, physics.walker.model.nbody, 3, 3)
+    assert physics.xmat.shape == (N, physics.walker.model.nbody, 9)
+
+
+def test_state_dict_replays_exactly(walker, library, physics):
+    state = _start(walker, library)
+    physics.reset_envs(torch.arange(N), *(torch.from_numpy(x) for x in state))
+    ctrl = torch.from_numpy(state[3]).float()
+    physics.step(ctrl)
+    saved = physics.state_dict()
+    physics.step(ctrl)
+    after = physics.state_dict()
+    physics.step(-ctrl)  # wander off, then come back
+    physics.load_state_dict(saved)
+    physics.step(ctrl)
+    for k, v in physics.state_dict().items():
+        torch.testing.assert_close(v, after[k], rtol=0, atol=0, msg=k)
+    with pytest.raises(KeyError, match="qacc_warmstart"):
+        physics.load_state_dict({k: v for k, v in saved.items() if k != "qacc_warmstart"})
 
 
 def test_nonfinite_state_fails_only_that_env(walker, library, physics):

@@ -50,6 +50,7 @@ __all__ = ["WarpPhysics", "BUFFER_OVERFLOWS", "warp_device"]
 
 logger = logging.getLogger(__name__)
 
+_STATE_FIELDS = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart")
 # Overflows of fixed-size buffers: the physics of that world is wrong. Solver iteration limits are not.
 BUFFER_OVERFLOWS = int(mjw.OverflowType.ALL) & ~int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
 _OVERFLOW_FIX = {
@@ -205,7 +206,8 @@ class WarpPhysics:
 
     Attributes:
         qpos, qvel, act, ctrl, actuator_force: ``[N, nq]``, ``[N, nv]``, ``[N, na]``, ``[N, nu]``, ``[N, nu]``.
-        xpos, xquat, xmat, subtree_com: ``[N, nbody, 3]``, ``[N, nbody, 4]``, ``[N, nbody, 3, 3]``, ``[N, nbody, 3]``.
+        qacc_warmstart: ``[N, nv]``, the constraint solver's warm start (part of the saved state).
+        xpos, xquat, xmat, subtree_com: ``[N, nbody, 3]``, ``[N, nbody, 4]``, ``[N, nbody, 9]`` (row-major), ``[N, nbody, 3]``.
         overflow_count: long ``[1]``: world-steps that failed on a buffer overflow since construction.
 
     Example:
@@ -263,7 +265,9 @@ class WarpPhysics:
         d = self._d
         view = wp.to_torch
         self.qpos, self.qvel, self.act, self.ctrl = view(d.qpos), view(d.qvel), view(d.act), view(d.ctrl)
-        self.xpos, self.xquat, self.xmat = view(d.xpos), view(d.xquat), view(d.xmat)
+        self.qacc_warmstart = view(d.qacc_warmstart)
+        self.xpos, self.xquat = view(d.xpos), view(d.xquat)
+        self.xmat = view(d.xmat).view(n, mjm.nbody, 9)  # row-major, as MuJoCo C stores it
         self.subtree_com, self.actuator_force = view(d.subtree_com), view(d.actuator_force)
         self.overflow_count = view(self._overflow_count)
         self._target_pos, self._target_quat = view(self._targets[0]), view(self._targets[1])
@@ -330,6 +334,32 @@ class WarpPhysics:
             else:
                 self._control_step(fixed)
         return wp.to_torch(self._failed).clone()
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Copies of every env's ``qpos``, ``qvel``, ``act``, ``ctrl`` and ``qacc_warmstart``: the next steps replay exactly."""
+        return {field: getattr(self, field).clone() for field in _STATE_FIELDS}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore a :meth:`state_dict` (every env) and recompute the kinematics and velocities at it."""
+        missing = [f for f in _STATE_FIELDS if f not in state]
+        if missing:
+            raise KeyError(f"physics state lacks {missing}; a state_dict() holds {list(_STATE_FIELDS)}")
+        for field in _STATE_FIELDS:
+            target = getattr(self, field)
+            if tuple(state[field].shape) != tuple(target.shape):
+                raise ValueError(f"physics state {field!r} has shape {tuple(state[field].shape)}, "
+                                 f"expected {tuple(target.shape)} ({self.num_envs} envs)")
+        for field in ("qpos", "qvel", "act", "ctrl"):
+            getattr(self, field).copy_(state[field])
+        with self._on_torch_stream():
+            mjw.fwd_position(self._m, self._d)
+            mjw.fwd_velocity(self._m, self._d)
+        self.qacc_warmstart.copy_(state["qacc_warmstart"])
+
+    def close(self) -> None:
+        """Release the graphs and the warp arrays (the backend is unusable afterwards)."""
+        self._graphs.clear()
+        self._m = self._d = None
 
     # ------------------------------------------------------------------ reporting
     def overflow_report(self) -> str | None:
