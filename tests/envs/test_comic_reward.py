@@ -2,16 +2,17 @@
 
 dm_control's side: its walker (``CMUHumanoidPositionControlledV2020`` on a floor, built by its own MJCF
 code), its ``utils.get_features`` on its ``Physics``, ``rewards.comic_reward_fn`` and the task's
-``_compute_termination_error``. Our side: :class:`MimicCore` on the same states, 100 of them, built by
-perturbing reference-initialised humanoids.
+``_compute_termination_error``. Our side: the torch :class:`MimicTask` on the ``"mujoco"`` backend
+(float64) on the same states, 100 of them, built by perturbing reference-initialised humanoids.
 """
 import types
 
 import numpy as np
 import pytest
+import torch
 
 from torchrl_mmppo.envs import rewards
-from torchrl_mmppo.envs.humanoid_mimic import MimicCore
+from torchrl_mmppo.envs.mimic_task import MimicTask
 
 NUM_STATES = 100
 
@@ -19,10 +20,10 @@ NUM_STATES = 100
 @pytest.fixture(scope="module")
 def perturbed_core():
     """100 humanoids at random reference frames, then pushed off the reference (pose and velocity noise)."""
-    core = MimicCore(num_envs=NUM_STATES, seed=0, nthread=1)
+    core = MimicTask(num_envs=NUM_STATES, seed=0, nthread=1)
     core.reset()
     rng = np.random.default_rng(1)
-    qpos, qvel = np.array(core._qpos), np.array(core._qvel)
+    qpos, qvel = core.physics.qpos.numpy().copy(), core.physics.qvel.numpy().copy()
     w = core.walker
     scale = rng.uniform(0.0, 1.0, (NUM_STATES, 1))  # from tiny to large errors (some beyond termination)
     qpos[:, w.root_qposadr[:3]] += 0.1 * scale * rng.normal(size=(NUM_STATES, 3))
@@ -40,7 +41,7 @@ def _dm_reward(dm, core, i):
 
     walker, physics = dm
     w = core.walker
-    qpos, qvel = np.array(core._qpos[i]), np.array(core._qvel[i])
+    qpos, qvel = core.physics.qpos[i].numpy().copy(), core.physics.qvel[i].numpy().copy()
     utils.set_walker(
         physics, walker,
         np.concatenate([qpos[w.root_qposadr], qpos[w.joint_qposadr]]),
@@ -79,6 +80,9 @@ def _dm_rewards():
 def test_env_reward_equals_dm_control_on_100_states(dm_walker, perturbed_core):
     ours = perturbed_core.evaluate()
     _, our_terms = rewards.comic_reward(ours["walker"], ours["reference"], ours["tracking_error"], 0.3)
+    assert ours["reward"].dtype == torch.float64
+    ours = {k: ours[k].numpy() for k in ("tracking_error", "reward")}
+    our_terms = {k: v.numpy() for k, v in our_terms.items()}
     errors = []
     for i in range(NUM_STATES):
         out, termination_error = _dm_reward(dm_walker, perturbed_core, i)
@@ -93,13 +97,13 @@ def test_env_reward_equals_dm_control_on_100_states(dm_walker, perturbed_core):
 
 
 def test_reward_at_reference_initialisation_is_near_perfect():
-    core = MimicCore(num_envs=8, seed=3, nthread=1)
+    core = MimicTask(num_envs=8, seed=3, nthread=1)
     core.reset()
     ev = core.evaluate()
     # dm_control requires < 1e-2 at initialisation (it raises otherwise: proto/walker mismatch)
-    assert ev["tracking_error"].max() < 1e-2
+    assert float(ev["tracking_error"].max()) < 1e-2
     # all terms near their maxima except the centre of mass, whose stored reference lags a frame and sits ~2 cm low
-    assert np.all(ev["reward"] > 1.4) and np.all(ev["reward"] <= 1.45 + 1e-9)
+    assert bool((ev["reward"] > 1.4).all()) and bool((ev["reward"] <= 1.45 + 1e-9).all())
 
 
 def test_pure_functions_match_dm_control_on_random_features():
@@ -118,7 +122,9 @@ def test_pure_functions_match_dm_control_on_random_features():
 
     walker, reference = features(), features()
     err = rng.uniform(0, 0.3, n)
-    reward, terms = rewards.comic_reward(walker, reference, err, 0.3)
+    as_torch = lambda f: {k: torch.from_numpy(v) for k, v in f.items()}  # noqa: E731
+    reward, terms = rewards.comic_reward(as_torch(walker), as_torch(reference), torch.from_numpy(err), 0.3)
+    reward, terms = reward.numpy(), {k: v.numpy() for k, v in terms.items()}
     for i in range(n):
         out = dm_rewards.comic_reward_fn(
             termination_error=err[i], termination_error_threshold=0.3,
@@ -130,17 +136,18 @@ def test_pure_functions_match_dm_control_on_random_features():
             assert abs(terms[name][i] - value) < 1e-10
     for i in range(n):
         expected = dm_rewards.bounded_quat_dist(walker["body_quaternions"][i].copy(), reference["body_quaternions"][i].copy())
-        np.testing.assert_allclose(rewards.bounded_quat_dist(walker["body_quaternions"][i], reference["body_quaternions"][i]),
-                                   expected[:, 0], atol=1e-12)
+        ours = rewards.bounded_quat_dist(torch.from_numpy(walker["body_quaternions"][i]),
+                                         torch.from_numpy(reference["body_quaternions"][i]))
+        np.testing.assert_allclose(ours.numpy(), expected[:, 0], atol=1e-12)
 
 
 def test_tracking_error_by_hand():
-    joints, bodies = np.zeros((2, 56)), np.zeros((2, 31, 3))
-    ref_joints, ref_bodies = joints.copy(), bodies.copy()
+    joints, bodies = torch.zeros(2, 56, dtype=torch.float64), torch.zeros(2, 31, 3, dtype=torch.float64)
+    ref_joints, ref_bodies = joints.clone(), bodies.clone()
     ref_joints[0, :28] = 0.4  # mean |dj| = 0.2
     ref_bodies[1, :, 2] = 0.3  # mean |db| = 0.1 over the 93 coordinates
-    np.testing.assert_allclose(rewards.tracking_error(joints, ref_joints, bodies, ref_bodies), [0.1, 0.05])
-    np.testing.assert_allclose(rewards.tracking_error(joints, ref_joints, bodies, ref_bodies, 2.0), [0.1, 0.1])
+    np.testing.assert_allclose(rewards.tracking_error(joints, ref_joints, bodies, ref_bodies).numpy(), [0.1, 0.05])
+    np.testing.assert_allclose(rewards.tracking_error(joints, ref_joints, bodies, ref_bodies, 2.0).numpy(), [0.1, 0.1])
 
 
 def _load_bench_env():
@@ -182,11 +189,13 @@ def test_trajectory_rewards_and_observations_equal_dm_control_task(dm_task):
     env, task, library = dm_task
     ts = env.reset()
     physics = env.physics
-    core = MimicCore(num_envs=1, motion_library=library, seed=0, nthread=1)
+    core = MimicTask(num_envs=1, motion_library=library, seed=0, nthread=1)
     core.reset()
     core.clip[:], core.frame[:] = 0, task._time_step  # dm_control's random start, and its exact state
-    core.set_state(physics.data.qpos[None], physics.data.qvel[None], physics.data.act[None])
-    core._warmstart[0] = physics.data.qacc_warmstart
+    state = core.state_dict()  # the physics state, warm start included, through the save/restore path
+    for field in ("qpos", "qvel", "act", "qacc_warmstart"):
+        state["physics"][field][0] = torch.from_numpy(np.array(getattr(physics.data, field)))
+    core.load_state_dict(state)
     w = core.walker
     rng = np.random.default_rng(0)
     ended = False
@@ -195,8 +204,9 @@ def test_trajectory_rewards_and_observations_equal_dm_control_task(dm_task):
         noise = 0.3 if step < 10 else 1.0  # then push it off the reference until dm_control terminates
         action = np.clip(task._walker.cmu_pose_to_actuation(target) + noise * rng.standard_normal(56), -1, 1)
         ts = env.step(action)
-        obs, reward, terminated, truncated, _ = core.step(action[None])
-        np.testing.assert_allclose(core._qpos[0], physics.data.qpos, rtol=0, atol=1e-9)
+        obs, reward, terminated, truncated, _ = core.step(torch.from_numpy(action[None]))
+        obs = {k: v.numpy() for k, v in obs.items()}
+        np.testing.assert_allclose(core.physics.qpos[0].numpy(), physics.data.qpos, rtol=0, atol=1e-9)
         assert core.frame[0] == task._time_step
         np.testing.assert_allclose(reward[0], ts.reward, rtol=0, atol=1e-9)
         np.testing.assert_allclose(obs["tracking_error"][0, 0], task._termination_error, rtol=0, atol=1e-6)

@@ -1,4 +1,4 @@
-"""HumanoidMimicEnv / MimicCore: specs, episodes, chosen starts, fixed base, reference masking, actions, AMP, mirror."""
+"""HumanoidMimicEnv / MimicTask on the "mujoco" backend: specs, episodes, chosen starts, fixed base, reference masking, actions, AMP, mirror."""
 import re
 
 import numpy as np
@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_mmppo.envs.humanoid_mimic import OBSERVATION_TERMS, REFERENCE_TERMS, HumanoidMimicEnv, MimicCore
+from torchrl_mmppo.envs.humanoid_mimic import OBSERVATION_TERMS, REFERENCE_TERMS, HumanoidMimicEnv, MimicTask
 
 torch.set_num_threads(1)
 
@@ -17,6 +17,11 @@ def library():
     from torchrl_mmppo.envs.motions import MotionLibrary
 
     return MotionLibrary()
+
+
+def _np(x):
+    """A CPU float64/int/bool numpy copy of a tensor (or array) for np.testing."""
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
 def _env(library, num_envs=3, **kwargs):
@@ -29,7 +34,7 @@ def _hold_policy(env):
     core = env.core
 
     def policy(td):
-        td["action"] = torch.as_tensor(core.reference_action(), dtype=torch.float32)
+        td["action"] = env.reference_action()
         return td
 
     return policy
@@ -56,7 +61,20 @@ def test_bad_arguments_raise(library):
         _env(library, not_an_argument=1)
     with pytest.raises(ValueError, match="no_ref_fraction"):
         _env(library, no_ref_fraction=1.5)
-    core = MimicCore(num_envs=2, motion_library=library, nthread=1)
+    for bad in (2.7, 0, -3, "4", True):
+        with pytest.raises(ValueError, match=re.escape(f"num_envs must be a positive integer, got {bad!r}")):
+            _env(library, num_envs=bad)
+    with pytest.raises(ValueError, match=r"history must be a positive integer, got 1\.5"):
+        _env(library, history=1.5)
+    with pytest.raises(ValueError, match=r"unknown physics backend 'bullet'; valid backends: \['mujoco', 'warp'\]"):
+        _env(library, backend="bullet")
+    with pytest.raises(ValueError, match=r"unknown device 'gpu': expected 'cpu', 'cuda' or 'cuda:<index>'"):
+        _env(library, device="gpu")
+    with pytest.raises(ValueError, match=r"backend 'mujoco' .* CPU only, got device 'cuda'"):
+        _env(library, device="cuda")
+    with pytest.raises(ValueError, match="termination_error_threshold must be a positive finite number"):
+        _env(library, termination_error_threshold=float("nan"))
+    core = MimicTask(num_envs=2, motion_library=library, nthread=1)
     with pytest.raises(RuntimeError, match="reset"):
         core.step(np.zeros((2, 56)))
     core.reset()
@@ -68,22 +86,24 @@ def test_task_reward_terms(library):
     from torchrl_mmppo.envs.humanoid_mimic import RewardWeights
 
     weights = RewardWeights(comic=0.5, alive=0.2, energy=1e-3, action_rate=0.1)
-    core = MimicCore(num_envs=2, motion_library=library, seed=0, nthread=1, reward_weights=weights)
+    core = MimicTask(num_envs=2, motion_library=library, seed=0, nthread=1, reward_weights=weights)
     core.reset()
-    a0 = np.clip(core.prev_action + 0.1, -1, 1)
+    a0 = (core.prev_action + 0.1).clamp(-1, 1)
     core.step(a0)
-    a1 = np.clip(a0 - 0.3, -1, 1)
+    a1 = (a0 - 0.3).clamp(-1, 1)
     _, reward, _, _, info = core.step(a1)
-    terms = info["reward_terms"]
-    force = core._actuator_force[:, core.walker.actuator_ids]
+    terms = {k: _np(v) for k, v in info["reward_terms"].items()}
+    force = _np(core.physics.actuator_force)[:, core.walker.actuator_ids]
+    a0, a1 = _np(a0), _np(a1)
     np.testing.assert_allclose(terms["alive"], 0.2)
     np.testing.assert_allclose(terms["action_rate"], -0.1 * ((a1 - a0) ** 2).mean(1))
     np.testing.assert_allclose(terms["energy"], -1e-3 * (force ** 2).mean(1))
     from torchrl_mmppo.envs.rewards import comic_reward
 
     ev = core.evaluate()
-    np.testing.assert_allclose(terms["comic"], 0.5 * comic_reward(ev["walker"], ev["reference"], ev["tracking_error"])[0])
-    np.testing.assert_allclose(reward, sum(terms.values()))
+    np.testing.assert_allclose(terms["comic"],
+                               0.5 * _np(comic_reward(ev["walker"], ev["reference"], ev["tracking_error"])[0]))
+    np.testing.assert_allclose(_np(reward), sum(terms.values()))
     assert (np.abs(force) > 0).any()
 
 
@@ -116,15 +136,15 @@ def test_partial_reset_touches_only_masked_envs(library):
     for _ in range(3):
         td = env.step(_hold_policy(env)(td))["next"]
     before = td.clone()
-    qpos_before = np.array(env.core._qpos)
+    qpos_before = _np(env.core.physics.qpos).copy()
     mask = torch.tensor([True, False, True, False])
     out = env.reset(TensorDict({"_reset": mask.unsqueeze(-1)}, [4]).update(before.exclude("done", "terminated", "truncated")))
     keep = ~mask
     assert (out[keep] == before[keep].select(*out.keys(True, True))).all()
-    np.testing.assert_array_equal(env.core._qpos[keep.numpy()], qpos_before[keep.numpy()])
+    np.testing.assert_array_equal(_np(env.core.physics.qpos)[keep.numpy()], qpos_before[keep.numpy()])
     # the masked envs restarted: reference-initialised, so the tracking error is back near zero
     assert (out["tracking_error"][mask] < 1e-2).all()
-    assert not np.array_equal(env.core._qpos[mask.numpy()], qpos_before[mask.numpy()])
+    assert not np.array_equal(_np(env.core.physics.qpos)[mask.numpy()], qpos_before[mask.numpy()])
 
 
 def test_termination_follows_tracking_error(library):
@@ -146,7 +166,7 @@ def test_termination_follows_tracking_error(library):
 
 
 def test_truncation_at_clip_end(library):
-    core = MimicCore(num_envs=2, motion_library=library, seed=0, nthread=1, termination_error_threshold=1e9)
+    core = MimicTask(num_envs=2, motion_library=library, seed=0, nthread=1, termination_error_threshold=1e9)
     core.reset()
     last = core.reference.length[core.clip] - 1 - core.ref_steps
     core.frame[:] = last - 2
@@ -154,7 +174,7 @@ def test_truncation_at_clip_end(library):
         _, _, terminated, truncated, _ = core.step(core.prev_action)
         assert not terminated.any()
         assert truncated.all() == (step == 1) and truncated.any() == (step == 1)
-    np.testing.assert_array_equal(core.frame, last)
+    np.testing.assert_array_equal(_np(core.frame), _np(last))
 
 
 def test_fixed_base_root_follows_raised_reference_and_substitutes_base_terms(library):
@@ -162,18 +182,19 @@ def test_fixed_base_root_follows_raised_reference_and_substitutes_base_terms(lib
     core = env.core
     td = env.reset()
     policy = _hold_policy(env)
-    w, f = core.walker, core.reference.fields
+    w, f = core.walker, {k: _np(v) for k, v in core.reference.fields.items()}
     for _ in range(4):
         td = env.step(policy(td))["next"]
-        g = core.reference.start[core.clip] + core.frame
-        np.testing.assert_allclose(core._qpos[:, w.root_qposadr[:3]], f["position"][g] + [0, 0, core.fixed_base_lift])
+        g = _np(core.reference.start[core.clip] + core.frame)
+        qpos, qvel, xpos = _np(core.physics.qpos), _np(core.physics.qvel), _np(core.physics.xpos)
+        np.testing.assert_allclose(qpos[:, w.root_qposadr[:3]], f["position"][g] + [0, 0, core.fixed_base_lift])
         quat = f["quaternion"][g] / np.linalg.norm(f["quaternion"][g], axis=1, keepdims=True)
-        np.testing.assert_allclose(core._qpos[:, w.root_qposadr[3:]], quat, atol=1e-12)
-        np.testing.assert_array_equal(core._qvel[:, w.root_dofadr], 0.0)
+        np.testing.assert_allclose(qpos[:, w.root_qposadr[3:]], quat, atol=1e-12)
+        np.testing.assert_array_equal(qvel[:, w.root_dofadr], 0.0)
         # feet and hands clear of the floor
-        assert core._xpos[:, w.end_effector_body_ids, 2].min() > 0.2
+        assert xpos[:, w.end_effector_body_ids, 2].min() > 0.2
         # state substitution: base terms are the reference's (unraised) values
-        obs = td["observation"]
+        obs = {k: _np(v) for k, v in td["observation"].items()}
         np.testing.assert_allclose(obs["root_height"][:, 0], f["position"][g][:, 2], atol=1e-6)
         rot = _rotation(quat)
         np.testing.assert_allclose(obs["root_lin_vel"], np.einsum("nji,nj->ni", rot, f["velocity"][g]), atol=1e-5)
@@ -218,7 +239,7 @@ def test_out_of_range_actions_are_clipped(library):
     action = torch.linspace(-3, 3, 56).expand(2, 56).clone()
     out = env.step(td.set("action", action))["next"]
     clipped = action.clamp(-1, 1)
-    np.testing.assert_array_equal(env.core._ctrl[:, env.core.walker.actuator_ids], clipped.numpy())
+    np.testing.assert_array_equal(_np(env.core.physics.ctrl)[:, env.core.walker.actuator_ids], clipped.numpy())
     torch.testing.assert_close(out["observation", "prev_action"], clipped)
 
 
@@ -254,13 +275,15 @@ def test_diagnostics_and_privileged_terms(library):
 
 
 def test_reference_action_targets_the_next_reference_pose(library):
-    core = MimicCore(num_envs=3, motion_library=library, seed=0, nthread=1)
+    core = MimicTask(num_envs=3, motion_library=library, seed=0, nthread=1)
     core.reset()
-    action = core.reference_action()
-    g = core.reference.start[core.clip] + core.frame + 1
+    action = _np(core.reference_action())
+    g = _np(core.reference.start[core.clip] + core.frame + 1)
     lo, hi = core.walker.joint_range.T
-    target = np.clip(core.reference.fields["joints"][g], lo, hi)  # a target outside the joint range saturates
+    target = np.clip(_np(core.reference.fields["joints"])[g], lo, hi)  # a target outside the joint range saturates
     np.testing.assert_allclose(core.walker.action_to_pose(action), target, atol=1e-9)
+    np.testing.assert_array_equal(_np(core.reference_action(0)),
+                                  np.clip(core.walker.pose_to_action(_np(core.physics.qpos)[:, core.walker.joint_qposadr]), -1, 1))
 
 
 def test_recording_for_rendering(library):
@@ -271,7 +294,8 @@ def test_recording_for_rendering(library):
         td = env.step(_hold_policy(env)(td))["next"]
     agent, ref = env.stop_recording()
     assert agent.shape == ref.shape == (4, 63)
-    np.testing.assert_array_equal(agent[-1], env.core._qpos[1])
+    np.testing.assert_array_equal(agent[-1], _np(env.core.physics.qpos)[1])
+    np.testing.assert_array_equal(ref[-1], _np(env.core.reference_qpos(1)))
 
 
 @pytest.mark.parametrize("history", [1, 2])
@@ -292,17 +316,17 @@ def test_mirrored_state_gives_mirrored_observation(library):
     """Simulating the physically mirrored state yields the mirror of the observation (up to the model's asymmetry)."""
     from torchrl_mmppo.envs.cmu_mirror import CMUMirror
 
-    core = MimicCore(num_envs=2, motion_library=library, seed=0, nthread=1)
+    core = MimicTask(num_envs=2, motion_library=library, seed=0, nthread=1)
     obs = core.reset()
     cmu = CMUMirror(core.walker)
     w = core.walker
-    qpos, qvel = np.array(core._qpos), np.array(core._qvel)
+    qpos, qvel = _np(core.physics.qpos).copy(), _np(core.physics.qvel).copy()
     p, q, j = cmu.mirror_pose(qpos[:, w.root_qposadr[:3]], qpos[:, w.root_qposadr[3:]], qpos[:, w.joint_qposadr])
     v, av, jv = cmu.mirror_velocity(qvel[:, w.root_dofadr[:3]], qvel[:, w.root_dofadr[3:]], qvel[:, w.joint_dofadr])
     qpos[:, w.root_qposadr[:3]], qpos[:, w.root_qposadr[3:]], qpos[:, w.joint_qposadr] = p, q, j
     qvel[:, w.root_dofadr[:3]], qvel[:, w.root_dofadr[3:]], qvel[:, w.joint_dofadr] = v, av, jv
     core.set_state(qpos, qvel)
-    mirrored_obs = core._observe(reset_ids=np.arange(2))[0]
+    mirrored_obs = core._observe(reset_ids=torch.arange(2))[0]
     op = core.mirror_operator()
     for term in ("joint_pos", "joint_vel", "gravity", "root_lin_vel", "root_ang_vel", "end_effectors", "root_height"):
         expected = op.terms["observation"][term](torch.as_tensor(obs["observation", term]))
@@ -328,11 +352,10 @@ def test_clip_selection_and_collector(library):
 
 
 def test_diverged_simulation_terminates_only_that_env(library):
-    core = MimicCore(num_envs=3, motion_library=library, seed=0, nthread=1)
+    # a threshold no tracking error reaches: only the physics failure can terminate
+    core = MimicTask(num_envs=3, motion_library=library, seed=0, nthread=1, termination_error_threshold=1e9)
     core.reset()
-    qpos, qvel = np.array(core._qpos), np.array(core._qvel)
-    qvel[1] = 1e12  # an exploding state in env 1 only
-    core.set_state(qpos, qvel)
+    core.physics.qvel[1] = 1e12  # an exploding state in env 1 only
     _, _, terminated, _, _ = core.step(core.reference_action())
     assert terminated.tolist() == [False, True, False]
 
@@ -349,6 +372,7 @@ def _library_pose(library, clip, frame, lift=0.0):
 def test_reset_at_clip_and_frame_puts_the_agent_on_that_reference_frame(library, fixed_base):
     env = _env(library, num_envs=3, fixed_base=fixed_base, no_ref_fraction=0.5)
     core, w = env.core, env.core.walker
+    qpos = core.physics.qpos
     clips, frames = [4, 0, 31], [0, 17, int(core.num_start_frames[31]) - 1]
     td = env.reset(clip_index=torch.tensor(clips), frame_index=frames, ref_mask=torch.tensor([True, False, True]))
     assert td["clip_index"].tolist() == clips and td["frame_index"].tolist() == frames
@@ -356,10 +380,10 @@ def test_reset_at_clip_and_frame_puts_the_agent_on_that_reference_frame(library,
     assert (td["ref_observation", "joints"][1] == 0).all() and (td["ref_observation", "joints"][0] != 0).any()
     for i, (c, f) in enumerate(zip(clips, frames)):
         pos, quat, joints = _library_pose(library, c, f, lift=core.fixed_base_lift if fixed_base else 0.0)
-        np.testing.assert_allclose(core._qpos[i, w.root_qposadr[:3]], pos, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(core._qpos[i, w.root_qposadr[3:]], quat, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(core._qpos[i, w.joint_qposadr], joints, rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(core._qpos[i], core.reference_qpos(i))
+        np.testing.assert_allclose(_np(qpos[i])[w.root_qposadr[:3]], pos, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(_np(qpos[i])[w.root_qposadr[3:]], quat, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(_np(qpos[i])[w.joint_qposadr], joints, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(_np(qpos[i]), _np(core.reference_qpos(i)))
     assert (td["joint_error"] == 0).all()
     # the library's stored body positions sit ~0.11 mm from the walker's forward kinematics of its own pose
     assert (td["mpjpe"] < 0.2).all() and (td["tracking_error"] < 1e-4).all()
@@ -368,12 +392,12 @@ def test_reset_at_clip_and_frame_puts_the_agent_on_that_reference_frame(library,
 def test_reset_at_draws_nothing_and_later_resets_are_random_again(library):
     env = _env(library, num_envs=4)
     env.reset()
-    state = env.core.rng.bit_generator.state
+    state = env.core.generator.get_state()
     td = env.reset(clip_index=7, ref_mask=True)  # scalars apply to every reset env; frame 0 by default
     assert td["clip_index"].tolist() == [7] * 4 and td["frame_index"].tolist() == [0] * 4
-    assert env.core.rng.bit_generator.state == state
+    assert torch.equal(env.core.generator.get_state(), state)
     again = env.reset()
-    assert env.core.rng.bit_generator.state != state
+    assert not torch.equal(env.core.generator.get_state(), state)
     assert set(zip(again["clip_index"].tolist(), again["frame_index"].tolist())) != {(7, 0)}
 
 
@@ -383,19 +407,20 @@ def test_partial_reset_at_leaves_other_envs_untouched(library):
     for _ in range(3):
         td = env.step(_hold_policy(env)(td))["next"]
     core = env.core
-    qpos, qvel = np.array(core._qpos), np.array(core._qvel)
-    clip, frame = core.clip.copy(), core.frame.copy()
+    qpos, qvel = _np(core.physics.qpos).copy(), _np(core.physics.qvel).copy()
+    clip, frame = _np(core.clip).copy(), _np(core.frame).copy()
     mask = torch.tensor([False, True, False, True])
     td["_reset"] = mask.unsqueeze(-1)
     out = env.reset(td.exclude("done", "terminated", "truncated"), clip_index=[2, 9], frame_index=[5, 0])
     keep, m = (~mask).numpy(), mask.numpy()
-    np.testing.assert_array_equal(core._qpos[keep], qpos[keep])
-    np.testing.assert_array_equal(core._qvel[keep], qvel[keep])
-    assert core.clip[keep].tolist() == clip[keep].tolist() and core.frame[keep].tolist() == frame[keep].tolist()
+    np.testing.assert_array_equal(_np(core.physics.qpos)[keep], qpos[keep])
+    np.testing.assert_array_equal(_np(core.physics.qvel)[keep], qvel[keep])
+    assert _np(core.clip)[keep].tolist() == clip[keep].tolist() and _np(core.frame)[keep].tolist() == frame[keep].tolist()
     assert out["clip_index"].tolist() == [clip[0], 2, clip[2], 9]
     assert out["frame_index"].tolist() == [frame[0], 5, frame[2], 0]
     for i, (c, f) in zip(np.flatnonzero(m), [(2, 5), (9, 0)]):
-        np.testing.assert_allclose(core._qpos[i, core.walker.joint_qposadr], _library_pose(library, c, f)[2], atol=1e-12)
+        np.testing.assert_allclose(_np(core.physics.qpos)[i, core.walker.joint_qposadr], _library_pose(library, c, f)[2],
+                                   atol=1e-12)
 
 
 def test_reset_at_passes_through_transforms_and_keeps_env_specs(library):
@@ -412,9 +437,9 @@ def test_reset_at_passes_through_transforms_and_keeps_env_specs(library):
 
 def test_start_frames_follow_the_min_steps_rule(library):
     """The last valid start frame leaves exactly ``min_steps`` steps before truncation."""
-    core = MimicCore(num_envs=1, motion_library=library, seed=0, nthread=1, termination_error_threshold=1e9,
+    core = MimicTask(num_envs=1, motion_library=library, seed=0, nthread=1, termination_error_threshold=1e9,
                      ref_steps=3, min_steps=4)
-    np.testing.assert_array_equal(core.num_start_frames, library.lengths.numpy() - 3 - 4)
+    np.testing.assert_array_equal(_np(core.num_start_frames), library.lengths.numpy() - 3 - 4)
     core.reset(clip_index=[6], frame_index=[core.num_start_frames[6] - 1])
     truncated = [bool(core.step(core.prev_action)[3][0]) for _ in range(4)]
     assert truncated == [False, False, False, True]
@@ -434,14 +459,14 @@ def test_start_frames_follow_the_min_steps_rule(library):
     ],
 )
 def test_reset_at_bad_inputs_raise(library, kwargs, message):
-    core = MimicCore(num_envs=2, motion_library=library, seed=0, nthread=1)
+    core = MimicTask(num_envs=2, motion_library=library, seed=0, nthread=1)
     core.reset()
     with pytest.raises(ValueError, match=message):
         core.reset(**kwargs)
 
 
 def test_reset_at_frame_past_last_valid_start_raises_with_range(library):
-    core = MimicCore(num_envs=2, motion_library=library, seed=0, nthread=1)
+    core = MimicTask(num_envs=2, motion_library=library, seed=0, nthread=1)
     last = int(core.num_start_frames[3]) - 1
     core.reset(clip_index=[3, 3], frame_index=[0, last])  # the boundary itself is valid (first reset, too)
     clip_id, length = library.clip_ids[3], int(library.lengths[3])
@@ -449,18 +474,18 @@ def test_reset_at_frame_past_last_valid_start_raises_with_range(library):
                 f"valid start frames are 0..{last}, leaving ref_steps=5 + min_steps=10 frames ahead")
     with pytest.raises(ValueError, match=re.escape(expected)):
         core.reset(np.array([False, True]), clip_index=[3], frame_index=[last + 1])
-    short = MimicCore(num_envs=1, motion_library=library, nthread=1, min_steps=int(library.lengths.min()) - 5)
+    short = MimicTask(num_envs=1, motion_library=library, nthread=1, min_steps=int(library.lengths.min()) - 5)
     c = int(library.lengths.argmin())
     with pytest.raises(ValueError, match="valid start frames are none"):
         short.reset(clip_index=[c])
 
 
 def test_first_reset_with_a_partial_mask_starts_the_other_envs_at_random(library):
-    core = MimicCore(num_envs=3, motion_library=library, seed=0, nthread=1)
+    core = MimicTask(num_envs=3, motion_library=library, seed=0, nthread=1)
     obs = core.reset(np.array([False, True, False]), clip_index=[5], frame_index=[2])
-    assert (core.clip[1], core.frame[1]) == (5, 2)
-    assert {(core.clip[i], core.frame[i]) for i in (0, 2)} != {(5, 2)}  # drawn at random (seed 0)
+    assert (int(core.clip[1]), int(core.frame[1])) == (5, 2)
+    assert {(int(core.clip[i]), int(core.frame[i])) for i in (0, 2)} != {(5, 2)}  # drawn at random (seed 0)
     assert (obs["joint_error"] == 0).all()  # every env, masked or not, starts on its reference pose
     for i in (0, 2):
-        np.testing.assert_array_equal(core._qpos[i], core.reference_qpos(i))
-    np.testing.assert_array_equal(obs["clip_index"], core.clip)
+        np.testing.assert_array_equal(_np(core.physics.qpos[i]), _np(core.reference_qpos(i)))
+    assert torch.equal(obs["clip_index"], core.clip)

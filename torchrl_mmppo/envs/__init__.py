@@ -1,8 +1,10 @@
-"""Environment: HumanoidMimicEnv (batched CMU humanoid), MotionLibrary, mirror operators."""
+"""Environment: HumanoidMimicEnv (TorchRL), MimicTask (the task in torch), physics backends, MotionLibrary, mirrors."""
 from torchrl_mmppo._lazy import lazy_exports
 
 _EXPORTS = {
     "HumanoidMimicEnv": ".humanoid_mimic",
+    "MimicTask": ".mimic_task",
+    "make_physics": ".physics",
     "MotionLibrary": ".motions",
     "TermMirror": ".mirror",
     "MirrorOperator": ".mirror",

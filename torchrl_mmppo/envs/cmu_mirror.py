@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from torchrl_mmppo.envs.mirror import MirrorOperator, TermMirror
+from torchrl_mmppo.envs.quaternion import quat_mul
 from torchrl_mmppo.envs.walker import WalkerModel, build_walker_model
 
 __all__ = ["CMUMirror", "cmu_humanoid_mirror", "TERM_KINDS"]
@@ -59,14 +60,6 @@ def _partner(name: str) -> str:
     if name.startswith("r") and name != "root":
         return "l" + name[1:]
     return name
-
-
-def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack(
-        [aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-         aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], dim=-1)
 
 
 class CMUMirror:
@@ -206,7 +199,7 @@ class CMUMirror:
         """World orientation ``R -> M_w R M_b`` as quaternions [..., 4] (w, x, y, z)."""
         q = torch.as_tensor(quat)
         conj = torch.cat([q[..., :1], -self._flip_world.to(q) * q[..., 1:]], dim=-1)
-        return _quat_mul(conj, self._quat_const.to(q).expand_as(conj))
+        return quat_mul(conj, self._quat_const.to(q).expand_as(conj))
 
     def mirror_pose(self, root_pos, root_quat, joints):
         """The physically mirrored pose: ``(M_w p, q(M_w R M_b), joints[perm] * sign)``, batched torch or numpy."""

@@ -36,6 +36,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from torchrl_mmppo.envs.quaternion import nlerp, quat_to_matrix
+
 __all__ = [
     "FIELD_DIMS",
     "KNOWN_FILES",
@@ -261,31 +263,6 @@ def _known_clips() -> list[MotionClip]:
 
 
 # ----------------------------------------------------------------------------------------------
-# rotations (batched torch, quaternions w, x, y, z)
-
-
-def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices ``[..., 3, 3]`` of quaternions ``[..., 4]`` (w, x, y, z; normalised here)."""
-    q = q / q.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
-
-
-def _nlerp(q0: torch.Tensor, q1: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-    """Normalised lerp on the short arc (q and -q are the same rotation)."""
-    q1 = torch.where((q0 * q1).sum(-1, keepdim=True) < 0, -q1, q1)
-    q = (1 - a) * q0 + a * q1
-    return q / q.norm(dim=-1, keepdim=True)
-
-
-# ----------------------------------------------------------------------------------------------
 # AMP features
 
 
@@ -481,10 +458,10 @@ class MotionLibrary:
                 continue
             x1, a = value[rows1], alpha.unsqueeze(-1)
             if name == "quaternion":
-                out[name] = _nlerp(x0, x1, a)
+                out[name] = nlerp(x0, x1, a)
             elif name == "body_quaternions":
                 shape = x0.shape
-                q = _nlerp(x0.reshape(shape[:-1] + (-1, 4)), x1.reshape(shape[:-1] + (-1, 4)), a.unsqueeze(-1))
+                q = nlerp(x0.reshape(shape[:-1] + (-1, 4)), x1.reshape(shape[:-1] + (-1, 4)), a.unsqueeze(-1))
                 out[name] = q.reshape(shape)
             else:
                 out[name] = x0 + a * (x1 - x0)

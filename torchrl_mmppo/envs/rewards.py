@@ -1,10 +1,11 @@
-"""dm_control's mocap tracking reward (``comic``) and termination error, vectorised over a batch.
+"""dm_control's mocap tracking reward (``comic``) and termination error, batched torch.
 
-These are batched numpy transcriptions of ``dm_control.locomotion.tasks.reference_pose.rewards``
+These are batched transcriptions of ``dm_control.locomotion.tasks.reference_pose.rewards``
 (``comic_reward_fn`` = 0.5 * ``termination_reward_fn`` + 0.5 * ``multi_term_pose_reward_fn``) and of
-``ReferencePosesTask._compute_termination_error`` in ``tracking.py``. Every function takes arrays with a
-leading batch dimension ``N`` and returns ``[N]`` arrays; ``tests/envs/test_comic_reward.py`` checks them
-against dm_control's own functions on the same walker and reference features.
+``ReferencePosesTask._compute_termination_error`` in ``tracking.py``. Every function takes tensors with
+a leading batch dimension ``N`` (any float dtype, any device) and returns ``[N]`` tensors;
+``tests/envs/test_comic_reward.py`` checks them against dm_control's own functions on the same walker
+and reference features.
 
 Feature names and shapes follow dm_control's ``utils.get_features`` (``J`` joints, ``B`` tracking bodies):
 
@@ -16,67 +17,66 @@ Feature names and shapes follow dm_control's ``utils.get_features`` (``J`` joint
 """
 from __future__ import annotations
 
-import numpy as np
+import torch
+
+from torchrl_mmppo.envs.quaternion import quat_normalize
 
 __all__ = ["bounded_quat_dist", "tracking_error", "comic_reward", "COMIC_TERMS"]
 
 COMIC_TERMS = ("appendages", "body_quaternions", "center_of_mass", "joints_velocity", "termination")
 
 
-def bounded_quat_dist(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+def bounded_quat_dist(source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Half the rotation angle between two orientations, in [0, pi/2], over the last axis: ``[..., 4] -> [...]``.
 
     Same as dm_control's ``rewards.bounded_quat_dist`` (without its trailing singleton axis, and without
     normalising the inputs in place).
 
     Example:
-        >>> import numpy as np
-        >>> q = np.array([[1.0, 0, 0, 0]])
-        >>> r = np.array([[np.cos(0.25), np.sin(0.25), 0, 0]])  # 0.5 rad about x
-        >>> np.round(bounded_quat_dist(q, r), 6)
-        array([0.25])
+        >>> import math, torch
+        >>> q = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64)
+        >>> r = torch.tensor([[math.cos(0.25), math.sin(0.25), 0, 0]], dtype=torch.float64)  # 0.5 rad about x
+        >>> round(float(bounded_quat_dist(q, r)[0]), 6)
+        0.25
     """
-    source = source / np.linalg.norm(source, axis=-1, keepdims=True)
-    target = target / np.linalg.norm(target, axis=-1, keepdims=True)
-    dist = 2.0 * np.einsum("...i,...i->...", source, target) ** 2 - 1.0
-    return 0.5 * np.arccos(np.minimum(1.0, dist))
+    dist = 2.0 * (quat_normalize(source) * quat_normalize(target)).sum(-1) ** 2 - 1.0
+    return 0.5 * torch.arccos(dist.clamp(max=1.0))
 
 
-def _sum_sq(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    diff = (a - b).reshape(a.shape[0], -1)
-    return np.einsum("ni,ni->n", diff, diff)
+def _sum_sq(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a - b).reshape(a.shape[0], -1).square().sum(1)
 
 
 def tracking_error(
-    joints: np.ndarray,
-    ref_joints: np.ndarray,
-    body_positions: np.ndarray,
-    ref_body_positions: np.ndarray,
+    joints: torch.Tensor,
+    ref_joints: torch.Tensor,
+    body_positions: torch.Tensor,
+    ref_body_positions: torch.Tensor,
     body_error_multiplier: float = 1.0,
-) -> np.ndarray:
+) -> torch.Tensor:
     """dm_control's termination error: ``0.5 * m * mean|d body_pos| + 0.5 * mean|d joints|``, ``[N]``.
 
     The means run over every joint and over every coordinate of every tracking body (metres and
     radians mixed, as dm_control does). Episodes terminate where this exceeds the threshold (0.3).
 
     Example:
-        >>> import numpy as np
-        >>> j, b = np.zeros((1, 56)), np.zeros((1, 31, 3))
+        >>> import torch
+        >>> j, b = torch.zeros(1, 56, dtype=torch.float64), torch.zeros(1, 31, 3, dtype=torch.float64)
         >>> round(float(tracking_error(j, j + 0.2, b, b + 0.1)[0]), 6)
         0.15
     """
     n = joints.shape[0]
-    error_joints = np.abs(joints - ref_joints).reshape(n, -1).mean(axis=1)
-    error_bodies = np.abs(body_positions - ref_body_positions).reshape(n, -1).mean(axis=1)
+    error_joints = (joints - ref_joints).abs().reshape(n, -1).mean(1)
+    error_bodies = (body_positions - ref_body_positions).abs().reshape(n, -1).mean(1)
     return 0.5 * body_error_multiplier * error_bodies + 0.5 * error_joints
 
 
 def comic_reward(
     walker: dict,
     reference: dict,
-    termination_error: np.ndarray,
+    termination_error: torch.Tensor,
     termination_error_threshold: float = 0.3,
-) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The CoMic tracking reward (Hasenclever et al. 2020), as dm_control's ``comic_reward_fn``.
 
     Args:
@@ -91,27 +91,26 @@ def comic_reward(
         ``[N]`` contribution (dm_control's reward channels); ``reward == sum(terms.values())``.
 
     Example:
-        >>> import numpy as np
-        >>> f = {"center_of_mass": np.zeros((2, 3)), "joints_velocity": np.zeros((2, 56)),
-        ...      "appendages": np.zeros((2, 15)), "body_quaternions": np.tile([1.0, 0, 0, 0], (2, 31, 1))}
-        >>> reward, terms = comic_reward(f, f, termination_error=np.zeros(2))
+        >>> import torch
+        >>> f = {"center_of_mass": torch.zeros(2, 3), "joints_velocity": torch.zeros(2, 56),
+        ...      "appendages": torch.zeros(2, 15), "body_quaternions": torch.tensor([1.0, 0, 0, 0]).repeat(2, 31, 1)}
+        >>> reward, terms = comic_reward(f, f, termination_error=torch.zeros(2))
         >>> reward  # perfect tracking: 0.5 * 1 + 0.5 * (0.1 + 1.0 + 0.15 + 0.65)
-        array([1.45, 1.45])
+        tensor([1.4500, 1.4500])
     """
     com = _sum_sq(walker["center_of_mass"], reference["center_of_mass"])
     joints_velocity = _sum_sq(walker["joints_velocity"], reference["joints_velocity"])
     appendages = _sum_sq(walker["appendages"], reference["appendages"])
-    n = len(com)
-    quat_dist = bounded_quat_dist(
-        np.reshape(walker["body_quaternions"], (n, -1, 4)), np.reshape(reference["body_quaternions"], (n, -1, 4))
-    )
-    body_quaternions = np.einsum("ni,ni->n", quat_dist, quat_dist)
+    n = com.shape[0]
+    quat_dist = bounded_quat_dist(walker["body_quaternions"].reshape(n, -1, 4),
+                                  reference["body_quaternions"].reshape(n, -1, 4))
+    body_quaternions = quat_dist.square().sum(1)
     terms = {
-        "appendages": 0.5 * 0.15 * np.exp(-40.0 * appendages),
-        "body_quaternions": 0.5 * 0.65 * np.exp(-2.0 * body_quaternions),
-        "center_of_mass": 0.5 * 0.1 * np.exp(-10.0 * com),
-        "joints_velocity": 0.5 * 1.0 * np.exp(-0.1 * joints_velocity),
-        "termination": 0.5 * (1.0 - np.asarray(termination_error) / termination_error_threshold),
+        "appendages": 0.5 * 0.15 * torch.exp(-40.0 * appendages),
+        "body_quaternions": 0.5 * 0.65 * torch.exp(-2.0 * body_quaternions),
+        "center_of_mass": 0.5 * 0.1 * torch.exp(-10.0 * com),
+        "joints_velocity": 0.5 * 1.0 * torch.exp(-0.1 * joints_velocity),
+        "termination": 0.5 * (1.0 - termination_error / termination_error_threshold),
     }
     reward = terms["termination"] + (
         terms["center_of_mass"] + terms["joints_velocity"] + terms["appendages"] + terms["body_quaternions"]
