@@ -8,11 +8,14 @@ shared, noisy CPU affects every variant alike; the best round of each is reporte
 * ``env``: :class:`~torchrl_mmppo.envs.HumanoidMimicEnv` steps/s through TorchRL
   (``step_and_maybe_reset``, as a collector drives it), with a policy that holds the next reference
   pose plus noise, so episodes end and partial resets happen as in training;
-* ``core``: the same on :class:`~torchrl_mmppo.envs.humanoid_mimic.MimicCore` (numpy, no TorchRL);
+* ``task``: the same on :class:`~torchrl_mmppo.envs.mimic_task.MimicTask` (the torch task on the
+  ``"mujoco"`` backend, no TorchRL), timing its physics calls apart: ``task_share`` is the fraction of
+  a task step spent outside the backend's ``step`` and ``reset_envs`` (the torch task: observations,
+  reward, termination, reset bookkeeping);
 * the physics ceiling: the same model, the same starting states and the same actions, 6 substeps per
   step with the control held and nothing else, stepped by ``mujoco.rollout`` (a persistent
   ``Rollout`` with ``threads`` threads) and by ``mujoco.batch.Batch``; the faster is the ceiling;
-* ``ratio`` = env / ceiling (target: >= 0.6 at 256 envs).
+* ``ratio`` = env / ceiling (target: >= 0.8 at 256 envs).
 
 Then dm_control's own ``MultiClipMocapTracking`` (comic reward, ``ref_steps`` 1..5, the V2020 walker,
 one environment: dm_control has no batching) on the same clips, whose HDF5 file is written from the
@@ -67,24 +70,49 @@ def write_dm_control_hdf5(library, path, clip_ids=None) -> list[str]:
     return clip_ids
 
 
-def _hold_actions(core, rng, noise):
-    """Actions holding each env's next reference pose, plus Gaussian noise (clipped to [-1, 1])."""
-    action = core.reference_action()
-    return np.clip(action + noise * rng.standard_normal(action.shape), -1.0, 1.0)
+def _hold_actions(task, rng, noise):
+    """Actions holding each env's next reference pose, plus Gaussian noise (clipped to [-1, 1]), float32 numpy."""
+    action = task.reference_action().numpy()
+    return np.clip(action + noise * rng.standard_normal(action.shape), -1.0, 1.0).astype(np.float32)
+
+
+class _TimedPhysics:
+    """Adds up the seconds a task spends in its backend's ``step`` and ``reset_envs`` (MuJoCo's work)."""
+
+    def __init__(self, physics):
+        self.physics, self.seconds = physics, 0.0
+
+    def _timed(self, method):
+        def call(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = method(*args, **kwargs)
+            self.seconds += time.perf_counter() - t0
+            return out
+
+        return call
+
+    def __enter__(self):
+        p = self.physics
+        p.step, p.reset_envs = self._timed(p.step), self._timed(p.reset_envs)
+        self.seconds = 0.0
+        return self
+
+    def __exit__(self, *exc):
+        del self.physics.step, self.physics.reset_envs  # back to the backend's own methods
 
 
 class _Ceiling:
     """The physics alone: the env's model stepped ``n_substeps`` times per action by rollout and by batch."""
 
-    def __init__(self, core, threads):
+    def __init__(self, task, threads):
         import mujoco
         from mujoco import batch as mjbatch
         from mujoco import rollout as mjrollout
 
         self.mujoco = mujoco
-        self.model = core.walker.model
-        self.n, self.substeps = core.num_envs, core.n_substeps
-        self.actuator_ids = core.walker.actuator_ids
+        self.model = task.walker.model
+        self.n, self.substeps = task.num_envs, task.n_substeps
+        self.actuator_ids = task.walker.actuator_ids
         self.batch = mjbatch.Batch(self.model, self.n, nthread=threads)
         self.batch_ctrl = self.batch.bind("ctrl")
         self.rollout = mjrollout.Rollout(nthread=threads)
@@ -129,31 +157,35 @@ def bench_ours(num_envs, steps, rounds, threads, noise=0.1):
     from torchrl_mmppo.envs import HumanoidMimicEnv
 
     env = HumanoidMimicEnv(num_envs=num_envs, nthread=threads, seed=0)
-    core = env.core
-    ceiling = _Ceiling(core, threads)
+    task = env.task
+    ceiling = _Ceiling(task, threads)
+    timed = _TimedPhysics(task.physics)
     rng = np.random.default_rng(0)
     td = env.reset()
-    best = {"env": 0.0, "core": 0.0, "rollout": 0.0, "batch": 0.0}
+    best = {"env": 0.0, "task": 0.0, "rollout": 0.0, "batch": 0.0}
+    best_share = None
     episodes_done = 0
     for round_index in range(rounds + 1):  # round 0 warms up and is not counted
-        start_states = np.array(core._batch.state)
+        start_states = np.array(task.physics._batch.state)
         actions = []
         t0 = time.perf_counter()
         for _step in range(steps):
-            a = _hold_actions(core, rng, noise)
+            a = _hold_actions(task, rng, noise)
             actions.append(a)
-            td["action"] = torch.from_numpy(a.astype(np.float32))
+            td["action"] = torch.from_numpy(a)
             out, td = env.step_and_maybe_reset(td)
             episodes_done += int(out["next", "done"].sum())
         t_env = time.perf_counter() - t0
 
-        t0 = time.perf_counter()
-        for a in actions:
-            _, _, terminated, truncated, _ = core.step(a)
-            done = terminated | truncated
-            if done.any():
-                core.reset(done)
-        t_core = time.perf_counter() - t0
+        with timed:
+            t0 = time.perf_counter()
+            for a in actions:
+                _, _, terminated, truncated, _ = task.step(torch.from_numpy(a))
+                done = terminated | truncated
+                if done.any():
+                    task.reset(done)
+            t_task = time.perf_counter() - t0
+        share = 1.0 - timed.seconds / t_task
 
         ceiling.load(start_states)
         t0 = time.perf_counter()
@@ -162,10 +194,12 @@ def bench_ours(num_envs, steps, rounds, threads, noise=0.1):
         t0 = time.perf_counter()
         ceiling.run_rollout(actions)
         t_rollout = time.perf_counter() - t0
-        td = env.reset()  # the core ran on: restart the TorchRL loop from its state
+        td = env.reset()  # the task ran on: restart the TorchRL loop from its state
         if round_index == 0:
             continue
-        for name, t in (("env", t_env), ("core", t_core), ("batch", t_batch), ("rollout", t_rollout)):
+        if best_share is None or num_envs * steps / t_task > best["task"]:
+            best_share = share
+        for name, t in (("env", t_env), ("task", t_task), ("batch", t_batch), ("rollout", t_rollout)):
             best[name] = max(best[name], num_envs * steps / t)
     ceiling.close()
     env.close()
@@ -173,7 +207,8 @@ def bench_ours(num_envs, steps, rounds, threads, noise=0.1):
     rates["ceiling_steps_per_s"] = max(best["batch"], best["rollout"])
     rates["ceiling_method"] = "mujoco.batch" if best["batch"] >= best["rollout"] else "mujoco.rollout"
     rates["ratio"] = best["env"] / rates["ceiling_steps_per_s"]
-    rates["core_ratio"] = best["core"] / rates["ceiling_steps_per_s"]
+    rates["task_ratio"] = best["task"] / rates["ceiling_steps_per_s"]
+    rates["task_share"] = best_share
     rates["episodes_ended"] = episodes_done
     return rates
 
@@ -258,8 +293,9 @@ def main(argv=None):
     except Exception as err:  # noqa: BLE001 - the comparison is optional; say why it is missing
         dm = {"steps_per_s": None, "error": f"{type(err).__name__}: {err}"}
 
-    header = ["num_envs", "env steps/s", "core steps/s", "rollout steps/s", "batch steps/s", "ceiling", "ratio"]
-    rows = [[r["num_envs"], r["env_steps_per_s"], r["core_steps_per_s"], r["rollout_steps_per_s"],
+    header = ["num_envs", "env steps/s", "task steps/s", "task share", "rollout steps/s", "batch steps/s",
+              "ceiling", "ratio"]
+    rows = [[r["num_envs"], r["env_steps_per_s"], r["task_steps_per_s"], r["task_share"], r["rollout_steps_per_s"],
              r["batch_steps_per_s"], r["ceiling_steps_per_s"], r["ratio"]] for r in results]
     print(format_table(header, rows))
     if dm.get("steps_per_s") is not None:
@@ -279,7 +315,7 @@ def main(argv=None):
         "results": results,
         "ratio": {str(r["num_envs"]): r["ratio"] for r in results},
         "dm_control": dm,
-        "target": {"ratio_at_256": 0.6},
+        "target": {"ratio_at_256": 0.8, "task_share_at_256": 0.05},
     }
     if args.json:
         print(f"wrote {write_json(args.json, payload)}")

@@ -136,3 +136,24 @@ def test_reference_action_is_public_float32_and_matches_the_task(library):
         env.reference_action(-1)
     td = TensorDict({"action": action}, [4])
     assert env.action_spec.is_in(td["action"])
+
+
+def test_partial_reset_computes_only_reset_envs_and_equals_a_full_recompute(library):
+    """After a step, a partial reset reuses the other envs' observation rows; a full recompute gives the same bits."""
+    runs = []
+    for reuse in (True, False):
+        env = _env(library, num_envs=6, history=2, no_ref_fraction=0.3, termination_error_threshold=0.08)
+        task = env.task
+        if not reuse:
+            plain_reset = task.reset
+
+            def reset(*args, _plain=plain_reset, _task=task, **kwargs):
+                _task._last_obs = None  # forces the observation of every env to be computed
+                return _plain(*args, **kwargs)
+
+            task.reset = reset
+        td = env.reset()
+        out, _ = _run(env, td, 15, seed=4)
+        assert out["next", "done"].any() and not out["next", "done"].all()  # partial resets happened
+        runs.append(out)
+    assert (runs[0] == runs[1]).all()

@@ -149,6 +149,18 @@ def _positive_int(name: str, value) -> int:
     return int(value)
 
 
+_FUTURE_FIELDS = ("position", "quaternion", "joints", "appendages")  # read for frames t+1 .. t+K
+
+
+def _columns(widths: dict) -> dict:
+    """name -> column slice of fields of these widths laid side by side."""
+    out, start = {}, 0
+    for name, width in widths.items():
+        out[name] = slice(start, start + int(width))
+        start += int(width)
+    return out
+
+
 class _ReferenceTable:
     """The library's clips as concatenated tensors (frame-major) of the task's dtype and device, for gathers."""
 
@@ -160,7 +172,12 @@ class _ReferenceTable:
         self.clip_ids = tuple(library.clip_ids)
         self.length = library.lengths.to(device=device, dtype=torch.long)
         self.start = library.starts.to(device=device, dtype=torch.long)
-        self.fields = {name: library.fields[name].to(device=device, dtype=dtype) for name in _REFERENCE_FIELDS}
+        # one row per frame holding every field, so that a lookup is one gather; fields are column views
+        self.table = torch.cat([library.fields[name] for name in _REFERENCE_FIELDS], 1).to(device=device, dtype=dtype)
+        self.columns = _columns({name: library.fields[name].shape[1] for name in _REFERENCE_FIELDS})
+        self.fields = {name: self.table[:, cols] for name, cols in self.columns.items()}
+        self.future_table = torch.cat([self.fields[name] for name in _FUTURE_FIELDS], 1)
+        self.future_columns = _columns({name: self.fields[name].shape[1] for name in _FUTURE_FIELDS})
 
 
 class MimicTask:
@@ -277,6 +294,7 @@ class MimicTask:
         self._ref_offset = torch.tensor([0.0, 0.0, self.fixed_base_lift if self.fixed_base else 0.0],
                                         dtype=self.dtype, device=d)
         self._recording: tuple[int, list, list] | None = None
+        self._last_obs: dict | None = None
         self._started = False
         self.generator = torch.Generator(device=d)
         self.seed(seed)
@@ -287,13 +305,20 @@ class MimicTask:
         def long(x):
             return torch.as_tensor(np.asarray(x), dtype=torch.long, device=d)
 
-        self._root_qpos, self._root_qvel = long(w.root_qposadr), long(w.root_dofadr)
-        self._joint_qpos, self._joint_qvel = long(w.joint_qposadr), long(w.joint_dofadr)
-        self._actuator_ids = long(w.actuator_ids)
-        self._actuated_act = long(w.model.actuator_actadr[w.actuator_ids])  # filter state per actuator
+        def index(x):
+            """A slice where the indices are a contiguous run (a view, no gather), else a LongTensor."""
+            x = np.asarray(x)
+            if len(x) and np.array_equal(x, np.arange(x[0], x[0] + len(x))):
+                return slice(int(x[0]), int(x[0]) + len(x))
+            return long(x)
+
+        self._root_qpos, self._root_qvel = index(w.root_qposadr), index(w.root_dofadr)
+        self._joint_qpos, self._joint_qvel = index(w.joint_qposadr), index(w.joint_dofadr)
+        self._actuator_ids = index(w.actuator_ids)
+        self._actuated_act = index(w.model.actuator_actadr[w.actuator_ids])  # filter state per actuator
         self._actuator_to_mocap = long(w.actuator_to_mocap)
         self._appendage_ids, self._end_effector_ids = long(w.appendage_body_ids), long(w.end_effector_body_ids)
-        self._tracking_ids = long(w.tracking_body_ids)
+        self._tracking_ids = index(w.tracking_body_ids)
         self._root_body = w.root_body_id
         self._frame_body = int(w.model.body_parentid[w.root_body_id])  # holds the free joint (dm_control's CoM)
         lo = w.joint_range[w.actuator_to_mocap, 0]
@@ -456,7 +481,11 @@ class MimicTask:
         return obs, reward, terminated, truncated, {"reward_terms": terms}
 
     def evaluate(self) -> dict:
-        """Reward terms, tracking error and diagnostics of the current state against the current frame."""
+        """Reward terms, tracking error and diagnostics of the current state against the current frame.
+
+        The walker features in it are views of the physics state where they can be: copy what you keep
+        past the next step.
+        """
         ev = self._evaluate()
         ev["reward"], ev["reward_terms"] = self._reward(ev)
         return ev
@@ -507,8 +536,8 @@ class MimicTask:
 
     def state_dict(self) -> dict:
         """Everything the next steps depend on, copied: physics state (incl. the solver's warm start),
-        clip and frame, ``ref_mask``, previous actions, history buffers, start weights, threshold and
-        the generator's state. :meth:`load_state_dict` of it makes the following steps bit-identical.
+        clip and frame, ``ref_mask``, previous actions, history buffers, the last observation (a
+        partial reset reuses the other envs' rows), start weights, threshold and the generator's state. :meth:`load_state_dict` of it makes the following steps bit-identical.
         """
         return {
             "num_envs": self.num_envs,
@@ -521,6 +550,7 @@ class MimicTask:
             "last_action": self._last_action.clone(),
             "ctrl": self._ctrl.clone(),
             "history": {t: b.clone() for t, b in self._history.items()},
+            "last_observation": None if self._last_obs is None else {k: v.clone() for k, v in self._last_obs.items()},
             "start_weights": self._start_weights.clone(),
             "termination_error_threshold": self.termination_error_threshold,
             "generator": self.generator.get_state(),
@@ -548,13 +578,15 @@ class MimicTask:
         self._last_action = state["last_action"].to(d, self.dtype).clone()
         self._ctrl = state["ctrl"].to(d, self.dtype).clone()
         self._history = {t: state["history"][t].to(d).clone() for t in self._history}
+        last = state["last_observation"]
+        self._last_obs = None if last is None else {k: v.to(d).clone() for k, v in last.items()}
         self.generator.set_state(state["generator"])
         self._started = bool(state["started"])
 
     @staticmethod
     def state_dict_keys() -> tuple[str, ...]:
         return ("num_envs", "started", "physics", "clip", "frame", "ref_mask", "prev_action", "last_action", "ctrl",
-                "history", "start_weights", "termination_error_threshold", "generator")
+                "history", "last_observation", "start_weights", "termination_error_threshold", "generator")
 
     def mirror_operator(self):
         """The CMU humanoid's left/right :class:`~torchrl_mmppo.envs.mirror.MirrorOperator` for these terms.
@@ -663,7 +695,7 @@ class MimicTask:
 
     def _pose_to_action(self, joints: torch.Tensor) -> torch.Tensor:
         """dm_control's ``cmu_pose_to_actuation`` (joints in mocap order -> actuator order), clipped to [-1, 1]."""
-        action = (2.0 * joints[..., self._actuator_to_mocap] - self._action_mid) / self._action_span
+        action = (2.0 * joints.index_select(-1, self._actuator_to_mocap) - self._action_mid) / self._action_span
         return action.clamp(-1.0, 1.0)
 
     def _root_targets(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -676,46 +708,48 @@ class MimicTask:
         return (1 - alpha) * p0 + alpha * p1, nlerp(f["quaternion"][g], f["quaternion"][g1], alpha)
 
     # ------------------------------------------------------------------ features
-    def _walker_features(self) -> dict:
+    # ``ids``: the envs to compute for (a LongTensor), or ``None`` for all of them.
+    def _walker_features(self, ids=None) -> dict:
         """The walker's dm_control features (``utils.get_features``) plus root frame quantities, batched."""
         p, n = self.physics, self.num_envs
-        xpos = p.xpos
-        rmat = p.xmat.reshape(n, -1, 3, 3)[:, self._root_body]
+        sel = slice(None) if ids is None else ids
+        xpos = p.xpos[sel]
+        rmat = p.xmat.reshape(n, -1, 3, 3)[sel, self._root_body]
         root_xpos = xpos[:, self._root_body]
-        rel = xpos[:, self._appendage_ids] - root_xpos[:, None]
-        qvel_root = p.qvel[:, self._root_qvel]
-        qpos_root = p.qpos[:, self._root_qpos]
+        rel = xpos.index_select(1, self._appendage_ids) - root_xpos[:, None]
+        qpos, qvel = p.qpos[sel], p.qvel[sel]
+        qvel_root = qvel[:, self._root_qvel]
+        qpos_root = qpos[:, self._root_qpos]
         return {
             "position": qpos_root[:, :3],
             "quaternion": qpos_root[:, 3:],
-            "joints": p.qpos[:, self._joint_qpos],
-            "joints_velocity": p.qvel[:, self._joint_qvel],
-            "center_of_mass": p.subtree_com[:, self._frame_body],
-            "appendages": (rel @ rmat).reshape(n, -1),
+            "joints": qpos[:, self._joint_qpos],
+            "joints_velocity": qvel[:, self._joint_qvel],
+            "center_of_mass": p.subtree_com[sel, self._frame_body],
+            "appendages": (rel @ rmat).reshape(len(rel), -1),
             "body_positions": xpos[:, self._tracking_ids],
-            "body_quaternions": p.xquat[:, self._tracking_ids],
+            "body_quaternions": p.xquat[sel][:, self._tracking_ids],
             "root_xpos": root_xpos,
             "root_xmat": rmat,
             "velocity": qvel_root[:, :3],
             "angular_velocity": qvel_root[:, 3:],
+            "end_effectors_world": xpos.index_select(1, self._end_effector_ids),
         }
 
-    def _ref_at(self, g: torch.Tensor, fields: Sequence[str] = _REFERENCE_FIELDS) -> dict:
-        """Reference ``fields`` at global frames ``g`` (any shape), positions raised in fixed-base mode."""
-        f, lead = self.reference.fields, tuple(g.shape)
-        out = {k: f[k][g] for k in fields}
+    def _ref_at(self, g: torch.Tensor) -> dict:
+        """Every reference field at global frames ``g`` ``[M]`` (one gather), positions raised in fixed-base mode."""
+        rows = self.reference.table.index_select(0, g)
+        out = {k: rows[:, cols] for k, cols in self.reference.columns.items()}
         for k in ("position", "center_of_mass"):
-            if k in out:
-                out[k] = out[k] + self._ref_offset
-        if "body_positions" in out:
-            out["body_positions"] = out["body_positions"].reshape(*lead, -1, 3) + self._ref_offset
-        if "body_quaternions" in out:
-            out["body_quaternions"] = out["body_quaternions"].reshape(*lead, -1, 4)
+            out[k] = out[k] + self._ref_offset
+        out["body_positions"] = out["body_positions"].reshape(len(g), -1, 3) + self._ref_offset
+        out["body_quaternions"] = out["body_quaternions"].reshape(len(g), -1, 4)
         return out
 
-    def _evaluate(self) -> dict:
-        wf = self._walker_features()
-        g = self.reference.start[self.clip] + self.frame
+    def _evaluate(self, ids=None) -> dict:
+        sel = slice(None) if ids is None else ids
+        wf = self._walker_features(ids)
+        g = self.reference.start[self.clip[sel]] + self.frame[sel]
         rf = self._ref_at(g)
         err = rewards.tracking_error(wf["joints"], rf["joints"], wf["body_positions"], rf["body_positions"])
         body_err = torch.linalg.vector_norm(wf["body_positions"] - rf["body_positions"], dim=-1)
@@ -760,46 +794,63 @@ class MimicTask:
             gravity = -rmat[:, 2, :]
         return {"root_height": pos[:, 2:3], "gravity": gravity, "root_lin_vel": lin, "root_ang_vel": ang}
 
+    @staticmethod
+    def _as_float32(terms: dict) -> dict:
+        """``[M, ...]`` tensors as float32 ``[M, d]`` views of one converted block (one conversion, not one per term)."""
+        flat = [v.reshape(v.shape[0], -1) for v in terms.values()]
+        block = torch.cat(flat, 1).float()
+        return dict(zip(terms, block.split([f.shape[1] for f in flat], 1)))
+
     def _observe(self, reset_ids: torch.Tensor | None = None) -> tuple[dict, dict]:
-        ev = self._evaluate()
-        wf, rf, n = ev["walker"], ev["reference"], self.num_envs
-        current = {
+        """Every env's observation after a step (``reset_ids=None``) or after a reset of envs ``reset_ids``.
+
+        After a step the history buffers shift by one. After a partial reset only the reset envs are
+        computed and their buffers filled with their first observation; the other envs' observations
+        are the previous ones (their state did not change). ``ev`` covers the computed envs.
+        """
+        subset = reset_ids is not None and self._last_obs is not None and len(reset_ids) < self.num_envs
+        ids = reset_ids if subset else None
+        sel = slice(None) if ids is None else ids
+        ev = self._evaluate(ids)
+        wf, rf = ev["walker"], ev["reference"]
+        clip, frame = self.clip[sel], self.frame[sel]
+        phase = frame / (self.reference.length[clip] - 1).clamp_min(1)
+        privileged = self._as_float32({
             "joint_pos": wf["joints"],
             "joint_vel": wf["joints_velocity"],
             **self._base_terms(wf, rf),
             "end_effectors": wf["appendages"][:, :12],
-            "prev_action": self.prev_action,
-        }
-        obs = {}
-        for term, value in current.items():
-            # a new buffer every step: tensors handed out earlier are never written again
-            value = value.float()
-            buf = self._history[term]
+            "prev_action": self.prev_action[sel],
+            "actuator_activation": self.physics.act[sel][:, self._actuated_act],
+            "body_heights": wf["body_positions"][..., 2],
+            "tracking_error": ev["tracking_error"][:, None],
+            "clip_phase": phase[:, None],
+        })
+        new = {("ref_observation", term): value for term, value in self._reference_terms(ev, sel).items()}
+        new.update({("privileged", term): value for term, value in privileged.items()})
+        new["amp_observation"] = self._amp_features(wf, rf)
+        new.update(self._as_float32({key: ev[key] for key in DIAGNOSTICS}))
+        if subset:  # the previous observation, with the reset envs' rows replaced
+            obs = {}
+            for key, value in new.items():
+                obs[key] = self._last_obs[key].clone()
+                obs[key][ids] = value
+        else:
+            obs = new
+        for term in OBSERVATION_TERMS:
+            # a new buffer every time: tensors handed out earlier are never written again
+            value, buf = privileged[term], self._history[term]
             if reset_ids is None:
                 buf = torch.cat([buf[:, 1:], value.unsqueeze(1)], dim=1)
             else:
                 buf = buf.clone()
-                buf[reset_ids] = value[reset_ids].unsqueeze(1)
+                buf[reset_ids] = (value if subset else value[reset_ids]).unsqueeze(1)
             self._history[term] = buf
             obs["observation", term] = buf[:, 0] if self.history == 1 else buf
-        for term, value in self._reference_terms(ev).items():
-            obs["ref_observation", term] = value
         obs["ref_mask"] = self.ref_mask.clone()
-        phase = self.frame / (self.reference.length[self.clip] - 1).clamp_min(1)
-        privileged = dict(current)
-        privileged.update(
-            actuator_activation=self.physics.act[:, self._actuated_act],
-            body_heights=wf["body_positions"][..., 2],
-            tracking_error=ev["tracking_error"][:, None],
-            clip_phase=phase[:, None],
-        )
-        for term, value in privileged.items():
-            obs["privileged", term] = value.reshape(n, -1).float()
-        obs["amp_observation"] = self._amp_features(wf, rf)
-        for key in DIAGNOSTICS:
-            obs[key] = ev[key][:, None].float()
         obs["clip_index"] = self.clip.clone()
         obs["frame_index"] = self.frame.clone()
+        self._last_obs = obs
         if self._recording is not None:
             self._record()
         return obs, ev
@@ -808,7 +859,7 @@ class MimicTask:
         """:func:`~torchrl_mmppo.envs.motions.amp_features` of the state (base velocities substituted in fixed-base mode)."""
         from torchrl_mmppo.envs.motions import amp_features
 
-        ee_world = self.physics.xpos[:, self._end_effector_ids] - self._ref_offset
+        ee_world = wf["end_effectors_world"] - self._ref_offset
         if self.fixed_base:
             lin_world = rf["velocity"]
             ang_world = quat_rotate(quat_normalize(rf["quaternion"]), rf["angular_velocity"])
@@ -818,25 +869,27 @@ class MimicTask:
         return amp_features(wf["position"] - self._ref_offset, wf["quaternion"], wf["joints"],
                             wf["joints_velocity"], lin_world, ang_world, ee_world)
 
-    def _reference_terms(self, ev: dict) -> dict:
-        wf, n, k = ev["walker"], self.num_envs, self.ref_steps
+    def _reference_terms(self, ev: dict, sel) -> dict:
+        wf, k = ev["walker"], self.ref_steps
         ref = self.reference
-        last = ref.start[self.clip] + ref.length[self.clip] - 1
+        clip = self.clip[sel]
+        last = ref.start[clip] + ref.length[clip] - 1
         steps = torch.arange(1, k + 1, device=self.device)
         g = torch.minimum(ev["global_frame"][:, None] + steps, last[:, None])
-        rf = self._ref_at(g, ("position", "quaternion", "joints", "appendages"))
-        root_pos = (rf["position"] - wf["position"][:, None]) @ wf["root_xmat"]  # R^T (p_ref - p) per frame
+        rows = ref.future_table.index_select(0, g.reshape(-1)).reshape(*g.shape, -1)  # [M, K, 78]: frames t+1 .. t+K
+        rf = {name: rows[..., cols] for name, cols in ref.future_columns.items()}
+        root_pos = (rf["position"] + self._ref_offset - wf["position"][:, None]) @ wf["root_xmat"]  # R^T (p_ref - p)
         quat = quat_normalize(wf["quaternion"])
         rel_quat = quat_mul(quat_conj(quat)[:, None], rf["quaternion"])
         rel_quat = torch.where(rel_quat[..., :1] < 0, -rel_quat, rel_quat)
-        terms = {
+        terms = self._as_float32({
             "joints": rf["joints"],
             "root_pos": root_pos,
             "root_quat": rel_quat,
             "appendages": rf["appendages"] - wf["appendages"][:, None],
-        }
-        keep = self.ref_mask[:, None].float()
-        return {t: v.reshape(n, -1).float() * keep for t, v in terms.items()}
+        })
+        keep = self.ref_mask[sel][:, None].float()
+        return {t: v * keep for t, v in terms.items()}
 
     def _record(self) -> None:
         i, agent, ref = self._recording
