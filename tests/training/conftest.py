@@ -62,7 +62,9 @@ def smoke_run(tmp_path_factory):
     log.addHandler(handler)
     log.setLevel(logging.INFO)
     try:
-        report = train_run(preset="smoke", out=root, overrides=TINY + ["run.render_steps=6", "run.eval_max_steps=20"])
+        # a tight termination threshold: episodes must end within 16 steps per env for the return / success panels
+        report = train_run(preset="smoke", out=root, overrides=TINY + ["run.render_steps=6", "run.eval_max_steps=20",
+                                                                       "env.termination_error_threshold=0.05"])
     finally:
         log.removeHandler(handler)
         log.setLevel(level)
