@@ -67,6 +67,7 @@ def test_start_weights_choose_the_random_starts(library):
     weights = env.start_weights
     assert weights.shape == (int(starts.sum()),) and (weights == 1).all()
     offsets = task.start_offsets
+    assert torch.equal(env.num_start_frames, starts) and torch.equal(env.start_offsets, offsets)
     assert offsets[0] == 0 and torch.equal(offsets[1:], torch.cumsum(starts, 0)[:-1])
     one_hot = torch.zeros_like(weights)
     one_hot[offsets[7] + 11] = 2.5

@@ -239,6 +239,16 @@ class HumanoidMimicEnv(GymLikeEnv):
         return self._env.reference_action(steps_ahead).float()
 
     @property
+    def num_start_frames(self) -> torch.Tensor:
+        """``[num_clips]`` valid start frames per clip (:attr:`MimicTask.num_start_frames`)."""
+        return self._env.num_start_frames
+
+    @property
+    def start_offsets(self) -> torch.Tensor:
+        """``[num_clips]`` where each clip's starts begin in :attr:`start_weights` (:attr:`MimicTask.start_offsets`)."""
+        return self._env.start_offsets
+
+    @property
     def start_weights(self) -> torch.Tensor:
         """Sampling weights of the random starts (:attr:`MimicTask.start_weights`); settable."""
         return self._env.start_weights
