@@ -62,9 +62,10 @@ def smoke_run(tmp_path_factory):
     log.addHandler(handler)
     log.setLevel(logging.INFO)
     try:
-        # a tight termination threshold: episodes must end within 16 steps per env for the return / success panels
+        # stage 2's episodes must end within its 16 steps per env for the return / success panels to have
+        # data: a tight threshold there (stage 1 keeps dm_control's 0.3, which its evaluation tests rely on)
         report = train_run(preset="smoke", out=root, overrides=TINY + ["run.render_steps=6", "run.eval_max_steps=20",
-                                                                       "env.termination_error_threshold=0.05"])
+                                                                       "stage2.env.termination_error_threshold=0.05"])
     finally:
         log.removeHandler(handler)
         log.setLevel(level)
