@@ -382,8 +382,10 @@ class RunConfig:
     the collector restarts its episodes after every checkpoint, so a resumed run continues exactly."""
     keep_checkpoints: int = 3
     """Checkpoints kept per stage (older ones are deleted)."""
-    eval_episodes: int = 2
-    """Evaluation episodes per clip at the end of each stage (deterministic actions)."""
+    eval_episodes: int = 1
+    """Evaluation episodes per clip at the end of each stage (0: no evaluation). Actions are
+    deterministic and every episode of a clip starts at its first frame, so more episodes repeat the
+    same one (up to thread-level physics nondeterminism)."""
     eval_max_steps: Optional[int] = None
     """Cap on the length of an evaluation episode (control steps); ``None``: every episode may run to
     its clip's end. An episode cut by the cap before its clip's end does not count as a success."""

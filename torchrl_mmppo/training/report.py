@@ -132,8 +132,9 @@ PLOT_PANELS: dict[str, tuple[str, str, Sequence[str]]] = {
     "losses": ("Losses (per mini-batch mean)", "loss value", ["loss/objective", "loss/critic", "loss/imitation",
                                                                 "loss/dagger", "loss/discriminator", "loss/rnd",
                                                                 "loss/mirror"]),
-    "lr": ("Learning rate (dotted: min_lr / max_lr)", "learning rate (log)", ["schedule/lr"]),
-    "kl": ("KL(old || new) per mini-batch (dotted: desired_kl)", "KL (nats, log)", ["train/kl"]),
+    "lr": ("Learning rate (band: min..max within an update)",
+           "learning rate (log)", ["schedule/lr"]),
+    "kl": ("KL(behaviour || current) (dotted: desired_kl)", "KL (nats, log)", ["train/kl", "train/kl_last"]),
     "teacher": ("Teacher coefficients", "coefficient (dimensionless)", ["schedule/rho", "schedule/lambda_I"]),
 }
 
@@ -207,6 +208,10 @@ def make_plots(stage_dirs: Mapping[str, str | Path], out_dir: str | Path, *,
             axes[-1].set_xlabel("iteration (stages back to back)")
         else:
             fig, ax = plt.subplots(figsize=(6, 3.4))
+            if panel == "lr":  # the range the update's steps used, around their mean
+                for (label, xs, lo), (_, _, hi) in zip(_series(stages, "schedule/lr_min"),
+                                                       _series(stages, "schedule/lr_max")):
+                    ax.fill_between(xs, lo, hi, color=color[label], alpha=0.2, lw=0, label=f"{label}: min..max")
             for style, (key, series) in zip(("-", "--", ":", "-."), drawn):
                 for label, xs, ys in series:
                     ax.plot(xs, ys, ls=style, marker="." if len(xs) < 30 else None, color=color[label],
@@ -276,23 +281,30 @@ def stage_facts(rows: Sequence[Mapping[str, float]], *, iterations: int, frames:
                              "schedule": schedule, "min_lr": min_lr, "max_lr": max_lr, "desired_kl": desired_kl}
     lrs = [r["schedule/lr"] for r in rows if "schedule/lr" in r]
     if lrs:
-        facts.update(lr_first=lrs[0], lr_last=lrs[-1], lr_min=min(lrs), lr_max=max(lrs))
+        # per iteration: the mean lr of the update's steps, and (when logged) the lowest and highest
+        lows = [r.get("schedule/lr_min", r["schedule/lr"]) for r in rows if "schedule/lr" in r]
+        highs = [r.get("schedule/lr_max", r["schedule/lr"]) for r in rows if "schedule/lr" in r]
+        facts.update(lr_first=lrs[0], lr_last=lrs[-1], lr_min=min(lows), lr_max=max(highs))
 
-        def at(v):
-            return all(math.isclose(x, v, rel_tol=1e-6) for x in lrs)
+        def at(v, values):
+            return math.isclose(v, values, rel_tol=1e-6)
 
-        if at(min_lr):
+        if all(at(lo, min_lr) and at(hi, min_lr) for lo, hi in zip(lows, highs)):
             facts["lr_note"] = f"sat at its floor min_lr={min_lr:.3g} for all {len(lrs)} iterations"
-        elif at(max_lr):
+        elif all(at(lo, max_lr) and at(hi, max_lr) for lo, hi in zip(lows, highs)):
             facts["lr_note"] = f"sat at its cap max_lr={max_lr:.3g} for all {len(lrs)} iterations"
         else:
-            floor = sum(math.isclose(x, min_lr, rel_tol=1e-6) for x in lrs)
-            facts["lr_note"] = (f"moved between {min(lrs):.3g} and {max(lrs):.3g}"
-                                + (f"; at min_lr in {_frac(floor, len(lrs))} iterations" if floor else ""))
+            floor = sum(at(lo, min_lr) for lo in lows)
+            facts["lr_note"] = (f"moved between {min(lows):.3g} and {max(highs):.3g}"
+                                + (f"; reached min_lr in {_frac(floor, len(lrs))} iterations" if floor else ""))
     kls = [r["train/kl"] for r in rows if "train/kl" in r and math.isfinite(r["train/kl"])]
     if kls:
         facts.update(kl_median=statistics.median(kls),
                      kl_above_target=_frac(sum(k > desired_kl for k in kls), len(kls)))
+    lasts = [r["train/kl_last"] for r in rows if "train/kl_last" in r and math.isfinite(r["train/kl_last"])]
+    if lasts:
+        facts.update(kl_last_median=statistics.median(lasts),
+                     kl_last_above_target=_frac(sum(k > desired_kl for k in lasts), len(lasts)))
     for key, name in (("schedule/rho", "rho"), ("schedule/lambda_I", "lambda_I")):
         vals = [r[key] for r in rows if key in r]
         if vals:
@@ -401,6 +413,10 @@ def _facts_table(stages: Sequence[StageReport]) -> list[str]:
         return f"median {f['kl_median']:.3g} vs desired_kl {f['desired_kl']:.3g} (above it in {f['kl_above_target']} iterations)" \
             if "kl_median" in f else ""
 
+    def kl_last(f):
+        return (f"median {f['kl_last_median']:.3g} vs desired_kl {f['desired_kl']:.3g} (above it in "
+                f"{f['kl_last_above_target']} iterations)") if "kl_last_median" in f else ""
+
     def arrow(f, name, fmt="{:.3f}"):
         a, b = f.get(f"{name}_first10"), f.get(f"{name}_last10")
         return "" if a is None else f"{fmt.format(a)} -> {fmt.format(b)}"
@@ -414,7 +430,8 @@ def _facts_table(stages: Sequence[StageReport]) -> list[str]:
         ("wall time (s)", lambda f: f"{f['wall_time_s']:.1f}"),
         ("frames per second", lambda f: f"{f['frames_per_s']:.0f}"),
         (f"learning rate used ({'/'.join(sorted({s.facts['schedule'] for s in stages}))} schedule)", lr),
-        ("KL per mini-batch", kl),
+        ("KL to the behaviour policy, mean over an update's mini-batches", kl),
+        ("KL after the update's last mini-batch", kl_last),
         ("rho (DAgger target mix)", lambda f: coef(f, "rho")),
         ("lambda_I (imitation weight)", lambda f: coef(f, "lambda_I")),
         ("imitation term applied", lambda f: f.get("imitation_applied", "")),

@@ -377,8 +377,9 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
                             max_lr=p.max_lr, desired_kl=p.desired_kl, schedule=p.schedule)
         ev = None
         if cfg.run.eval_episodes > 0:
+            cap = "to its end" if cfg.run.eval_max_steps is None else f"for at most {cfg.run.eval_max_steps} steps"
             logger.info("evaluating the %s policy and the zero-residual control (deterministic, every clip "
-                        "from its first frame)...", _stage_label(cfg, s))
+                        "from its first frame %s)...", _stage_label(cfg, s), cap)
             ev = evaluate_checkpoint(ckpt, episodes=cfg.run.eval_episodes, max_steps=cfg.run.eval_max_steps)
             _write_json_atomic(stage_dir / "eval.json", ev)
             logger.info("  success %.2f, %.2f s of %.2f s per episode (control: %.2f, %.2f s); per clip in %s",
