@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="dotted override, repeatable (e.g. --set ppo.lr=3e-4 --set stage2.iterations=50)")
 
     ev = sub.add_parser("eval", help="evaluate a stage's final policy per clip against the zero-residual control")
-    ev.add_argument("run", type=Path)
+    ev.add_argument("run", type=Path, help="a run folder written by train")
     ev.add_argument("--stage", type=int, choices=(1, 2), default=None, help="default: the last stage present")
     ev.add_argument("--clips", nargs="+", default=None, metavar="ID",
                     help="clip ids to evaluate, any of the library (default: the stage's training and held-out clips)")
@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-baseline", action="store_true", help="skip the zero-residual control")
 
     rd = sub.add_parser("render", help="render agent vs reference on one clip: labelled PNG film strip and MP4")
-    rd.add_argument("run", type=Path)
+    rd.add_argument("run", type=Path, help="a run folder written by train")
     rd.add_argument("--stage", type=int, choices=(1, 2), default=None, help="default: the last stage present")
     rd.add_argument("--clip", default=None, metavar="ID", help="clip id (default: the stage's first training clip)")
     rd.add_argument("--steps", type=int, default=None, help="control steps at most, >= 1 (default: run.render_steps)")
@@ -109,7 +109,9 @@ def format_eval(results: dict) -> str:
     lines.append(row("overall", "", results["overall"]))
     if "baseline" in results:
         lines.append(row("control", "", results["baseline"]["overall"]) + "  (zero residual: holds the reference pose)")
-    lines += ["", describe_evaluation(results)]
+    lines += ["", describe_evaluation(results),
+              "success = the clip's end reached from its first frame without termination (a cut episode fails); "
+              "training's train/success_rate counts episodes from random start frames and is not comparable."]
     return "\n".join(lines)
 
 

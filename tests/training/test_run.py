@@ -70,7 +70,7 @@ def test_run_announces_its_folder_stages_evaluation_and_rendering(smoke_run):
     from tests.training.conftest import RUN_LOG
 
     assert RUN_LOG[0] == f"run folder: {smoke_run}"
-    assert RUN_LOG[1].startswith("  stage 1 (fixed base, PPO): ") and "2 iterations x 32 frames" in RUN_LOG[1]
+    assert RUN_LOG[1].startswith("  stage 1 (fixed base, PPO): ") and "2 iterations x 32 frames" in RUN_LOG[1] and RUN_LOG[1].endswith("every bundled clip")
     assert RUN_LOG[2].startswith("  stage 2 (floating base, DAgger-MMPPO): ")
     assert any(m.startswith("evaluating the stage 2") for m in RUN_LOG)
     assert any(m.startswith("rendering the stage 2") for m in RUN_LOG)

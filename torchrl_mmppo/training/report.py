@@ -253,7 +253,13 @@ def _frac(part: int, whole: int) -> str:
 
 @dataclasses.dataclass
 class StageReport:
-    """What :func:`write_report` says about one stage: its facts, its evaluation and its film strips."""
+    """What :func:`write_report` says about one stage: its facts and its evaluation.
+
+    Example:
+        >>> st = StageReport("stage 1 (fixed base, PPO)", {"iterations": 3, "frames": 384})
+        >>> st.evaluation is None
+        True
+    """
 
     label: str
     """e.g. ``"stage 2 (floating base, DAgger-MMPPO)"``."""

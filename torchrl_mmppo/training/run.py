@@ -334,15 +334,25 @@ def _stage_label(cfg: TrainConfig, s: int) -> str:
 
 
 def describe_stage(cfg: TrainConfig, s: int) -> str:
-    """One line saying what a stage trains, e.g. for the start of a run."""
+    """One line saying what a stage trains, e.g. for the start of a run.
+
+    Example:
+        >>> from torchrl_mmppo.training.config import make_config
+        >>> cfg = make_config("smoke", overrides=["env.clips=[CMU_016_22,CMU_016_27]", "env.eval_clips=[CMU_016_27]"])
+        >>> print(describe_stage(cfg, 2))  # doctest: +NORMALIZE_WHITESPACE
+        stage 2 (floating base, DAgger-MMPPO): full physics, PPO + DAgger teacher (LoRA copy of the stage-1 actor);
+        3 iterations x 128 frames (8 envs x 16 steps) = 384 frames; 1 clip(s) trained on, 1 held out for evaluation
+    """
     scfg = cfg.stage(s)
     e, p = scfg.env, scfg.ppo
     frames = e.num_envs * p.steps_per_env
     what = ("root held on the raised reference, base observations substituted, plain PPO" if scfg.fixed_base
             else "full physics, " + ("PPO + DAgger teacher (LoRA copy of the stage-1 actor)" if scfg.teacher.enabled
                                      else "plain PPO"))
-    clips = "every bundled clip" if e.clips is None else f"{len(e.clips)} clip(s)"
-    held = f", {len(e.eval_clips)} held out" if e.eval_clips else ""
+    held_out = e.eval_clips or []
+    clips = ("every bundled clip" if e.clips is None else
+             f"{sum(c not in held_out for c in e.clips)} clip(s)") + (" trained on" if held_out else "")
+    held = f", {len(held_out)} held out for evaluation" if held_out else ""
     return (f"{_stage_label(cfg, s)}: {what}; {scfg.iterations} iterations x {frames} frames "
             f"({e.num_envs} envs x {p.steps_per_env} steps) = {scfg.iterations * frames:,} frames; {clips}{held}")
 
