@@ -64,6 +64,8 @@ def test_both_stages_write_every_artefact(smoke_run):
         pytest.skip(f"film strip not rendered here: {reason}")
     assert (root / "media" / "filmstrip_stage2.png").stat().st_size > 1000
     assert "media/filmstrip_stage2.png" in report and "clip CMU_016_22" in report
+    # the caption quotes the evaluated episode of that clip (20-step eval cap in this run: 0.60 s)
+    assert "(this episode was cut by run.eval_max_steps at 0.60 s of a possible 2.31 s)" in report
 
 
 def test_run_announces_its_folder_stages_evaluation_and_rendering(smoke_run):

@@ -360,6 +360,8 @@ def describe_evaluation(ev: Mapping[str, Any]) -> str:
                  f"stayed up {b['episode_s']:.2f} s: {verdict}. Joint error {o['joint_error_rad']:.3f} rad "
                  f"(control {b['joint_error_rad']:.3f}), root-relative MPJPE {o['mpjpe_local_mm']:.0f} mm "
                  f"(control {b['mpjpe_local_mm']:.0f}).")
+        if b["success_rate"] >= o["success_rate"] and abs(gap) <= 0.005:
+            text += " Success and survival alone do not separate the policy from the control here; the errors do."
     return text
 
 

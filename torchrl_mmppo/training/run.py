@@ -411,10 +411,17 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
             ckpt = CheckpointManager(root / f"stage{s}" / "checkpoints").latest()
             files, note = render_checkpoint(ckpt, root / "media", steps=cfg.run.render_steps, clip=clip,
                                             name=f"stage{s}")
+            ev = next((r.evaluation for r in reports if r.label == _stage_label(cfg, s)), None)
+            m = None if ev is None else ev["per_clip"].get(clip)
+            lasted = ""
+            if m is not None:  # the rendered episode is the evaluated one: same start, deterministic actions
+                how = ("reached the clip's end" if m["success_rate"] == 1 else
+                       "was cut by run.eval_max_steps" if m["cut_rate"] == 1 else "ended")
+                lasted = f" (this episode {how} at {m['episode_s']:.2f} s of a possible {m['full_episode_s']:.2f} s)"
             for f in files:
                 if f.suffix == ".png":
-                    media[f"{_stage_label(cfg, s)}, clip {clip}, deterministic actions, first "
-                          f"{cfg.run.render_steps} steps or until the episode ends"] = f
+                    media[f"{_stage_label(cfg, s)}, clip {clip}, deterministic actions from its first frame, the "
+                          f"first {cfg.run.render_steps} steps at most{lasted}"] = f
             if note:
                 notes.append(note)
                 break
