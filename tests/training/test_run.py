@@ -53,7 +53,7 @@ def test_both_stages_write_every_artefact(smoke_run):
         assert (root / "plots" / f"{panel}.png").stat().st_size > 1000, panel
     report = (root / "report.md").read_text()
     for part in ("## What happened", "zero-residual control", "**Training success**", "## Training, per stage",
-                 "learning rate used", "KL per mini-batch", "rho (DAgger target mix)", "| CMU_016_22 | train |",
+                 "learning rate used", "KL to the behaviour policy", "KL after the update", "rho (DAgger target mix)", "| CMU_016_22 | train |",
                  "stage 2 control", "plots/teacher.png", "plots/lr.png"):
         assert part in report, part
     from torchrl_mmppo.envs.render import gl_backend_error
