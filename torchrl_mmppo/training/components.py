@@ -144,6 +144,7 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
         termination_error_threshold=e.termination_error_threshold,
         reward_weights=RewardWeights(**e.reward_weights),
         nthread=e.nthread,
+        backend=e.backend,
         seed=seed,
         device=device,
         **e.kwargs,

@@ -95,6 +95,9 @@ class EnvConfig:
     """``RewardWeights`` fields (``comic``, ``alive``, ``energy``, ``action_rate``); unset ones keep the env's defaults."""
     nthread: int = 2
     """Threads of the env's physics thread pool."""
+    backend: str = "mujoco"
+    """Physics backend: ``"mujoco"`` (``mujoco.batch``, CPU, float64) or ``"warp"`` (MuJoCo Warp, float32,
+    extra ``gpu``), which runs on ``run.device`` so that physics, task, networks and buffers share it."""
     kwargs: dict[str, Any] = field(default_factory=dict)
     """Further keyword arguments passed verbatim to the env (e.g. ``fixed_base_lift``, ``min_steps``)."""
 
@@ -106,6 +109,7 @@ class EnvConfig:
         _check(self.termination_error_threshold > 0, f"{path}.termination_error_threshold",
                self.termination_error_threshold, "must be > 0")
         _check(self.nthread >= 1, f"{path}.nthread", self.nthread, "must be >= 1")
+        _check(self.backend in ("mujoco", "warp"), f"{path}.backend", self.backend, "must be one of ['mujoco', 'warp']")
         _check(self.residual_scale > 0, f"{path}.residual_scale", self.residual_scale, "must be > 0")
         if self.eval_clips is not None:
             _check(len(self.eval_clips) >= 1, f"{path}.eval_clips", self.eval_clips, "must name at least one clip or be None")
@@ -367,7 +371,8 @@ class RunConfig:
     precision: str = "fp32"
     """``"fp32"`` or ``"bf16"`` (autocast on forward passes; losses and AMP gradient penalty in fp32)."""
     device: str = "cpu"
-    """``"cpu"``, ``"cuda"`` or ``"auto"``."""
+    """``"cpu"``, ``"cuda"`` or ``"auto"`` (CUDA where available): networks, collector storage, replay
+    buffer, GAE, losses, AMP, RND and symmetry run there; with ``env.backend=warp`` the env too."""
     num_threads: Optional[int] = 1
     """torch intra-op threads (``None``: torch's default). 1 by default: the env's physics runs its
     own thread pool (``env.nthread``), and on a small machine two pools oversubscribe the cores

@@ -27,6 +27,19 @@ import torch.distributed as dist
 __all__ = ["DistContext"]
 
 
+def _resolve_device(device: str, local_rank: int) -> torch.device:
+    """``run.device`` as a torch device: ``"auto"`` is CUDA where available; CUDA without a GPU is an error."""
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise RuntimeError("run.device='cuda' but CUDA is not available")
+        dev = torch.device("cuda", local_rank)
+        torch.cuda.set_device(dev)
+    return dev
+
+
 @dataclass
 class DistContext:
     """Rank, world size and device of this process, with collective helpers (no-ops when world_size is 1)."""
@@ -44,17 +57,10 @@ class DistContext:
         ``device="auto"`` picks CUDA when available. A single process (no ``WORLD_SIZE`` or 1) gets a
         context without a process group.
         """
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
         world = int(os.environ.get("WORLD_SIZE", "1"))
         rank = int(os.environ.get("RANK", "0"))
         local = int(os.environ.get("LOCAL_RANK", "0"))
-        dev = torch.device(device)
-        if device == "cuda":
-            if not torch.cuda.is_available():
-                raise RuntimeError("run.device='cuda' but CUDA is not available")
-            dev = torch.device("cuda", local)
-            torch.cuda.set_device(dev)
+        dev = _resolve_device(device, local)
         if world == 1:
             return cls(0, 1, 0, dev, False)
         here = False
@@ -62,6 +68,16 @@ class DistContext:
             dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo", rank=rank, world_size=world)
             here = True
         return cls(dist.get_rank(), dist.get_world_size(), local, dev, here)
+
+    @classmethod
+    def single(cls, device: str = "cpu") -> "DistContext":
+        """One process and no process group on ``device`` (``"cpu"``, ``"cuda"``, ``"auto"``): a trainer built without a context.
+
+        Example:
+            >>> DistContext.single("cpu").device, DistContext.single("auto").world_size
+            (device(type='cpu'), 1)
+        """
+        return cls(device=_resolve_device(device, 0))
 
     @property
     def is_rank0(self) -> bool:

@@ -115,6 +115,7 @@ def load_policy(ckpt: str | Path, *, num_envs: int, seed: int = 12345, clips: Se
         scfg.env.clips, scfg.env.eval_clips = list(clips), None
     if residual_actions is not None:
         scfg.env.residual_actions = bool(residual_actions)
+    scfg.env.backend = "mujoco"  # evaluation on the CPU with MuJoCo C, whatever engine trained the policy
     env = make_env(scfg, seed=seed, num_envs=num_envs, normalizer_state=state["normalizer"], freeze_normalizer=True)
     actor, _ = make_networks(env, cfg.network)
     actor.load_state_dict(state["actor"])

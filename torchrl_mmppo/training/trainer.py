@@ -144,7 +144,7 @@ class StageTrainer:
         self.stage = stage
         self.scfg = cfg.stage(stage)
         self.directory = Path(directory)
-        self.ctx = ctx if ctx is not None else DistContext()
+        self.ctx = ctx if ctx is not None else DistContext.single(cfg.run.device)
         self.device = self.ctx.device
         run = cfg.run
         if run.num_threads is not None:
@@ -171,7 +171,9 @@ class StageTrainer:
             )
 
         p = self.scfg.ppo
-        self.env = make_env(self.scfg, seed=self.seed, device="cpu",
+        # mujoco.batch lives on the CPU; the warp backend steps on the run's device, so no frame leaves it
+        env_device = self.device if self.scfg.env.backend == "warp" else torch.device("cpu")
+        self.env = make_env(self.scfg, seed=self.seed, device=env_device,
                             normalizer_state=None if init_state is None else init_state["normalizer"])
         self.vecnorm = get_vecnorm(self.env)
         self.base_env = self.env.base_env
@@ -210,7 +212,7 @@ class StageTrainer:
             total_frames=-1,
             policy_device=self.device,
             storing_device=self.device,
-            env_device="cpu",
+            env_device=env_device,
             auto_register_policy_transforms=False,
         )
         self._batches = iter(self.collector)
