@@ -264,6 +264,26 @@ def bench_dm_control(clip_ids, seconds, noise=0.1):
             "num_clips": len(clip_ids)}
 
 
+def _main_backend(parser, args) -> dict:
+    """``--backend`` / ``--device``: the task and the bare physics on that backend (``benchmarks/env_backend.py``)."""
+    import torch
+
+    from benchmarks.env_backend import bench_backend, format_backend_result
+
+    if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: torch {torch.__version__} sees no CUDA GPU")
+    rounds = 1 if args.quick else args.rounds
+    result = bench_backend(args.backend, args.device, args.num_envs, steps=args.steps, rounds=rounds,
+                           nthread=args.threads)
+    header = ["num_envs", "env steps/s", "physics steps/s", "task share", "episodes ended"]
+    print(format_table(header, format_backend_result(result)))
+    result["machine"] = machine_info()
+    print(f"\n{result['backend']} on {result['device']}: {result['machine'].get('gpu') or result['machine']['cpu']}")
+    if args.json:
+        write_json(args.json, result)
+    return result
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", default=None, help="write the results to this JSON file")
@@ -273,7 +293,13 @@ def main(argv=None):
     parser.add_argument("--env-steps", type=int, default=4096, help="env steps (all envs) per round")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--dm-seconds", type=float, default=10.0)
+    parser.add_argument("--backend", default="mujoco", help="physics backend; other than mujoco (or a GPU device): "
+                        "env vs bare physics on it (benchmarks/env_backend.py)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (the warp backend)")
+    parser.add_argument("--steps", type=int, default=50, help="control steps per round with --backend/--device")
     args = parser.parse_args(argv)
+    if args.backend != "mujoco" or args.device != "cpu":
+        return _main_backend(parser, args)
     if args.quick:
         args.env_steps, args.rounds, args.dm_seconds = 1024, 1, 3.0
     set_threads(1)

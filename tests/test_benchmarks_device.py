@@ -53,3 +53,21 @@ def test_gpu_check_script_parses():
     assert proc.returncode == 0, proc.stderr
     proc = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_check.sh")], capture_output=True, text=True)
     assert proc.returncode != 0 and "usage" in proc.stderr
+
+
+def test_bench_env_warp_backend_on_cpu(tmp_path):
+    pytest.importorskip("mujoco_warp", reason="MuJoCo Warp missing: pip install 'torchrl-mmppo[gpu]'")
+    out = tmp_path / "env.json"
+    _run("bench_env.py", "--backend", "warp", "--device", "cpu", "--num-envs", "2", "--steps", "2", "--rounds", "1",
+         "--json", str(out))
+    result = json.loads(out.read_text())
+    assert result["backend"] == "warp" and result["device"] == "cpu"
+    size = result["sizes"]["2"]
+    assert size["env_steps_per_s"] > 0 and size["physics_steps_per_s"] > 0 and 0 <= size["task_fraction"] < 1
+    assert size["overflow_report"] is None and "warp" in result["machine"]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error where no GPU is visible")
+def test_bench_env_cuda_without_gpu_is_a_clear_error():
+    proc = _run("bench_env.py", "--backend", "warp", "--device", "cuda", "--num-envs", "2", check=False)
+    assert proc.returncode == 2 and "no CUDA GPU" in proc.stderr

@@ -44,13 +44,13 @@ except ImportError as err:  # pragma: no cover - exercised where the extra is mi
         f"(mujoco-warp and warp-lang); import failed with: {err}"
     ) from err
 
+from torchrl_mmppo.envs.physics.base import STATE_FIELDS, PhysicsBackend
 from torchrl_mmppo.envs.walker import WalkerModel
 
 __all__ = ["WarpPhysics", "BUFFER_OVERFLOWS", "warp_device"]
 
 logger = logging.getLogger(__name__)
 
-_STATE_FIELDS = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart")
 # Overflows of fixed-size buffers: the physics of that world is wrong. Solver iteration limits are not.
 BUFFER_OVERFLOWS = int(mjw.OverflowType.ALL) & ~int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
 _OVERFLOW_FIX = {
@@ -188,7 +188,7 @@ def _reset_worlds(
     failed[i] = False
 
 
-class WarpPhysics:
+class WarpPhysics(PhysicsBackend):
     """``num_envs`` CMU humanoids on MuJoCo Warp (float32), their state as torch views on ``device``.
 
     The backend ``"warp"`` of the physics contract (see the module docstring): ``reset_envs`` writes
@@ -245,9 +245,8 @@ class WarpPhysics:
             raise ValueError(f"n_substeps must be >= 1, got {n_substeps}")
         if int(nconmax) < 1 or int(njmax) < 1:
             raise ValueError(f"nconmax and njmax must be >= 1, got nconmax={nconmax}, njmax={njmax}")
-        self.device, self._wp_device = warp_device(device)
-        self.walker = walker
-        self.num_envs, self.n_substeps = int(num_envs), int(n_substeps)
+        torch_device, self._wp_device = warp_device(device)
+        super().__init__(walker, num_envs, device=torch_device, n_substeps=n_substeps, nthread=nthread)
         self.nconmax, self.njmax = int(nconmax), int(njmax)
         mjm = walker.model
         self._root_qadr, self._root_dadr = int(walker.root_qposadr[0]), int(walker.root_dofadr[0])
@@ -337,14 +336,14 @@ class WarpPhysics:
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Copies of every env's ``qpos``, ``qvel``, ``act``, ``ctrl`` and ``qacc_warmstart``: the next steps replay exactly."""
-        return {field: getattr(self, field).clone() for field in _STATE_FIELDS}
+        return {field: getattr(self, field).clone() for field in STATE_FIELDS}
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Restore a :meth:`state_dict` (every env) and recompute the kinematics and velocities at it."""
-        missing = [f for f in _STATE_FIELDS if f not in state]
+        missing = [f for f in STATE_FIELDS if f not in state]
         if missing:
-            raise KeyError(f"physics state lacks {missing}; a state_dict() holds {list(_STATE_FIELDS)}")
-        for field in _STATE_FIELDS:
+            raise KeyError(f"physics state lacks {missing}; a state_dict() holds {list(STATE_FIELDS)}")
+        for field in STATE_FIELDS:
             target = getattr(self, field)
             if tuple(state[field].shape) != tuple(target.shape):
                 raise ValueError(f"physics state {field!r} has shape {tuple(state[field].shape)}, "
