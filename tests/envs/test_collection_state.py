@@ -158,3 +158,16 @@ def test_partial_reset_computes_only_reset_envs_and_equals_a_full_recompute(libr
         assert out["next", "done"].any() and not out["next", "done"].all()  # partial resets happened
         runs.append(out)
     assert (runs[0] == runs[1]).all()
+
+
+def test_curriculum_setters_reach_the_env_through_a_transformed_env(library):
+    from torchrl.envs import StepCounter, TransformedEnv
+
+    env = TransformedEnv(_env(library), StepCounter())
+    weights = torch.zeros_like(env.start_weights)
+    weights[int(env.start_offsets[3]) + 2] = 1.0
+    env.set_start_weights(weights)
+    env.set_termination_error_threshold(0.2)
+    assert torch.equal(env.base_env.start_weights, weights) and env.base_env.termination_error_threshold == 0.2
+    td = env.reset()
+    assert (td["clip_index"] == 3).all() and (td["frame_index"] == 2).all()

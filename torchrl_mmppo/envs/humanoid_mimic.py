@@ -78,7 +78,9 @@ class HumanoidMimicEnv(GymLikeEnv):
 
     Also: ``env.mirror`` (the CMU left/right :class:`~torchrl_mmppo.envs.mirror.MirrorOperator` for
     this term layout), ``env.motion_library``, ``env.control_dt`` (0.03 s), ``env.reference_action()``,
-    ``env.start_weights`` and ``env.termination_error_threshold`` (failure curricula),
+    ``env.start_weights`` and ``env.termination_error_threshold`` (failure curricula; through a
+    :class:`~torchrl.envs.TransformedEnv` set them with ``set_start_weights`` /
+    ``set_termination_error_threshold``, since assigning on the wrapper does not reach the env),
     ``env.state_dict()`` / ``env.load_state_dict()`` (exact collection state), and
     ``env.start_recording(i)`` / ``env.stop_recording()`` (agent and reference qpos, for rendering).
 
@@ -256,6 +258,18 @@ class HumanoidMimicEnv(GymLikeEnv):
     @start_weights.setter
     def start_weights(self, weights) -> None:
         self._env.start_weights = weights
+
+    def set_start_weights(self, weights) -> None:
+        """Set :attr:`start_weights`; use this through a :class:`~torchrl.envs.TransformedEnv`.
+
+        A wrapper forwards method calls and attribute reads to this env, but assigning an attribute
+        on the wrapper (``transformed.start_weights = w``) only sets it on the wrapper.
+        """
+        self._env.start_weights = weights
+
+    def set_termination_error_threshold(self, value: float) -> None:
+        """Set :attr:`termination_error_threshold`; use this through a :class:`~torchrl.envs.TransformedEnv`."""
+        self._env.termination_error_threshold = value
 
     @property
     def termination_error_threshold(self) -> float:
