@@ -130,3 +130,63 @@ def test_state_dict_replays_the_next_steps_bit_identically(walker):
         physics.load_state_dict({**saved, "qpos": saved["qpos"][:2]})
     with pytest.raises(KeyError, match="qacc_warmstart"):
         physics.load_state_dict({k: v for k, v in saved.items() if k != "qacc_warmstart"})
+
+
+class _Float32Physics(MujocoPhysics):
+    """The "mujoco" backend seen in float32 (as a GPU backend's state is): copies of its state after every call."""
+
+    name = "float32-test"
+    dtype = torch.float32
+    _FIELDS = STATE_FIELDS + ("xpos", "xquat", "xmat", "subtree_com", "actuator_force")
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._views = {f: getattr(self, f) for f in self._FIELDS}
+        self._publish()
+
+    def _publish(self):
+        for f, view in self._views.items():
+            setattr(self, f, view.float())
+
+    def _run(self, method, *args):
+        for f, view in self._views.items():
+            setattr(self, f, view)
+        try:
+            return method(*[a.double() if isinstance(a, torch.Tensor) and a.is_floating_point() else a for a in args])
+        finally:
+            self._publish()
+
+    def reset_envs(self, ids, qpos, qvel, act, ctrl):
+        return self._run(super().reset_envs, ids, qpos, qvel, act, ctrl)
+
+    def step(self, ctrl, root_targets=None):
+        targets = None if root_targets is None else tuple(t.double() for t in root_targets)
+        return self._run(lambda c: super(_Float32Physics, self).step(c, targets), ctrl)
+
+
+@pytest.mark.parametrize("fixed_base", [False, True])
+def test_the_task_runs_in_the_backends_dtype(library, monkeypatch, fixed_base):
+    """A float32 backend (as "warp" is) gives a float32 task whose outputs match the float64 task's."""
+    import torchrl_mmppo.envs.physics as physics_module
+    from torchrl_mmppo.envs.mimic_task import MimicTask
+
+    monkeypatch.setattr(physics_module, "backend_class",
+                        lambda name: _Float32Physics if name == "float32-test" else backend_class(name))
+    tasks = [MimicTask(num_envs=3, motion_library=library, seed=0, nthread=1, fixed_base=fixed_base, backend=b)
+             for b in ("mujoco", "float32-test")]
+    assert tasks[1].dtype == torch.float32 and tasks[1].reference.table.dtype == torch.float32
+    starts = dict(clip_index=[2, 8, 20], frame_index=[0, 5, 9], ref_mask=True)
+    outs = [t.reset(**starts) for t in tasks]
+    for _ in range(3):
+        action = tasks[0].reference_action()
+        assert tasks[1].reference_action().dtype == torch.float32
+        steps = [t.step(action.to(t.dtype)) for t in tasks]
+        outs = [s[0] for s in steps]
+        torch.testing.assert_close(steps[1][1], steps[0][1].float(), atol=1e-4, rtol=0)  # reward
+    for key, value in outs[0].items():
+        other = outs[1][key]
+        assert other.dtype == value.dtype, key
+        if value.is_floating_point():
+            torch.testing.assert_close(other, value, atol=2e-3, rtol=0, msg=lambda m, k=key: f"{k}: {m}")
+        else:
+            assert torch.equal(other, value), key
