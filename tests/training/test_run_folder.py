@@ -65,16 +65,27 @@ def test_config_write_is_atomic(tmp_path, monkeypatch):
 
 
 def test_every_run_file_goes_through_the_atomic_writer(tmp_path, monkeypatch):
-    """config.yaml, run.json, eval.json, metrics.csv and report.md: no in-place write in a whole run."""
+    """config.yaml, run.json, eval.json, metrics.csv, report.md and the plots: no in-place write in a whole run."""
     def in_place(self, *args, **kwargs):
         raise AssertionError(f"in-place write of {self}")
 
     monkeypatch.setattr(Path, "write_text", in_place)
     monkeypatch.setattr(Path, "write_bytes", in_place)
+    from matplotlib.figure import Figure
+
+    savefig, targets = Figure.savefig, []
+
+    def recording_savefig(self, fname, *args, **kwargs):
+        targets.append(fname)
+        return savefig(self, fname, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", recording_savefig)
     report = _train(preset="smoke", stage=1, out=tmp_path / "r",
                     overrides=FAST + ["run.eval_episodes=1", "run.eval_max_steps=3", "iterations=1"])
     assert report.is_file()
     assert (tmp_path / "r" / "stage1" / "eval.json").is_file()
+    assert (tmp_path / "r" / "plots" / "reward.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert targets and not any(isinstance(t, (str, os.PathLike)) for t in targets)  # plots: into temp files
     leftovers = [p.name for p in (tmp_path / "r").rglob("*.tmp")]
     assert leftovers == []
 

@@ -6,7 +6,7 @@ at any moment leaves either the old file or the new one under the target's name,
 half-written one; the temporary file (``.<name>.<random>.tmp``) of an interrupted write is removed
 when the writing process raises and ignored by readers otherwise. :func:`atomic_write` does the same
 for ``str`` or ``bytes`` content. Checkpoints, ``config.yaml``, ``run.json``, ``eval.json``,
-``metrics.csv`` and ``report.md`` are all written through these two functions.
+``metrics.csv``, ``report.md`` and the plots are all written through these two functions.
 
 Example:
     >>> import tempfile

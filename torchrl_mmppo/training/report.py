@@ -34,7 +34,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from torchrl_mmppo.training.atomic import atomic_write
+from torchrl_mmppo.training.atomic import atomic_write, atomic_write_with
 
 __all__ = ["MetricsLogger", "read_metrics", "make_plots", "write_report", "PLOT_PANELS", "stage_facts",
            "describe_evaluation", "StageReport"]
@@ -231,7 +231,7 @@ def make_plots(stage_dirs: Mapping[str, str | Path], out_dir: str | Path, *,
             ax.legend(fontsize=7)
         fig.tight_layout()
         path = out_dir / f"{panel}.png"
-        fig.savefig(path, dpi=90)
+        atomic_write_with(path, lambda f: fig.savefig(f, dpi=90, format="png"))
         written[panel] = path
         plt.close(fig)
     return written
