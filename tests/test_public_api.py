@@ -4,12 +4,14 @@ import importlib
 import pytest
 
 PUBLIC = {
-    "torchrl_mmppo.objectives": ["MMPPOLoss", "SmoothL2Loss", "L2Loss", "DAggerLoRALoss", "AMPLoss", "style_reward"],
+    "torchrl_mmppo.objectives": [
+        "MMPPOLoss", "SmoothL2Loss", "L2Loss", "DAggerLoRALoss", "AMPLoss", "style_reward", "ReuseValueGAE",
+    ],
     "torchrl_mmppo.modules": [
         "MMTransformer", "make_actor", "make_critic", "LoRALinear", "inject_lora", "lora_parameters",
         "merge_lora", "make_dagger_network", "Discriminator",
     ],
-    "torchrl_mmppo.transforms": ["RNDTransform", "SymmetryAugment", "StyleRewardTransform"],
+    "torchrl_mmppo.transforms": ["RNDTransform", "SymmetryAugment", "StyleRewardTransform", "PackTensors"],
     "torchrl_mmppo.envs": ["HumanoidMimicEnv", "MotionLibrary", "MirrorOperator", "TermMirror", "cmu_humanoid_mirror"],
     "torchrl_mmppo.training": ["TrainConfig", "StageTrainer", "CheckpointManager", "train_run"],
 }

@@ -1,4 +1,4 @@
-"""Losses: MMPPOLoss (PPO + imitation), DAggerLoRALoss, AMPLoss, and the seed's SmoothL2Loss / L2Loss."""
+"""Losses: MMPPOLoss (PPO + imitation), DAggerLoRALoss, AMPLoss, the seed's SmoothL2Loss / L2Loss, ReuseValueGAE."""
 from torchrl_mmppo._lazy import lazy_exports
 
 _EXPORTS = {
@@ -9,5 +9,6 @@ _EXPORTS = {
     "AMPLoss": ".amp",
     "style_reward": ".amp",
     "gaussian_loc_scale": ".utils",
+    "ReuseValueGAE": ".value",
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -1,9 +1,10 @@
-"""Transforms: RNDTransform, SymmetryAugment, StyleRewardTransform (AMP)."""
+"""Transforms: RNDTransform, SymmetryAugment, StyleRewardTransform (AMP), PackTensors (replay buffers)."""
 from torchrl_mmppo._lazy import lazy_exports
 
 _EXPORTS = {
     "RNDTransform": ".rnd",
     "SymmetryAugment": ".symmetry",
+    "PackTensors": ".pack",
     "StyleRewardTransform": ".amp_reward",
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

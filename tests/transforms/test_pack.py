@@ -1,0 +1,107 @@
+"""PackTensors: one matrix in the replay buffer, the exact same mini-batches out."""
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
+
+from torchrl_mmppo.transforms import PackTensors
+
+N = 32
+
+
+def make_batch(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({
+        ("observation", "q"): torch.randn(N, 5, generator=g),
+        ("observation", "history"): torch.randn(N, 3, 4, generator=g),
+        ("ref_observation", "joints"): torch.randn(N, 7, generator=g),
+        "ref_mask": torch.rand(N, generator=g) > 0.5,
+        "action_log_prob": torch.randn(N, generator=g),
+        "done": torch.rand(N, 1, generator=g) > 0.9,
+        "step": torch.arange(N),
+        "value64": torch.randn(N, 2, generator=g, dtype=torch.float64),
+    }, [N])
+
+
+def buffer(pack: bool, batch_size=8):
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(N), sampler=SamplerWithoutReplacement(),
+                                  batch_size=batch_size, transform=PackTensors() if pack else None)
+
+
+def test_storage_holds_one_matrix_and_samples_are_the_stored_rows():
+    data = make_batch()
+    rb = buffer(pack=True)
+    rb.extend(data)
+    stored = rb.storage[:]
+    # float32 and bool leaves in one [N, 5 + 12 + 7 + 1 + 1 + 1] matrix; int64 and float64 kept apart
+    assert stored["packed"].shape == (N, 27) and stored["packed"].dtype == torch.float32
+    assert set(stored.keys()) == {"packed", "step", "value64", "index"}
+    seen = []
+    for mb in rb:
+        rows = mb["step"]
+        seen.append(rows)
+        for key in data.keys(True, True):
+            assert mb[key].dtype == data[key].dtype, key
+            assert torch.equal(mb[key], data[key][rows]), key
+        assert "packed" not in mb.keys()
+    assert torch.equal(torch.cat(seen).sort().values, torch.arange(N))  # without replacement, every row once
+
+
+def test_a_batch_with_another_layout_is_refused():
+    rb = buffer(pack=True)
+    rb.extend(make_batch())
+    rb.empty()
+    with pytest.raises(ValueError, match="layout differs"):
+        rb.extend(make_batch().exclude("ref_mask"))
+
+
+def test_packed_key_clash_is_a_clear_error():
+    with pytest.raises(KeyError, match="already has the key 'packed'"):
+        buffer(pack=True).extend(make_batch().set("packed", torch.zeros(N)))
+
+
+def test_not_an_env_transform():
+    with pytest.raises(RuntimeError, match="replay-buffer transform"):
+        PackTensors()._call(make_batch())
+
+
+def test_mmppo_loss_and_gradients_are_bit_identical_with_packed_mini_batches(tmp_path):
+    from torchrl.data import Bounded, Categorical, Composite, Unbounded
+
+    from torchrl_mmppo.modules import make_actor, make_critic
+    from torchrl_mmppo.objectives import MMPPOLoss
+
+    spec = Composite(
+        observation=Composite(q=Unbounded(shape=(N, 5)), history=Unbounded(shape=(N, 3, 4)), shape=(N,)),
+        ref_observation=Composite(joints=Unbounded(shape=(N, 7)), shape=(N,)),
+        privileged=Composite(p=Unbounded(shape=(N, 6)), shape=(N,)),
+        ref_mask=Categorical(2, shape=(N,), dtype=torch.bool), shape=(N,))
+    torch.manual_seed(0)
+    actor = make_actor(spec, Bounded(-1, 1, shape=(N, 3)), hidden_sizes=(16,))
+    critic = make_critic(spec, hidden_sizes=(16,))
+    data = spec.rand()
+    with torch.no_grad():
+        actor(data)
+        critic(data)
+    g = torch.Generator().manual_seed(1)
+    data["advantage"] = torch.randn(N, 1, generator=g)
+    data["value_target"] = torch.randn(N, 1, generator=g)
+    data["dagger", "action"] = torch.randn(N, 3, generator=g)
+    loss = MMPPOLoss(actor, critic, teacher_loss_coef=0.5, return_student_loc=True)
+
+    def losses_and_grads(pack):
+        rb = buffer(pack)
+        rb.extend(data)
+        torch.manual_seed(3)
+        out = []
+        for mb in rb:
+            terms = loss(mb)
+            total = sum(v for k, v in terms.items() if k.startswith("loss_"))
+            grads = torch.autograd.grad(total, [p for p in loss.parameters() if p.requires_grad])
+            out.append((terms.detach(), grads))
+        return out
+
+    for (a, ga), (b, gb) in zip(losses_and_grads(False), losses_and_grads(True), strict=True):
+        for key in a.keys():
+            assert torch.equal(a[key], b[key]), key
+        assert all(torch.equal(x, y) for x, y in zip(ga, gb))
