@@ -191,28 +191,39 @@ def make_rollout(cfg: BenchConfig, layout: dict[str, dict[str, int]]):
 
     Observations are standard normal; rewards uniform; ``done`` with probability
     ``done_probability`` (a quarter of them truncations); ``ref_mask`` False for
-    ``no_ref_fraction`` of the samples. :func:`flatten_rollout` turns it into the flat layout of
-    the plain TorchRL and rsl_rl networks.
+    ``no_ref_fraction`` of the samples. As in a collector's rollout, the next observation of a
+    step is the observation of the following step, except after a done (the final observation of
+    the episode, then a reset) and at the last step. :func:`flatten_rollout` turns it into the
+    flat layout of the plain TorchRL and rsl_rl networks.
     """
     from tensordict import TensorDict
 
     g = torch.Generator().manual_seed(cfg.seed)
-    shape = (cfg.num_envs, cfg.num_steps)
 
-    def groups(td: TensorDict):
+    def groups(steps: int) -> TensorDict:
+        shape = (cfg.num_envs, steps)
+        td = TensorDict(batch_size=shape)
         for group, terms in layout.items():
             for term, dim in terms.items():
                 td[group, term] = torch.randn(*shape, dim, generator=g)
         td["ref_mask"] = torch.rand(shape, generator=g) >= cfg.no_ref_fraction
         if "ref_observation" in layout:
             td["ref_observation"].apply_(lambda x: x * td["ref_mask"].unsqueeze(-1))
+        return td
 
-    td = TensorDict(batch_size=shape)
-    groups(td)
-    nxt = TensorDict(batch_size=shape)
-    groups(nxt)
+    T = cfg.num_steps
+    shape = (cfg.num_envs, T)
+    states = groups(T + 1)
+    final = groups(T)
     done = torch.rand(*shape, 1, generator=g) < cfg.done_probability
     truncated = done & (torch.rand(*shape, 1, generator=g) < 0.25)
+
+    def after_done(x, y):
+        d = done.reshape(*shape, *([1] * (x.ndim - 2)))
+        return torch.where(d, y, x)
+
+    td = states[:, :T].clone()
+    nxt = states[:, 1:].apply(after_done, final)
     nxt["reward"] = torch.rand(*shape, 1, generator=g)
     nxt["done"] = done
     nxt["terminated"] = done & ~truncated
@@ -285,30 +296,28 @@ def _plain_torchrl_networks(cfg: BenchConfig, layout):
     return actor, critic
 
 
-def _collect(actor, rollout, extra: Callable | None = None):
-    """Emulate collection: the behaviour policy's action, log-prob (and extra outputs)."""
+def _collect(actor, rollout, *extras: Callable | None):
+    """Emulate collection: the behaviour policy's action, log-prob (and the extra modules' outputs:
+    the critic's values and the DAgger network's outputs for MMPPO, as the trainer's collector)."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         actor(rollout)
-        if extra is not None:
-            extra(rollout)
+        for extra in extras:
+            if extra is not None:
+                extra(rollout)
     return rollout
 
 
-def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable):
+def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: bool = False):
     """GAE once, then ``epochs x mini_batches`` calls of ``step(mini_batch)``.
 
     The mini-batch buffer receives the rollout without its "next" entries (GAE consumed them), so
-    every TorchRL variant gathers only what its losses read.
+    every TorchRL variant gathers only what its losses read. ``pack``: the buffer lays the batch
+    out as one matrix (:class:`~torchrl_mmppo.transforms.PackTensors`, as the trainer does), so a
+    mini-batch is one gather.
     """
-    from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
-
-    buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(cfg.frames, device=cfg.device),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=cfg.frames // cfg.mini_batches,
-    )
+    buffer = _buffer(cfg, pack)
 
     def update():
         with torch.no_grad():
@@ -322,9 +331,30 @@ def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable):
     return update
 
 
-def _gae(cfg, critic):
+def _buffer(cfg: BenchConfig, pack: bool):
+    from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
+
+    from torchrl_mmppo.transforms import PackTensors
+
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(cfg.frames, device=cfg.device),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=cfg.frames // cfg.mini_batches,
+        transform=PackTensors() if pack else None,
+    )
+
+
+def _gae(cfg, critic, *, reuse_values: bool = False):
+    """TorchRL's GAE, or (``reuse_values``) the trainer's :class:`ReuseValueGAE`: it reads the
+    values stored at collection (``skip_existing=True``) and runs the critic only on the next
+    observations that are not the following step's (after a done, and at the last step)."""
     from torchrl.objectives.value import GAE
 
+    from torchrl_mmppo.objectives import ReuseValueGAE
+
+    if reuse_values:
+        return ReuseValueGAE(gamma=cfg.gamma, lmbda=cfg.lam, value_network=critic, average_gae=True,
+                             skip_existing=True)
     return GAE(gamma=cfg.gamma, lmbda=cfg.lam, value_network=critic, average_gae=True, deactivate_vmap=True)
 
 
@@ -423,7 +453,7 @@ def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
     optimizer = torch.optim.Adam(params, lr=cfg.lr)
     parts = {
         "actor": actor, "critic": critic, "dagger": dagger, "loss": loss_module,
-        "rollout": _collect(actor, rollout.clone(), extra=dagger), "gae": _gae(cfg, critic),
+        "rollout": _collect(actor, rollout.clone(), critic, dagger), "gae": _gae(cfg, critic, reuse_values=True),
         "ppo_step": _ppo_step(loss_module, optimizer, params, cfg),
     }
     if imitation:
@@ -450,7 +480,7 @@ def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
 def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False):
     parts = _mmppo_parts(cfg, rollout, backbone=backbone, imitation=imitation, bf16=bf16)
     step = parts["full_step"] if imitation else parts["ppo_step"]
-    return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], step)
+    return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], step, pack=True)
 
 
 def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
@@ -465,14 +495,11 @@ def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
     """
     import time
 
-    from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
-
     parts = _mmppo_parts(cfg, rollout, backbone="mlp", imitation=True)
     dagger = parts["dagger"]
     with torch.no_grad():
         data = parts["gae"](parts["rollout"]).exclude("next").reshape(-1)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.frames, device=cfg.device), sampler=SamplerWithoutReplacement(),
-                                    batch_size=cfg.frames // cfg.mini_batches)
+    buffer = _buffer(cfg, pack=True)
     buffer.extend(data)
     mini_batch = buffer.sample()
 

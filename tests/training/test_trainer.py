@@ -241,3 +241,32 @@ def test_logged_lr_is_what_the_update_steps_used(tmp_path, decide):
         assert kls[0] == 0.0  # the first mini-batch's policy is the behaviour policy
     else:
         assert len(set(seen)) == 1
+
+
+def test_gae_on_collection_values_equals_torchrl_gae_and_mini_batches_are_the_rows(tmp_path):
+    from torchrl.objectives.value import GAE
+
+    cfg = tiny_config("env.num_envs=4", "ppo.steps_per_env=16")
+    trainer = StageTrainer(cfg, 1, tmp_path / "stage1")
+    try:
+        batch = trainer._collect()
+        assert "state_value" in batch.keys()  # written by the critic in the collector's policy
+        fresh = batch.exclude("state_value", ("next", "state_value"))
+        with torch.no_grad():
+            recomputed = trainer.critic(fresh.select(*trainer.critic.in_keys).clone())["state_value"]
+            torch.testing.assert_close(batch["state_value"], recomputed, rtol=0, atol=1e-6)
+            p = trainer.scfg.ppo
+            ours = trainer.gae(batch.clone())
+            theirs = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=trainer.critic)(fresh.clone())
+        for key in ("advantage", "value_target", ("next", "state_value")):
+            torch.testing.assert_close(ours[key], theirs[key], rtol=0, atol=1e-5)
+        # the packed replay buffer hands out exactly the batch's rows
+        flat = ours.reshape(-1).exclude("next")
+        trainer.replay_buffer.empty()
+        trainer.replay_buffer.extend(flat)
+        mb = trainer.replay_buffer.sample()
+        rows = mb["index"]
+        for key in flat.keys(True, True):
+            assert torch.equal(mb[key], flat[key][rows]), key
+    finally:
+        trainer.close()

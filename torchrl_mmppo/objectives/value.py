@@ -68,9 +68,6 @@ class ReuseValueGAE(GAE):
         if fallback:
             return super()._call_value_nets(data, params, next_params, single_call, value_key, detach_next,
                                             vmap_randomness, value_net=value_net)
-        caller = data
-        data = self._sanitize_next_obs_nan(data, in_keys)
-        nxt = data.get("next")
         time_dim = self._get_time_dim(None, data)
         batch_dims = data.batch_dims
         T = data.shape[time_dim]
@@ -83,7 +80,14 @@ class ReuseValueGAE(GAE):
                 same &= eq.flatten(batch_dims).all(-1) if eq.ndim > batch_dims else eq
             reuse.narrow(time_dim, 0, T - 1).copy_(same)
         fresh = ~reuse.reshape(-1)
+        # GAE's NaN rule (a NaN next entry takes the observation's value) on the evaluated rows only:
+        # a reused row equals the next step's observation, so it holds no NaN
         next_rows = nxt.select(*in_keys).reshape(-1)[fresh]
+        root_rows = data.select(*in_keys).reshape(-1)[fresh]
+        for key in in_keys:
+            value = next_rows.get(key)
+            if value.is_floating_point():
+                next_rows.set(key, torch.where(torch.isnan(value), root_rows.get(key), value))
 
         stored = data.get(value_key, None) if _reads_stored_value(value_key) else None
         if stored is not None:
@@ -98,8 +102,8 @@ class ReuseValueGAE(GAE):
         next_value = shifted.reshape(-1, *value.shape[batch_dims:]).clone()
         next_value[fresh] = fresh_values.to(next_value.dtype)
         next_value = next_value.reshape(value.shape)
-        caller.set(value_key, value)
-        caller.set(("next", value_key), next_value)
+        data.set(value_key, value)
+        data.set(("next", value_key), next_value)
         if detach_next:
             next_value = next_value.detach()
         return value, next_value, None

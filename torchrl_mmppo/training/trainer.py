@@ -1,10 +1,11 @@
 """One training stage of DAgger-MMPPO, wired from TorchRL components.
 
 Data flows one way (ARCHITECTURE.md): ``HumanoidMimicEnv`` (+ ``VecNormV2`` observation
-normalisation) -> TorchRL ``Collector`` (policy: the student actor, plus in stage 2 the DAgger network
-writing ``("dagger", ...)``) -> optional RND intrinsic reward and AMP style reward on the batch ->
-``GAE(vectorized=True)`` -> whole-batch advantage normalisation -> ``TensorDictReplayBuffer(
-LazyTensorStorage, SamplerWithoutReplacement)`` mini-batches -> optional ``SymmetryAugment`` ->
+normalisation) -> TorchRL ``Collector`` (policy: the student actor and the critic, plus in stage 2 the
+DAgger network writing ``("dagger", ...)``) -> optional RND intrinsic reward and AMP style reward on
+the batch -> ``ReuseValueGAE`` (TorchRL's GAE on the values stored at collection) -> whole-batch
+advantage normalisation -> ``TensorDictReplayBuffer(LazyTensorStorage, SamplerWithoutReplacement,
+PackTensors)`` mini-batches (one gather each) -> optional ``SymmetryAugment`` ->
 ``MMPPOLoss`` (+ ``DAggerLoRALoss`` with its own AdamW on the LoRA parameters, ``AMPLoss``, the RND
 predictor) -> optimisers with gradient clipping -> schedules (``TeacherSchedule.apply`` every
 iteration, the learning-rate schedule).
@@ -45,9 +46,9 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
-from torchrl.objectives.value import GAE
 
 from torchrl_mmppo._quiet import quiet_storage_init
+from torchrl_mmppo.objectives.value import ReuseValueGAE
 from torchrl_mmppo.training.checkpoint import CheckpointError, CheckpointManager, rng_state, set_rng_state
 from torchrl_mmppo.training.components import (
     get_vecnorm,
@@ -63,6 +64,7 @@ from torchrl_mmppo.training.distributed import DistContext
 from torchrl_mmppo.training.precision import autocast_forward
 from torchrl_mmppo.training.report import MetricsLogger
 from torchrl_mmppo.training.threads import learner_threads, torch_threads
+from torchrl_mmppo.transforms.pack import PackTensors
 
 __all__ = ["StageTrainer", "RunError", "DivergenceError", "seed_everything", "find_stage_checkpoint"]
 
@@ -203,7 +205,8 @@ class StageTrainer:
         self._build_loss()
 
         self.frames_per_batch = self.scfg.env.num_envs * p.steps_per_env
-        policy = self.actor if self.dagger is None else TensorDictSequential(self.actor, self.dagger)
+        # the critic's values are stored at collection (as rsl_rl does) and read by GAE
+        policy = TensorDictSequential(*[m for m in (self.actor, self.critic, self.dagger) if m is not None])
         self.policy = policy
         self.collector = Collector(
             self.env,
@@ -220,6 +223,7 @@ class StageTrainer:
             storage=LazyTensorStorage(self.frames_per_batch, device=self.device),
             sampler=SamplerWithoutReplacement(drop_last=True),
             batch_size=self.frames_per_batch // p.num_minibatches,
+            transform=PackTensors(),  # the batch laid out once as one matrix: a mini-batch is one gather
         )
 
         self.iteration = 0
@@ -341,7 +345,10 @@ class StageTrainer:
             return_behavior_kl=self.lr_schedule.needs_kl,  # the KL the adaptive lr rule watches
             **mirror_kwargs,
         )
-        self.gae = GAE(gamma=p.gamma, lmbda=p.lmbda, value_network=self.critic, vectorized=True)
+        # GAE reads the values stored at collection and runs the critic only on the next observations
+        # that are not the following step's (after a reset and at the last step)
+        self.gae = ReuseValueGAE(gamma=p.gamma, lmbda=p.lmbda, value_network=self.critic, vectorized=True,
+                                 skip_existing=True)
 
     def _synced_modules(self) -> list[torch.nn.Module]:
         mods = [self.actor, self.critic]
