@@ -61,8 +61,10 @@ def test_ratios_are_consistent(result):
     assert ratios["mmppo_full_vs_clip_ppo"] == pytest.approx(seconds["mmppo_full"] / seconds["clip_ppo"])
     if HAS_RSL_RL:
         assert ratios["mmppo_full_vs_rsl_rl"] == pytest.approx(seconds["mmppo_full"] / seconds["rsl_rl"])
-        assert set(result["targets"]) == {"mmppo_full_vs_rsl_rl", "mmppo_full_vs_clip_ppo"}
-        assert result["targets"]["mmppo_full_vs_rsl_rl"]["max"] == 1.0
+        assert set(result["targets"]) == {"mmppo_full_vs_rsl_rl", "mmppo_full_vs_clip_ppo",
+                                          "mmppo_no_imitation_vs_clip_ppo", "mmppo_full_bf16_vs_rsl_rl_bf16"}
+        assert result["targets"]["mmppo_full_vs_rsl_rl"]["max"] == 1.35
+        assert result["targets"]["mmppo_full_bf16_vs_rsl_rl_bf16"]["max"] == 1.5
 
 
 def test_breakdown_pieces(result):
