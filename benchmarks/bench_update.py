@@ -88,9 +88,10 @@ RATIOS = {
 TARGETS = {"mmppo_full_vs_rsl_rl": 1.35, "mmppo_full_vs_clip_ppo": 1.35, "mmppo_no_imitation_vs_clip_ppo": 1.02,
            "mmppo_full_bf16_vs_rsl_rl_bf16": 1.5}
 #: Ratios whose target is a lower bound (how many times faster than the reference).
-TARGETS_MIN = {"reference_paper_vs_mmppo_full_transformer_paper": 3.0}
+TARGETS_MIN = {"reference_paper_vs_mmppo_full_transformer_paper": 3.0,
+               "reference_paper_vs_mmppo_full_transformer_paper_bf16": 3.0}
 #: Opt-in (``--variants ...``): minutes per update on 2 cores, so not in the default run.
-EXTRA_VARIANTS = ("mmppo_full_transformer_paper",)
+EXTRA_VARIANTS = ("mmppo_full_transformer_paper", "mmppo_full_transformer_paper_bf16")
 #: The published reference implementation's full DAgger-MMPPO update with its published transformer
 #: (d_model 256, 2 layers, 8 heads), measured on this 2-core machine: seconds per 1k frames.
 REFERENCE_PAPER_S_PER_1K = 19.0
@@ -564,10 +565,15 @@ def build_mmppo_full_transformer(cfg, layout, rollout):
     return _build_mmppo(cfg, rollout, backbone="transformer", imitation=True)
 
 
-def build_mmppo_full_transformer_paper(cfg, layout, rollout):
+def build_mmppo_full_transformer_paper(cfg, layout, rollout, bf16: bool = False):
     """(c) with the published transformer (``"paper"`` preset, d_model 256)."""
     return _build_mmppo(dataclasses.replace(cfg, transformer="paper"), rollout, backbone="transformer",
-                        imitation=True)
+                        imitation=True, bf16=bf16)
+
+
+def build_mmppo_full_transformer_paper_bf16(cfg, layout, rollout):
+    """The paper-preset update with bf16 autocast (``run.precision=bf16``)."""
+    return build_mmppo_full_transformer_paper(cfg, layout, rollout, bf16=True)
 
 
 def build_mmppo_full_bf16(cfg, layout, rollout):
@@ -634,6 +640,7 @@ BUILDERS = {
     "mmppo_full": build_mmppo_full,
     "mmppo_full_transformer": build_mmppo_full_transformer,
     "mmppo_full_transformer_paper": build_mmppo_full_transformer_paper,
+    "mmppo_full_transformer_paper_bf16": build_mmppo_full_transformer_paper_bf16,
     "rsl_rl": build_rsl_rl,
     "mmppo_full_bf16": build_mmppo_full_bf16,
     "rsl_rl_bf16": build_rsl_rl_bf16,
@@ -669,9 +676,9 @@ def run(cfg: BenchConfig, variants=VARIANTS, *, with_breakdown: bool = False) ->
     with torch.device(cfg.device):
         profile = breakdown(cfg, layout, rollout) if with_breakdown else None
     ratios = {key: seconds[a] / seconds[b] for key, (a, b) in RATIOS.items() if a in seconds and b in seconds}
-    if "mmppo_full_transformer_paper" in seconds:  # how many times faster than the reference
-        ratios["reference_paper_vs_mmppo_full_transformer_paper"] = (
-            REFERENCE_PAPER_S_PER_1K / seconds["mmppo_full_transformer_paper"])
+    for name in EXTRA_VARIANTS:  # how many times faster than the reference
+        if name in seconds:
+            ratios[f"reference_paper_vs_{name}"] = REFERENCE_PAPER_S_PER_1K / seconds[name]
     d_policy, d_critic = flat_dims(layout)
     config = dataclasses.asdict(cfg)
     config.update(frames=cfg.frames, threads_used=threads, layout_source=layout_source,
