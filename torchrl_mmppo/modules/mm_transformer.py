@@ -141,9 +141,11 @@ def _all_or_none(valid: torch.Tensor) -> bool | None:
     """``True`` if every sample has a reference, ``False`` if none has, ``None`` if mixed or unknown.
 
     The answer only picks a cheaper but equivalent path. Under ``torch.vmap`` (TorchRL's GAE runs the
-    critic vmapped) or ``torch.compile`` the values cannot be read, so the general masked path runs.
+    critic vmapped) or ``torch.compile`` the values cannot be read, so the general masked path runs;
+    so it does under ``torch.jit.trace`` (a deployment export), which would freeze the answer of the
+    example batch into the graph.
     """
-    if torch.compiler.is_compiling():
+    if torch.compiler.is_compiling() or torch.jit.is_tracing():
         return None
     try:
         if bool(valid.all()):
@@ -290,7 +292,7 @@ class MMTransformer(nn.Module):
         """``obs``: term -> ``[*B, d]``/``[*B, H, d]``; ``ref``: term -> ``[*B, d]`` or ``None``;
         ``ref_mask``: bool ``[*B]`` (``None``: every reference is valid). Returns ``[*B, out_features]``."""
         flat_obs, batch_shape = self._flatten(obs, self.obs_shapes, "observation")
-        n = batch_shape.numel()
+        n = next(iter(flat_obs.values())).shape[0]  # a size the tracer records: exports take any batch size
         x = self._tokens(self.obs_tokenizers, flat_obs, self.obs_embedding)
         cls = self.cls_token.expand(n, 1, self.d_model)
         sep = self.sep_tokens.unsqueeze(0).expand(n, 2, self.d_model)
