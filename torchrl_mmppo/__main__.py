@@ -1,4 +1,4 @@
-"""Command line: python -m torchrl_mmppo train | eval | render | clips | bench.
+"""Command line: python -m torchrl_mmppo train | eval | render | clips | export | play | bench.
 
 train with no arguments runs the quick-start: stage 1 (fixed base, PPO) then stage 2
 (DAgger-MMPPO) on the bundled CMU walking clips, and writes a run folder with report.md.
@@ -66,6 +66,23 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--out", type=Path, default=None, metavar="DIR", help="folder (default: RUN/renders)")
 
     sub.add_parser("clips", help="list the clip ids of the bundled library with their lengths")
+
+    ex = sub.add_parser("export", help="export a run's policy for deployment: TorchScript or ONNX + policy.json")
+    ex.add_argument("run", type=Path, help="a run folder, one of its stage folders, or a checkpoint file")
+    ex.add_argument("--stage", type=int, default=None, help="default: the last stage present")
+    ex.add_argument("--format", default="torchscript", help="torchscript (default) or onnx")
+    ex.add_argument("--network", default="student", help="student (default) or dagger (LoRA merged first)")
+    ex.add_argument("--out", type=Path, default=None, metavar="DIR", help="export folder (default RUN/export)")
+
+    pl = sub.add_parser("play", help="run an exported policy in the env: eval.json, film strip and MP4")
+    pl.add_argument("export_dir", type=Path, metavar="EXPORT_DIR")
+    pl.add_argument("--clips", nargs="+", default=None, metavar="CLIP", help="clip ids (default: the run's clips)")
+    pl.add_argument("--episodes", type=int, default=None, help="episodes per clip (default: the run's eval setting)")
+    pl.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the run's)")
+    pl.add_argument("--steps", type=int, default=90, help="control steps to render")
+    pl.add_argument("--no-render", action="store_true", help="metrics only")
+    pl.add_argument("--out", type=Path, default=None, metavar="DIR", help="default EXPORT_DIR/play")
+
     sub.add_parser("bench", help="benchmarks live in benchmarks/ (see `make bench`)")
     return parser
 
@@ -163,10 +180,50 @@ def _show_progress_messages() -> None:
     log.setLevel(logging.INFO)
     log.propagate = False  # a root handler set up by a dependency would print every line twice
 
+def _export(args) -> int:
+    from torchrl_mmppo.deploy.export import export_policy
+
+    out = args.out if args.out is not None else Path(args.run) / "export"
+    path = export_policy(args.run, out, stage=args.stage, format=args.format, network=args.network)
+    parity = json.loads(path.read_text())["parity"]
+    print(f"exported to {path.parent} ({args.format}); largest difference to the eager network on "
+          f"{parity['samples']} env observations: {parity['max_abs_diff']}")
+    return 0
+
+
+def _play(args) -> int:
+    from torchrl_mmppo.deploy.play import play
+
+    results, files, note = play(args.export_dir, clips=args.clips, episodes=args.episodes, max_steps=args.max_steps,
+                                out=args.out, render=not args.no_render, render_steps=args.steps)
+    print(json.dumps(results["summary"], indent=2))
+    for f in files:
+        print(f"wrote {f}")
+    if note:
+        print(note)
+    return 0
+
+
+def _deploy(args) -> int:
+    """``export`` / ``play``; ``play`` imports no training code (nor does its error handling)."""
+    from torchrl_mmppo.deploy.runtime import ExportError
+
+    errors: tuple[type[Exception], ...] = (ExportError,)
+    if args.command == "export":
+        from torchrl_mmppo.training.checkpoint import CheckpointError
+        from torchrl_mmppo.training.config import ConfigError
+
+        errors += (CheckpointError, ConfigError)
+    try:
+        return {"export": _export, "play": _play}[args.command](args)
+    except errors as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.command in ("train", "eval", "render"):
+    if args.command in ("train", "eval", "render", "export", "play"):
         import torchrl_mmppo.envs.render  # noqa: F401  (picks an off-screen GL backend before mujoco loads)
     if args.command == "bench":
         print("Benchmarks are scripts in benchmarks/ (bench_env.py, bench_update.py, bench_train.py); run `make bench`.")
@@ -174,6 +231,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "clips":
         return _clips(args)
     _show_progress_messages()
+    if args.command in ("export", "play"):
+        return _deploy(args)
     from torchrl_mmppo.training.checkpoint import CheckpointError
     from torchrl_mmppo.training.config import ConfigError
     from torchrl_mmppo.training.run import RunError

@@ -20,13 +20,16 @@ Example:
 """
 from __future__ import annotations
 
+import copy
 import json
 import logging
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from torchrl_mmppo.deploy.policy import DeployedPolicy, InputLayout
 from torchrl_mmppo.deploy.runtime import FORMATS, METADATA, ExportedPolicy, ExportError
@@ -102,6 +105,24 @@ def _normalizer_stats(env) -> dict[tuple[str, str], tuple[torch.Tensor, torch.Te
     return stats
 
 
+def _without_adapters(backbone: nn.Module) -> nn.Module:
+    """A copy of ``backbone`` with every (merged) ``LoRALinear`` replaced by its base ``nn.Linear``.
+
+    A merged adapter computes ``base(x)`` already; swapping it for the base layer also drops its
+    ``lora_A``/``lora_B`` from the exported module, which would otherwise carry them unused.
+    """
+    from torchrl_mmppo.modules.lora import LoRALinear
+
+    backbone = copy.deepcopy(backbone)
+    for name, module in list(backbone.named_modules()):
+        if isinstance(module, LoRALinear):
+            if not module.merged:
+                raise ExportError(f"LoRA adapter {name!r} is not merged: call merge_lora(network) before exporting")
+            parent, _, child = name.rpartition(".")
+            setattr(backbone.get_submodule(parent) if parent else backbone, child, module.base)
+    return backbone
+
+
 def deployed_policy(ckpt: str | Path, *, network: str = "student"):
     """``(DeployedPolicy in eval mode, eager TorchRL network, env with the frozen normaliser, checkpoint state)``.
 
@@ -109,7 +130,6 @@ def deployed_policy(ckpt: str | Path, *, network: str = "student"):
     student actor or the DAgger network (LoRA merged) the export computes.
     """
     from torchrl_mmppo.modules import make_dagger_network, merge_lora
-    from torchrl_mmppo.modules.lora import LoRALinear
     from torchrl_mmppo.training.checkpoint import CheckpointManager
     from torchrl_mmppo.training.components import make_env, make_networks
     from torchrl_mmppo.training.config import config_from_dict
@@ -145,9 +165,7 @@ def deployed_policy(ckpt: str | Path, *, network: str = "student"):
     )
     if backbone.has_mask and keys[-1] != "ref_mask":
         raise ExportError(f"the network reads its mask from {keys[-1]!r}; the export expects 'ref_mask'")
-    if any(isinstance(m, LoRALinear) and not m.merged for m in backbone.modules()):
-        raise ExportError("the network still has unmerged LoRA adapters")
-    policy = DeployedPolicy(backbone, layout, _normalizer_stats(env),
+    policy = DeployedPolicy(_without_adapters(backbone), layout, _normalizer_stats(env),
                             residual_scale=scfg.env.residual_scale if scfg.env.residual_actions else None)
     return policy.eval(), eager, env, state
 
@@ -189,7 +207,8 @@ def stack_inputs(samples: list, layout: InputLayout) -> list[torch.Tensor]:
 def _save(policy: DeployedPolicy, example: list[torch.Tensor], path: Path, fmt: str) -> None:
     names = policy.layout.input_names
     if fmt == "torchscript":
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is deprecated upstream; libtorch still loads it
             traced = torch.jit.trace(policy, tuple(example), check_trace=False)
         traced.save(str(path))
         return
@@ -200,7 +219,8 @@ def _save(policy: DeployedPolicy, example: list[torch.Tensor], path: Path, fmt: 
         raise ExportError(f"--format onnx needs the onnx and onnxscript packages ({err.name} is missing): "
                           "pip install 'torchrl-mmppo[onnx]', or use --format torchscript") from err
     batch = torch.export.Dim("B", min=1)
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*axis name: B will not be used")  # every input shares B
         torch.onnx.export(policy, tuple(example), str(path), input_names=names, output_names=["action"],
                           dynamic_shapes=(tuple({0: batch} for _ in names),), opset_version=18, dynamo=True,
                           external_data=False, verbose=False)
@@ -236,11 +256,13 @@ def export_policy(run: str | Path, out: str | Path, *, stage: int | None = None,
         raise ExportError(f"unknown format {format!r}: use --format torchscript or --format onnx")
     if network not in NETWORKS:
         raise ExportError(f"unknown network {network!r}: expected one of {list(NETWORKS)}")
+    from torchrl_mmppo.training.checkpoint import CheckpointManager
+
     ckpt = find_checkpoint(run, stage)
+    found = int(CheckpointManager.load(ckpt)["stage"])
+    if stage is not None and found != stage:
+        raise ExportError(f"{str(ckpt)!r} is a stage-{found} checkpoint, not stage {stage}: pass --stage {found}")
     policy, eager, env, state = deployed_policy(ckpt, network=network)
-    if stage is not None and int(state["stage"]) != stage:
-        raise ExportError(f"{str(ckpt)!r} is a stage-{state['stage']} checkpoint, not stage {stage}: "
-                          f"pass --stage {state['stage']}")
     layout = policy.layout
     samples = env_samples(env, PARITY_SAMPLES)
     example = stack_inputs(samples, layout)

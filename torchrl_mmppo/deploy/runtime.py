@@ -11,6 +11,7 @@ Example:
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -77,7 +78,9 @@ class ExportedPolicy:
         if not path.is_file():
             raise ExportError(f"{str(path)!r} is missing: export the run again into {str(directory)!r}")
         if fmt == "torchscript":
-            module = torch.jit.load(str(path), map_location="cpu").eval()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is deprecated upstream
+                module = torch.jit.load(str(path), map_location="cpu").eval()
 
             def run(*inputs):
                 with torch.no_grad():
