@@ -102,7 +102,7 @@ def _paired_actions(run, export_dir, network):
 
     from torchrl_mmppo.deploy import ExportedPolicy
     from torchrl_mmppo.deploy.export import EVAL_SEED, find_checkpoint
-    from torchrl_mmppo.deploy.play import make_play_env
+    from torchrl_mmppo.deploy.playback import make_play_env
     from torchrl_mmppo.training.components import ReferenceResidualAction
     from torchrl_mmppo.training.evaluate import load_policy
 
@@ -204,7 +204,7 @@ def test_policy_json_describes_the_inputs(runs, exports):
 def test_play_reports_what_eval_reports(runs, exports, tmp_path, backbone):
     """TorchScript: the same metrics, bit for bit; ONNX (other kernels, float32 rounding) to 1e-4."""
     from torchrl_mmppo.deploy.export import find_checkpoint
-    from torchrl_mmppo.deploy.play import play
+    from torchrl_mmppo.deploy.playback import play
     from torchrl_mmppo.training.evaluate import evaluate_checkpoint
 
     ev = evaluate_checkpoint(find_checkpoint(runs[backbone]), episodes=1, max_steps=20)
@@ -235,7 +235,7 @@ def test_play_film_strip_equals_render(runs, exports, tmp_path):
     import imageio.v3 as iio
 
     from torchrl_mmppo.deploy.export import find_checkpoint
-    from torchrl_mmppo.deploy.play import play
+    from torchrl_mmppo.deploy.playback import play
     from torchrl_mmppo.training.evaluate import render_checkpoint
 
     ref_files, _ = render_checkpoint(find_checkpoint(runs["mlp"]), tmp_path / "render", steps=6)

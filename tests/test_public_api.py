@@ -14,6 +14,8 @@ PUBLIC = {
     "torchrl_mmppo.transforms": ["RNDTransform", "SymmetryAugment", "StyleRewardTransform", "PackTensors"],
     "torchrl_mmppo.envs": ["HumanoidMimicEnv", "MotionLibrary", "MirrorOperator", "TermMirror", "cmu_humanoid_mirror"],
     "torchrl_mmppo.training": ["TrainConfig", "StageTrainer", "CheckpointManager", "train_run"],
+    "torchrl_mmppo.deploy": ["export_policy", "write_export", "ExportedPolicy", "DeployedPolicy", "InputLayout",
+                             "ExportError", "play"],
 }
 
 

@@ -192,7 +192,7 @@ def _export(args) -> int:
 
 
 def _play(args) -> int:
-    from torchrl_mmppo.deploy.play import play
+    from torchrl_mmppo.deploy.playback import play
 
     results, files, note = play(args.export_dir, clips=args.clips, episodes=args.episodes, max_steps=args.max_steps,
                                 out=args.out, render=not args.no_render, render_steps=args.steps)

@@ -34,7 +34,7 @@ from torch import nn
 from torchrl_mmppo.deploy.policy import DeployedPolicy, InputLayout
 from torchrl_mmppo.deploy.runtime import FORMATS, METADATA, ExportedPolicy, ExportError
 
-__all__ = ["export_policy", "deployed_policy", "find_checkpoint", "env_samples", "stack_inputs", "eager_actions",
+__all__ = ["export_policy", "write_export", "deployed_policy", "find_checkpoint", "env_samples", "stack_inputs", "eager_actions",
            "NETWORKS", "EVAL_SEED"]
 
 logger = logging.getLogger(__name__)
@@ -204,7 +204,7 @@ def stack_inputs(samples: list, layout: InputLayout) -> list[torch.Tensor]:
     return out
 
 
-def _save(policy: DeployedPolicy, example: list[torch.Tensor], path: Path, fmt: str) -> None:
+def _save_module(policy: DeployedPolicy, example: list[torch.Tensor], path: Path, fmt: str) -> None:
     names = policy.layout.input_names
     if fmt == "torchscript":
         with torch.no_grad(), warnings.catch_warnings():
@@ -226,6 +226,42 @@ def _save(policy: DeployedPolicy, example: list[torch.Tensor], path: Path, fmt: 
                           external_data=False, verbose=False)
 
 
+def write_export(policy: DeployedPolicy, example: list[torch.Tensor], out: str | Path, *, format: str = "torchscript",
+                 metadata: dict[str, Any] | None = None) -> Path:
+    """Trace/export ``policy`` on ``example`` inputs into ``out`` and write ``policy.json``; returns its path.
+
+    ``policy.json`` gets the format, the file, the inputs (:meth:`InputLayout.describe`) and the output,
+    then the entries of ``metadata``. The batch size of ``example`` is not baked in.
+
+    Example:
+        >>> import tempfile, torch
+        >>> from torchrl_mmppo.deploy import DeployedPolicy, ExportedPolicy, InputLayout
+        >>> layout = InputLayout(observation=[(("observation", "q"), (3,))], action_dim=2)
+        >>> policy = DeployedPolicy(torch.nn.Linear(3, 2), layout, None).eval()
+        >>> out = tempfile.mkdtemp()
+        >>> path = write_export(policy, [torch.randn(4, 3)], out)
+        >>> x = torch.randn(7, 3)
+        >>> torch.allclose(ExportedPolicy.load(out)(x), policy(x))
+        True
+    """
+    if format not in FORMATS:
+        raise ExportError(f"unknown format {format!r}: use --format torchscript or --format onnx")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _save_module(policy, example, out / FORMATS[format], format)
+    layout = policy.layout
+    meaning = "the env's action in [-1, 1] (actuator order), deterministic (the Gaussian mean"
+    if layout.residual:
+        meaning += f", as a residual: {policy.residual_scale} * mean + reference_action"
+    full = {"format": format, "file": FORMATS[format], "inputs": layout.describe(),
+            "outputs": [{"name": "action", "dtype": "float32", "shape": ["B", layout.action_dim],
+                         "meaning": meaning + "), clipped to [-1, 1]"}],
+            **(metadata or {})}
+    path = out / METADATA
+    path.write_text(json.dumps(full, indent=2))
+    return path
+
+
 def _reference_action_doc(env) -> dict[str, Any]:
     walker = env.base_env.core.walker
     lo = walker.joint_range[walker.actuator_to_mocap, 0]
@@ -234,7 +270,8 @@ def _reference_action_doc(env) -> dict[str, Any]:
         "meaning": "the action whose position targets are the reference pose of the NEXT frame (t + 1), "
                    "i.e. dm_control's cmu_pose_to_actuation; HumanoidMimicEnv: env.core.reference_action(1)",
         "formula": "clip((2 * q_ref[actuator_to_mocap] - (high + low)) / (high - low), -1, 1) with q_ref the "
-                   "56 reference joint angles (mocap order, rad) of frame t + 1",
+                   "56 reference joint angles (mocap order, rad) of frame t + 1; with a reference, q_ref is the "
+                   "first 56 entries of the raw ref_observation term 'joints' (K frames t+1..t+K)",
         "actuator_to_mocap": np.asarray(walker.actuator_to_mocap).tolist(),
         "low": lo.tolist(),
         "high": hi.tolist(),
@@ -266,26 +303,16 @@ def export_policy(run: str | Path, out: str | Path, *, stage: int | None = None,
     layout = policy.layout
     samples = env_samples(env, PARITY_SAMPLES)
     example = stack_inputs(samples, layout)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    _save(policy, example, out / FORMATS[format], format)
     from torchrl_mmppo.training.config import config_from_dict
 
     cfg = config_from_dict(state["config"])
     scfg = cfg.stage(int(state["stage"]))
     e = scfg.env
     metadata: dict[str, Any] = {
-        "format": format,
-        "file": FORMATS[format],
         "network": network,
         "backbone": cfg.network.backbone,
-        "inputs": layout.describe(),
-        "outputs": [{"name": "action", "dtype": "float32", "shape": ["B", layout.action_dim],
-                     "meaning": "the env's action in [-1, 1] (actuator order): the position targets of the 56 "
-                                "actuators of CMUHumanoidPositionControlledV2020 (joint = low + (a + 1) / 2 * "
-                                "(high - low)); deterministic (the Gaussian mean"
-                                + (f", as a residual: {scfg.env.residual_scale} * mean + reference_action"
-                                   if layout.residual else "") + "), clipped to [-1, 1]"}],
+        "actuators": "the 56 position actuators of dm_control's CMUHumanoidPositionControlledV2020; an action a "
+                     "targets joint = low + (a + 1) / 2 * (high - low) (low/high under reference_action)",
         "observation_normalizer": "folded in: pass RAW observations (the env's values); the export computes "
                                   "(x - loc) / scale with the checkpoint's frozen statistics",
         "ref_mask": REF_MASK_RULE if layout.has_mask else "the network takes no ref_mask",
@@ -298,11 +325,12 @@ def export_policy(run: str | Path, out: str | Path, *, stage: int | None = None,
         "eval": {"episodes": max(cfg.run.eval_episodes, 1), "max_steps": cfg.run.eval_max_steps, "seed": EVAL_SEED},
         "versions": {"torch": torch.__version__},
     }
-    (out / METADATA).write_text(json.dumps(metadata, indent=2))
-    metadata["parity"] = _parity(out, eager, env, samples, example)
-    (out / METADATA).write_text(json.dumps(metadata, indent=2))
+    path = write_export(policy, example, out, format=format, metadata=metadata)
+    full = json.loads(path.read_text())
+    full["parity"] = _parity(Path(out), eager, env, samples, example)
+    path.write_text(json.dumps(full, indent=2))
     env.close()
-    return out / METADATA
+    return path
 
 
 def _parity(out: Path, eager, env, samples: list, inputs: list[torch.Tensor]) -> dict[str, Any]:

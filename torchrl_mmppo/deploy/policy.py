@@ -16,20 +16,6 @@ observation terms flattened row-major and concatenated in ``layout.observation``
 network reads a reference, ``ref_observation`` ``[B, D_ref]`` and ``ref_mask`` ``[B]`` (bool; False:
 no reference, the reference values are ignored, any finite values will do), then, with residual actions,
 ``reference_action`` ``[B, A]``. Output: ``action`` ``[B, A]`` in [-1, 1], the env's action.
-
-Example:
-    >>> import torch
-    >>> from torchrl_mmppo.modules.builders import TermMLP
-    >>> layout = InputLayout(observation=[(("observation", "q"), (4,))], reference=[(("ref_observation", "r"), (2, 3))],
-    ...                      has_mask=True, residual=True, action_dim=2)
-    >>> net = TermMLP({"q": (4,)}, {"r": (2, 3)}, True, out_features=2, hidden_sizes=(8,))
-    >>> stats = {k: (torch.zeros(s), torch.ones(s)) for k, s in layout.observation + layout.reference}
-    >>> policy = DeployedPolicy(net, layout, stats, residual_scale=1.0).eval()
-    >>> obs, ref, mask, ref_action = torch.randn(5, 4), torch.randn(5, 6), torch.ones(5, dtype=torch.bool), torch.zeros(5, 2)
-    >>> policy(obs, ref, mask, ref_action).shape
-    torch.Size([5, 2])
-    >>> layout.input_names
-    ['observation', 'ref_observation', 'ref_mask', 'reference_action']
 """
 from __future__ import annotations
 
@@ -51,6 +37,14 @@ class InputLayout:
 
     ``observation`` and ``reference`` are ``[(key, shape), ...]`` in the network's input order;
     a term of shape ``(H, d)`` occupies ``H * d`` consecutive entries (row-major, oldest first).
+
+    Example:
+        >>> layout = InputLayout(observation=[(("observation", "q"), (4,)), (("observation", "v"), (2, 3))],
+        ...                      action_dim=2)
+        >>> [(t["key"], t["offset"], t["size"]) for t in layout.describe()[0]["terms"]]
+        [(['observation', 'q'], 0, 4), (['observation', 'v'], 4, 6)]
+        >>> layout.input_names
+        ['observation']
     """
 
     observation: list[tuple[Key, tuple[int, ...]]]
@@ -108,6 +102,20 @@ class DeployedPolicy(nn.Module):
             ``(x - loc) / scale``), or ``None`` when the policy was trained on raw observations.
         residual_scale: ``None``: the network's mean is the action; otherwise the command is
             ``residual_scale * mean + reference_action``. Both are clipped to [-1, 1] as the env does.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_mmppo.modules.builders import TermMLP
+        >>> layout = InputLayout(observation=[(("observation", "q"), (4,))], reference=[(("ref_observation", "r"), (2, 3))],
+        ...                      has_mask=True, residual=True, action_dim=2)
+        >>> net = TermMLP({"q": (4,)}, {"r": (2, 3)}, True, out_features=2, hidden_sizes=(8,))
+        >>> stats = {k: (torch.zeros(s), torch.ones(s)) for k, s in layout.observation + layout.reference}
+        >>> policy = DeployedPolicy(net, layout, stats, residual_scale=1.0).eval()
+        >>> obs, ref, mask, ref_action = torch.randn(5, 4), torch.randn(5, 6), torch.ones(5, dtype=torch.bool), torch.zeros(5, 2)
+        >>> policy(obs, ref, mask, ref_action).shape
+        torch.Size([5, 2])
+        >>> layout.input_names
+        ['observation', 'ref_observation', 'ref_mask', 'reference_action']
     """
 
     def __init__(self, backbone: nn.Module, layout: InputLayout,

@@ -5,8 +5,8 @@ module (``policy.pt`` or ``policy.onnx``) and ``policy.json``, which says what g
 :mod:`torchrl_mmppo.deploy.export`).
 
 Example:
-    >>> policy = ExportedPolicy.load("exports/run1")                      # doctest: +SKIP
-    >>> action = policy(observation, ref_observation, ref_mask, reference_action)   # doctest: +SKIP
+    >>> policy = ExportedPolicy.load("runs/X/export")                                # doctest: +SKIP
+    >>> action = policy(*policy.inputs_from(td, env.core.reference_action(1)))        # doctest: +SKIP
 """
 from __future__ import annotations
 
@@ -25,7 +25,14 @@ FORMATS = {"torchscript": "policy.pt", "onnx": "policy.onnx"}
 
 
 class ExportError(RuntimeError):
-    """An export or an exported folder that cannot be used; the message names the problem and the fix."""
+    """An export or an exported folder that cannot be used; the message names the problem and the fix.
+
+    Example:
+        >>> ExportedPolicy.load("no/such/export")
+        Traceback (most recent call last):
+        ...
+        torchrl_mmppo.deploy.runtime.ExportError: 'no/such/export' holds no policy.json: export a run there first (python -m torchrl_mmppo export RUN --out no/such/export)
+    """
 
 
 def flatten_terms(observations: Mapping, terms: list[dict]) -> torch.Tensor:
@@ -54,7 +61,19 @@ def flatten_terms(observations: Mapping, terms: list[dict]) -> torch.Tensor:
 class ExportedPolicy:
     """An exported policy, callable on ``torch`` tensors or numpy arrays in ``policy.json``'s input order.
 
-    Returns the action ``[B, A]`` as a float32 torch tensor. Use :meth:`load`.
+    Returns the action ``[B, A]`` as a float32 torch tensor. Use :meth:`load`; :meth:`inputs_from` builds
+    the inputs from the env's raw observation terms.
+
+    Example:
+        >>> import tempfile
+        >>> from torchrl_mmppo.deploy import DeployedPolicy, InputLayout
+        >>> from torchrl_mmppo.deploy.export import write_export
+        >>> layout = InputLayout(observation=[(("observation", "q"), (3,))], action_dim=2)
+        >>> out = tempfile.mkdtemp()
+        >>> _ = write_export(DeployedPolicy(torch.nn.Linear(3, 2), layout, None).eval(), [torch.zeros(1, 3)], out)
+        >>> policy = ExportedPolicy.load(out)
+        >>> policy(*policy.inputs_from({("observation", "q"): torch.ones(5, 3)})).shape
+        torch.Size([5, 2])
     """
 
     def __init__(self, directory: Path, metadata: dict[str, Any], run):
