@@ -17,6 +17,8 @@ TINY = {
     "04_amp_style_reward.py": ["--iterations", "2", "--num-envs", "4", "--steps-per-env", "8", "--disc-steps", "2"],
     "05_rnd_and_symmetry.py": ["--num-envs", "4", "--rnd-steps", "5", "--mirror-steps", "5",
                                "--trainer-iterations", "1", "--out", "{tmp}"],
+    "06_export_and_play.py": ["--iterations", "2", "--num-envs", "4", "--steps-per-env", "8", "--steps", "10",
+                              "--out", "{tmp}"],
 }
 NUMBER = r"(-?\d+\.\d+(?:e[-+]\d+)?|nan)"
 
@@ -65,8 +67,17 @@ def check_05(out: str) -> None:
     assert end < start
 
 
+def check_06(out: str) -> None:
+    """The export equals the training network on real observations and play reports what eval reports."""
+    (samples, diff), = _floats(r"training network on (\d+) env observations: {n}", out)
+    assert samples >= 100 and diff <= 1e-5
+    (formula,), = _floats(r"formula vs the env's: {n}", out)
+    assert formula <= 1e-6  # float32 rounding of the same formula
+    assert "play == eval: True" in out
+
+
 CHECKS = {"01_compose_losses.py": check_01, "02_stage1.py": check_02, "03_stage2_lora_dagger.py": check_03,
-          "04_amp_style_reward.py": check_04, "05_rnd_and_symmetry.py": check_05}
+          "04_amp_style_reward.py": check_04, "05_rnd_and_symmetry.py": check_05, "06_export_and_play.py": check_06}
 
 
 def test_every_tutorial_is_tested():

@@ -167,7 +167,7 @@ def deployed_policy(ckpt: str | Path, *, network: str = "student"):
         raise ExportError(f"the network reads its mask from {keys[-1]!r}; the export expects 'ref_mask'")
     policy = DeployedPolicy(_without_adapters(backbone), layout, _normalizer_stats(env),
                             residual_scale=scfg.env.residual_scale if scfg.env.residual_actions else None)
-    return policy.eval(), eager, env, state
+    return policy.eval().requires_grad_(False), eager, env, state  # inference only: outputs need no graph
 
 
 def env_samples(env, n: int, *, steps_per_episode: int = 8) -> list:
