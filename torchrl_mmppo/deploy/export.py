@@ -34,8 +34,7 @@ from torch import nn
 from torchrl_mmppo.deploy.policy import DeployedPolicy, InputLayout
 from torchrl_mmppo.deploy.runtime import FORMATS, METADATA, ExportedPolicy, ExportError
 
-__all__ = ["export_policy", "write_export", "deployed_policy", "find_checkpoint", "env_samples", "stack_inputs", "eager_actions",
-           "NETWORKS", "EVAL_SEED"]
+__all__ = ["export_policy", "write_export", "find_checkpoint", "NETWORKS", "EVAL_SEED"]
 
 logger = logging.getLogger(__name__)
 
@@ -54,7 +53,14 @@ REF_MASK_RULE = (
 
 def find_checkpoint(run: str | Path, stage: int | None = None) -> Path:
     """The latest checkpoint of ``stage`` (default: the last stage present) in a run folder, a stage
-    folder (``.../stage2``) or a checkpoint file; :class:`ExportError` naming the problem otherwise."""
+    folder (``.../stage2``) or a checkpoint file; :class:`ExportError` naming the problem otherwise.
+
+    Example:
+        >>> find_checkpoint("no/such/run")
+        Traceback (most recent call last):
+        ...
+        torchrl_mmppo.deploy.runtime.ExportError: run 'no/such/run' does not exist: pass a run folder written by `python -m torchrl_mmppo train`
+    """
     from torchrl_mmppo.training.checkpoint import CheckpointManager
 
     run = Path(run)
@@ -123,7 +129,7 @@ def _without_adapters(backbone: nn.Module) -> nn.Module:
     return backbone
 
 
-def deployed_policy(ckpt: str | Path, *, network: str = "student"):
+def _deployed_policy(ckpt: str | Path, *, network: str = "student"):
     """``(DeployedPolicy in eval mode, eager TorchRL network, env with the frozen normaliser, checkpoint state)``.
 
     The env has one humanoid and the checkpoint's normaliser, frozen; the eager network is the
@@ -170,7 +176,7 @@ def deployed_policy(ckpt: str | Path, *, network: str = "student"):
     return policy.eval().requires_grad_(False), eager, env, state  # inference only: outputs need no graph
 
 
-def env_samples(env, n: int, *, steps_per_episode: int = 8) -> list:
+def _env_samples(env, n: int, *, steps_per_episode: int = 8) -> list:
     """``n`` raw observation TensorDicts ``[1]`` of the stage's env (one humanoid), each with its
     ``reference_action``: random start states, then steps with the reference action; the episodes
     alternate with and without reference."""
@@ -190,8 +196,8 @@ def env_samples(env, n: int, *, steps_per_episode: int = 8) -> list:
     return samples
 
 
-def stack_inputs(samples: list, layout: InputLayout) -> list[torch.Tensor]:
-    """The export's inputs (``layout.input_names`` order) from raw observation TensorDicts of :func:`env_samples`."""
+def _stack_inputs(samples: list, layout: InputLayout) -> list[torch.Tensor]:
+    """The export's inputs (``layout.input_names`` order) from raw observation TensorDicts of :func:`_env_samples`."""
     from torchrl_mmppo.deploy.runtime import flatten_terms
 
     described = {d["name"]: d for d in layout.describe()}
@@ -299,10 +305,10 @@ def export_policy(run: str | Path, out: str | Path, *, stage: int | None = None,
     found = int(CheckpointManager.load(ckpt)["stage"])
     if stage is not None and found != stage:
         raise ExportError(f"{str(ckpt)!r} is a stage-{found} checkpoint, not stage {stage}: pass --stage {found}")
-    policy, eager, env, state = deployed_policy(ckpt, network=network)
+    policy, eager, env, state = _deployed_policy(ckpt, network=network)
     layout = policy.layout
-    samples = env_samples(env, PARITY_SAMPLES)
-    example = stack_inputs(samples, layout)
+    samples = _env_samples(env, PARITY_SAMPLES)
+    example = _stack_inputs(samples, layout)
     from torchrl_mmppo.training.config import config_from_dict
 
     cfg = config_from_dict(state["config"])
@@ -335,7 +341,7 @@ def export_policy(run: str | Path, out: str | Path, *, stage: int | None = None,
 
 def _parity(out: Path, eager, env, samples: list, inputs: list[torch.Tensor]) -> dict[str, Any]:
     """Largest |export - eager TorchRL network| over real env observations (None without onnxruntime)."""
-    expected = eager_actions(eager, env, samples)
+    expected = _eager_actions(eager, env, samples)
     n_ref = int(sum(bool(td["ref_mask"].all()) for td in samples))
     result = {"samples": len(samples), "with_reference": n_ref, "without_reference": len(samples) - n_ref}
     try:
@@ -347,7 +353,7 @@ def _parity(out: Path, eager, env, samples: list, inputs: list[torch.Tensor]) ->
 
 
 @torch.no_grad()
-def eager_actions(eager, env, samples: list) -> torch.Tensor:
+def _eager_actions(eager, env, samples: list) -> torch.Tensor:
     """The actions the TRAINING stack takes on raw observations: the env's normaliser (``VecNormV2``,
     frozen) -> the TorchRL actor or DAgger network in deterministic mode -> ``ReferenceResidualAction``
     -> the env's clip to [-1, 1]."""

@@ -22,11 +22,17 @@ import torch
 from torchrl_mmppo.deploy.runtime import ExportedPolicy, ExportError
 from torchrl_mmppo.rollout import env_core, record_episode, tracking_metrics, write_media
 
-__all__ = ["play", "make_play_env", "exported_actor"]
+__all__ = ["play", "make_play_env"]
 
 
 def make_play_env(metadata: dict[str, Any], *, num_envs: int, clips: Sequence[str] | None = None, seed: int):
-    """The raw ``HumanoidMimicEnv`` of the exported stage (``metadata["env"]``), optionally on other clips."""
+    """The raw ``HumanoidMimicEnv`` of the exported stage (``metadata["env"]``), optionally on other clips.
+
+    Example:
+        >>> env = make_play_env({"env": {"clips": None, "fixed_base": False}}, num_envs=2, clips=["CMU_016_22"], seed=0)
+        >>> env.batch_size, env.core.clip_ids
+        (torch.Size([2]), ('CMU_016_22',))
+    """
     from torchrl_mmppo.envs import HumanoidMimicEnv
     from torchrl_mmppo.envs.humanoid_mimic import RewardWeights
 
@@ -37,7 +43,7 @@ def make_play_env(metadata: dict[str, Any], *, num_envs: int, clips: Sequence[st
     return HumanoidMimicEnv(num_envs=num_envs, seed=seed, **kwargs)
 
 
-def exported_actor(policy: ExportedPolicy, env):
+def _exported_actor(policy: ExportedPolicy, env):
     """A ``td -> td`` policy for ``env`` that writes the exported module's ``"action"``."""
     core = env_core(env)
     residual = "reference_action" in policy.input_names
@@ -85,7 +91,7 @@ def play(export_dir: str | Path, *, clips: Sequence[str] | None = None, episodes
         env = make_play_env(meta, num_envs=n_clips * episodes, clips=clips, seed=seed)
     except (KeyError, ValueError) as err:
         raise ExportError(f"--clips {list(clips or [])}: {err}") from err
-    result = tracking_metrics(env, exported_actor(policy, env), episodes=episodes, max_steps=max_steps)
+    result = tracking_metrics(env, _exported_actor(policy, env), episodes=episodes, max_steps=max_steps)
     env.close()
     stage = int(meta["source"]["stage"])
     results = {"export": str(export_dir), "format": meta["format"], "network": meta["network"], "stage": stage,
@@ -102,7 +108,7 @@ def play(export_dir: str | Path, *, clips: Sequence[str] | None = None, episodes
         if reason is not None:
             return results, files, f"rendering skipped: {reason}"
         env = make_play_env(meta, num_envs=1, clips=clips, seed=seed)
-        agent, reference = record_episode(env, exported_actor(policy, env), steps=render_steps, clip=0)
+        agent, reference = record_episode(env, _exported_actor(policy, env), steps=render_steps, clip=0)
         env.close()
         media, note = write_media(np.asarray(agent), np.asarray(reference), out, stage=stage)
         files += media
