@@ -200,23 +200,37 @@ def test_policy_json_describes_the_inputs(runs, exports):
     env.close()
 
 
+PLAY_CLIPS = ["CMU_016_22", "CMU_047_01", "CMU_069_20"]
+
+
 @pytest.mark.parametrize("backbone", list(BACKBONES))
 def test_play_reports_what_eval_reports(runs, exports, tmp_path, backbone):
-    """TorchScript: the same metrics, bit for bit; ONNX (other kernels, float32 rounding) to 1e-4."""
+    """TorchScript: the same metrics, bit for bit, policy and zero-residual control; ONNX (other
+    kernels, float32 rounding) to 1e-4 relative."""
     from torchrl_mmppo.deploy.export import find_checkpoint
     from torchrl_mmppo.deploy.playback import play
     from torchrl_mmppo.training.evaluate import evaluate_checkpoint
 
-    ev = evaluate_checkpoint(find_checkpoint(runs[backbone]), episodes=1, max_steps=20)
-    res, files, _ = play(exports(backbone, "torchscript"), episodes=1, max_steps=20, render=False, out=tmp_path)
-    assert res["summary"] == ev["summary"] and res["per_clip"] == ev["per_clip"]
-    assert json.loads(files[0].read_text())["summary"] == ev["summary"]
-    assert len(res["per_clip"]) == 36 and ev["summary"]["episode_steps"] > 10
+    ev = evaluate_checkpoint(find_checkpoint(runs[backbone]), clips=PLAY_CLIPS, episodes=1, max_steps=20)
+    res, files, _ = play(exports(backbone, "torchscript"), clips=PLAY_CLIPS, episodes=1, max_steps=20,
+                         render=False, out=tmp_path)
+    for key in ("overall", "per_clip", "baseline", "clips", "control_dt", "max_steps", "episodes_per_clip"):
+        assert res[key] == ev[key], key
+    assert json.loads(files[0].read_text())["overall"] == ev["overall"]
+    assert ev["overall"]["episode_steps"] > 10 and ev["overall"] != ev["baseline"]["overall"]
     if backbone == "mlp" and all(_has(m) for m in ("onnxscript", "onnxruntime")):
-        res, _, _ = play(exports(backbone, "onnx"), episodes=1, max_steps=20, render=False, out=tmp_path / "onnx")
+        res, _, _ = play(exports(backbone, "onnx"), clips=PLAY_CLIPS, episodes=1, max_steps=20, render=False,
+                         baseline=False, out=tmp_path / "onnx")
         for clip, values in ev["per_clip"].items():
             for k, v in values.items():
-                assert res["per_clip"][clip][k] == pytest.approx(v, rel=1e-4, abs=1e-6), (clip, k)
+                assert res["per_clip"][clip][k] == (pytest.approx(v, rel=1e-4, abs=1e-6) if k != "split" else v), (clip, k)
+
+
+def test_play_defaults_are_evals(runs, exports):
+    """Without options play uses what `eval RUN` uses: the run's clips and splits, episodes, no step cap."""
+    meta = json.loads((exports("mlp", "torchscript") / "policy.json").read_text())
+    assert len(meta["eval"]["clips"]) == 36 and set(meta["eval"]["split"].values()) == {"train"}
+    assert meta["eval"]["episodes"] == 1 and meta["eval"]["render_clip"] == "CMU_016_22"
 
 
 def _has(module: str) -> bool:
@@ -239,7 +253,8 @@ def test_play_film_strip_equals_render(runs, exports, tmp_path):
     from torchrl_mmppo.training.evaluate import render_checkpoint
 
     ref_files, _ = render_checkpoint(find_checkpoint(runs["mlp"]), tmp_path / "render", steps=6)
-    _, files, _ = play(exports("mlp", "torchscript"), episodes=1, max_steps=2, render_steps=6, out=tmp_path / "play")
+    _, files, _ = play(exports("mlp", "torchscript"), clips=["CMU_016_22"], episodes=1, max_steps=2, render_steps=6,
+                       baseline=False, out=tmp_path / "play")
     strip = [f for f in files if f.suffix == ".png"][0]
     assert strip.name == ref_files[0].name
     assert np.array_equal(iio.imread(strip), iio.imread(ref_files[0]))
@@ -293,7 +308,8 @@ def test_bad_input_gives_one_line_errors(runs, exports, tmp_path, capsys, monkey
     if _has("onnxscript"):
         onnx_dir = exports("mlp", "onnx")
         monkeypatch.setitem(sys.modules, "onnxruntime", None)
-        err = _cli_error(capsys, "play", str(onnx_dir), "--no-render")
+        err = _cli_error(capsys, "play", str(onnx_dir), "--no-render", "--clips", "CMU_016_22")
         assert "needs onnxruntime" in err and "pip install" in err
         monkeypatch.undo()
     assert "NOT_A_CLIP" in _cli_error(capsys, "play", str(exports("mlp", "torchscript")), "--clips", "NOT_A_CLIP")
+    assert ">= 1" in _cli_error(capsys, "play", str(exports("mlp", "torchscript")), "--episodes", "-2")

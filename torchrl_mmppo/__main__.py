@@ -7,6 +7,7 @@ Multi-process: torchrun --nproc_per_node=2 -m torchrl_mmppo train --preset smoke
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from pathlib import Path
@@ -78,9 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("export_dir", type=Path, metavar="EXPORT_DIR")
     pl.add_argument("--clips", nargs="+", default=None, metavar="CLIP", help="clip ids (default: the run's clips)")
     pl.add_argument("--episodes", type=int, default=None, help="episodes per clip (default: the run's eval setting)")
-    pl.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the run's)")
-    pl.add_argument("--steps", type=int, default=90, help="control steps to render")
+    pl.add_argument("--max-steps", type=int, default=None, help="cap on an episode's steps (default: none, to the clip's end)")
+    pl.add_argument("--steps", type=int, default=None, help="control steps to render (default: the run's render_steps)")
     pl.add_argument("--no-render", action="store_true", help="metrics only")
+    pl.add_argument("--no-baseline", action="store_true", help="skip the zero-residual control")
     pl.add_argument("--out", type=Path, default=None, metavar="DIR", help="default EXPORT_DIR/play")
 
     sub.add_parser("bench", help="benchmarks live in benchmarks/ (see `make bench`)")
@@ -195,8 +197,9 @@ def _play(args) -> int:
     from torchrl_mmppo.deploy.playback import play
 
     results, files, note = play(args.export_dir, clips=args.clips, episodes=args.episodes, max_steps=args.max_steps,
-                                out=args.out, render=not args.no_render, render_steps=args.steps)
-    print(json.dumps(results["summary"], indent=2))
+                                out=args.out, render=not args.no_render, render_steps=args.steps,
+                                baseline=not args.no_baseline)
+    print(json.dumps(results["overall"], indent=2))
     for f in files:
         print(f"wrote {f}")
     if note:

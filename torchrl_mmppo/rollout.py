@@ -1,106 +1,116 @@
 """Deterministic tracking rollouts of any policy in ``HumanoidMimicEnv``: eval metrics and a recorded episode.
 
 One implementation for ``eval``/``render`` of a training run (the TorchRL actor on the env with its
-observation normaliser) and ``play`` of an exported policy (the exported module on the raw env), so
-both report the same numbers for the same actions. A ``policy`` is any callable that reads the
-env's tensordict and writes ``"action"`` into it.
-
-:func:`tracking_metrics` starts ``episodes`` humanoids at the FIRST frame of every clip (reference
-on) and reports per clip and overall:
-
-- ``success_rate``: fraction of episodes that reach the clip's end (or the step cap ``max_steps``)
-  without terminating on the tracking-error threshold;
-- ``joint_error_rad``: mean absolute joint-angle error over the episode's steps;
-- ``mpjpe_mm`` / ``mpjpe_local_mm``: mean per-body position error, global and root-relative;
-- ``episode_steps``: steps survived.
+observation normaliser, :mod:`torchrl_mmppo.training.evaluate`) and ``play`` of an exported policy
+(the exported module on the raw env, :mod:`torchrl_mmppo.deploy.playback`), so both report the same
+numbers for the same actions. A ``policy`` is any callable that reads the env's tensordict and writes
+``"action"`` into it; the metrics are described in :mod:`torchrl_mmppo.training.evaluate`.
 
 Example:
+    >>> import numpy as np
     >>> from torchrl_mmppo.envs import HumanoidMimicEnv
     >>> env = HumanoidMimicEnv(num_envs=2, clips=["CMU_016_22"], seed=0)
     >>> zero = lambda td: td.set("action", torch.zeros(2, 56))
-    >>> result = tracking_metrics(env, zero, episodes=2, max_steps=3)
-    >>> result["summary"]["episode_steps"], list(result["per_clip"])
-    (3.0, ['CMU_016_22'])
+    >>> full_steps, clip_s, dt = clip_timing(env, ref_steps=5)
+    >>> clip_index = np.zeros(2, dtype=np.int64)
+    >>> episodes = rollout_episodes(env, zero, clip_index, 3, full_steps)
+    >>> per_clip, overall, _ = metric_tables(episodes, clip_index, ["CMU_016_22"], {"CMU_016_22": "train"},
+    ...                                      full_steps, clip_s, dt)
+    >>> overall["episode_steps"], overall["cut_rate"]
+    (3.0, 1.0)
 """
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-__all__ = ["tracking_metrics", "record_episode", "write_media", "env_core"]
+__all__ = ["METRICS", "rollout_episodes", "metric_tables", "clip_timing", "record_episode", "write_media"]
 
-Policy = Callable[[TensorDictBase], TensorDictBase]
-
-
-def env_core(env):
-    """The ``MimicCore`` simulator behind ``env`` (a ``HumanoidMimicEnv`` or a ``TransformedEnv`` of one)."""
-    return getattr(env, "base_env", env).core
+#: Per-clip metrics of :func:`metric_tables` (``eval`` and ``play``), in table order.
+METRICS = ("success_rate", "episode_steps", "episode_s", "full_episode_steps", "full_episode_s", "clip_s",
+           "joint_error_rad", "mpjpe_mm", "mpjpe_local_mm", "cut_rate")
 
 
-@torch.no_grad()
-def tracking_metrics(env, policy: Policy, *, episodes: int, max_steps: int) -> dict[str, Any]:
-    """Per-clip and overall tracking metrics (module docstring) of ``policy`` on every clip of ``env``.
-
-    ``env`` must hold ``episodes * number of clips`` humanoids; env ``i`` plays clip ``i // episodes``.
-    Returns ``{"summary": {...}, "per_clip": {clip id: {...}}}``.
-    """
-    core = env_core(env)
-    clips = np.repeat(np.arange(core.reference.length.shape[0]), episodes)
-    n = len(clips)
-    if n != core.num_envs:
-        raise ValueError(f"the env holds {core.num_envs} humanoids; {episodes} episodes of "
-                         f"{n // episodes} clips need {n}")
+def rollout_episodes(env, policy, clip_index: np.ndarray, max_steps: int | None, full_steps: np.ndarray) -> dict:
+    """Run every env from its clip's first frame until done (or ``max_steps``); per-episode metrics."""
+    n = len(clip_index)
     alive = torch.ones(n, dtype=torch.bool)
-    terminated = torch.zeros(n, dtype=torch.bool)
+    success = torch.zeros(n, dtype=torch.bool)
     steps = torch.zeros(n)
     sums = {k: torch.zeros(n) for k in ("joint_error", "mpjpe", "mpjpe_local")}
-    td = env.reset(clip_index=clips, frame_index=0, ref_mask=True)
-    for _ in range(max_steps):
-        td = policy(td)
-        td, td_next = env.step_and_maybe_reset(td)
-        nxt = td.get("next")
-        for k in sums:
-            sums[k] += torch.where(alive, nxt.get(k).reshape(-1), torch.zeros(()))
-        steps += alive.float()
-        term = nxt.get("terminated").reshape(-1)
-        done = nxt.get("done").reshape(-1)
-        terminated |= alive & term
-        alive &= ~done
-        if not bool(alive.any()):
-            break
-        td = td_next
-    per_steps = steps.clamp_min(1)
-    metrics = {
-        "success": (~terminated).float(),
-        "joint_error_rad": sums["joint_error"] / per_steps,
-        "mpjpe_mm": sums["mpjpe"] / per_steps,
-        "mpjpe_local_mm": sums["mpjpe_local"] / per_steps,
-        "episode_steps": steps,
-    }
+    limit = int(full_steps.max()) + 1 if max_steps is None else max_steps
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset(clip_index=clip_index, frame_index=0, ref_mask=True)
+        for _ in range(limit):
+            td = policy(td)
+            td, td_next = env.step_and_maybe_reset(td)
+            nxt = td.get("next")
+            for k in sums:
+                sums[k] += torch.where(alive, nxt.get(k).reshape(-1), torch.zeros(()))
+            steps += alive.float()
+            done = nxt.get("done").reshape(-1)
+            reached_end = nxt.get("truncated").reshape(-1) & ~nxt.get("terminated").reshape(-1)
+            success |= alive & reached_end
+            alive &= ~done
+            if not bool(alive.any()):
+                break
+            td = td_next
+    per_step = steps.clamp_min(1)
+    return {"success": success.float(), "cut": alive.float(), "episode_steps": steps,
+            "joint_error_rad": sums["joint_error"] / per_step, "mpjpe_mm": sums["mpjpe"] / per_step,
+            "mpjpe_local_mm": sums["mpjpe_local"] / per_step}
+
+
+def metric_tables(episodes_metrics: dict, clip_index: np.ndarray, ids: list[str], split: dict[str, str],
+            full_steps: np.ndarray, clip_s: np.ndarray, dt: float) -> tuple[dict, dict, dict]:
+    """``(per_clip, overall, overall_by_split)`` from per-episode metrics."""
+    m = dict(episodes_metrics)
+    m["episode_s"] = m["episode_steps"] * dt
+    m["full_episode_steps"] = torch.as_tensor(full_steps[clip_index], dtype=torch.float32)
+    m["full_episode_s"] = m["full_episode_steps"] * dt
+    m["clip_s"] = torch.as_tensor(clip_s[clip_index], dtype=torch.float32)
+    m["success_rate"], m["cut_rate"] = m.pop("success"), m.pop("cut")
+
+    def summary(sel: torch.Tensor) -> dict[str, float]:
+        return {k: float(m[k][sel].mean()) for k in METRICS}
+
     per_clip = {}
-    for c, clip_id in enumerate(core.clip_ids):
-        sel = torch.as_tensor(clips == c)
-        per_clip[clip_id] = {
-            "success_rate": float(metrics["success"][sel].mean()),
-            **{k: float(v[sel].mean()) for k, v in metrics.items() if k != "success"},
-        }
-    summary = {"success_rate": float(metrics["success"].mean()),
-               **{k: float(v.mean()) for k, v in metrics.items() if k != "success"}}
-    return {"summary": summary, "per_clip": per_clip}
+    for c, clip_id in enumerate(ids):
+        per_clip[clip_id] = {"split": split[clip_id], **summary(torch.as_tensor(clip_index == c))}
+    overall = summary(torch.ones(len(clip_index), dtype=torch.bool))
+    by_split = {}
+    splits = np.array([split[ids[c]] for c in clip_index])
+    for name in ("train", "held_out", "other"):
+        sel = splits == name
+        if sel.any() and not sel.all():
+            by_split[name] = summary(torch.as_tensor(sel))
+    return per_clip, overall, by_split
+
+
+def clip_timing(env, ref_steps: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(full_episode_steps per clip, clip seconds per clip, control dt)`` of ``env``'s clips.
+
+    An episode that reaches its clip's end lasts ``length - 1 - ref_steps`` steps (the env truncates
+    ``ref_steps`` frames early, since the observation looks that far ahead).
+    """
+    base = getattr(env, "base_env", env)
+    library = base.motion_library
+    lengths = library.lengths.cpu().numpy().astype(np.int64)
+    clip_s = library.duration(torch.arange(len(lengths))).cpu().numpy()
+    return lengths - 1 - ref_steps, clip_s, float(base.control_dt)
 
 
 @torch.no_grad()
-def record_episode(env, policy: Policy, *, steps: int, clip: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """``(agent_qpos [T, 63], reference_qpos [T, 63])`` of one episode of ``policy`` from the first frame of ``clip``.
+def record_episode(env, policy, *, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(agent_qpos [T, nq], reference_qpos [T, nq])`` of one episode of ``policy`` from the first frame of clip 0.
 
     ``env`` holds one humanoid; the episode stops after ``steps`` control steps or when it ends.
     """
     base = getattr(env, "base_env", env)
-    td = env.reset(clip_index=np.array([clip]), frame_index=0, ref_mask=True)
+    td = env.reset(clip_index=np.array([0]), frame_index=0, ref_mask=True)
     base.start_recording(0)
     ended = False
     for _ in range(steps):
@@ -116,18 +126,18 @@ def record_episode(env, policy: Policy, *, steps: int, clip: int = 0) -> tuple[n
     return agent, reference
 
 
-def write_media(agent: np.ndarray, reference: np.ndarray, out_dir: str | Path, *, stage: int,
-                frames_in_strip: int = 8) -> tuple[list[Path], str | None]:
-    """Film strip ``filmstrip_stage<stage>.png`` and clip ``clip_stage<stage>.mp4`` (GIF without ffmpeg).
+def write_media(agent: np.ndarray, reference: np.ndarray, out_dir: str | Path, *, stem: str, dt: float,
+                label: str, frames_in_strip: int = 8) -> tuple[list[Path], str | None]:
+    """Labelled film strip ``filmstrip_<stem>.png`` and video ``clip_<stem>.mp4`` (GIF without ffmpeg).
 
-    Returns ``(files, note)``; ``note`` says why the clip is a GIF, else ``None``.
+    Returns ``(files, note)``; ``note`` says why the video is a GIF, else ``None``.
     """
     from torchrl_mmppo.envs.render import render_filmstrip, render_video
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    strip = out_dir / f"filmstrip_stage{stage}.png"
-    render_filmstrip(agent, reference, strip, n_frames=frames_in_strip)
+    strip = out_dir / f"filmstrip_{stem}.png"
+    render_filmstrip(agent, reference, strip, n_frames=frames_in_strip, dt=dt, label=label)
     files = [strip]
     try:
         import imageio_ffmpeg  # noqa: F401
@@ -135,6 +145,6 @@ def write_media(agent: np.ndarray, reference: np.ndarray, out_dir: str | Path, *
         ext = ".mp4"
     except ImportError:
         ext = ".gif"
-    files.append(Path(render_video(agent, reference, out_dir / f"clip_stage{stage}{ext}")))
+    files.append(Path(render_video(agent, reference, out_dir / f"clip_{stem}{ext}")))
     note = None if ext == ".mp4" else "the clip is a GIF: install imageio-ffmpeg (torchrl-mmppo[video]) for MP4"
     return files, note

@@ -103,14 +103,30 @@ def main(args: Args) -> None:
           f"{worst_formula_error:.1e}")
 
     # 3. play through the eval protocol: the same numbers as `eval` of the training run
-    results, files, note = play(meta_path.parent, episodes=1, max_steps=args.steps, render=False)
-    ev = evaluate_checkpoint(find_checkpoint(run), episodes=1, max_steps=args.steps)
-    for name, summary in (("play", results["summary"]), ("eval", ev["summary"])):
-        print(f"{name}: " + ", ".join(f"{k} {v:.4f}" for k, v in summary.items()))
-    worst = max(abs(results["per_clip"][c][k] - v) for c in ev["per_clip"] for k, v in ev["per_clip"][c].items())
-    print(f"play == eval: {results['per_clip'] == ev['per_clip']} over {len(ev['per_clip'])} clips "
+    clips = ["CMU_016_22", "CMU_069_20"]
+    results, files, note = play(meta_path.parent, clips=clips, episodes=1, max_steps=args.steps, render=False)
+    ev = evaluate_checkpoint(find_checkpoint(run), clips=clips, episodes=1, max_steps=args.steps)
+    for name, res in (("play", results), ("eval", ev)):
+        o, b = res["overall"], res["baseline"]["overall"]
+        print(f"{name}: joint error {o['joint_error_rad']:.4f} rad (control {b['joint_error_rad']:.4f}), "
+              f"MPJPE {o['mpjpe_mm']:.1f} mm (control {b['mpjpe_mm']:.1f}), {o['episode_s']:.2f} s survived")
+    same = all(results[k] == ev[k] for k in ("overall", "per_clip", "baseline"))
+    worst = max(abs(results["per_clip"][c][k] - v) for c in ev["per_clip"] for k, v in ev["per_clip"][c].items()
+                if k != "split")
+    print(f"play == eval: {same} over {len(clips)} clips, policy and control "
           f"(largest difference {worst:.1e}; ONNX runtimes round float32 differently, TorchScript is exact)")
+    print(WHAT_THE_NUMBERS_MEAN)
 
+
+WHAT_THE_NUMBERS_MEAN = """What the numbers mean:
+- the largest difference to the training network is over real env observations, half of them without
+  reference: the export computes the same action as the TorchRL actor behind the env's normaliser and
+  residual transform (0 for TorchScript, ~1e-7 for ONNX, float32 rounding).
+- the formula error compares policy.json's reference_action recipe with the env's own (float32 vs
+  float64 rounding): a robot program can compute that input itself.
+- play and eval run the same episodes (each clip from its first frame, deterministic actions); the
+  control is the zero-residual policy that only holds the next reference pose. A few smoke iterations
+  do not beat it, so these numbers say that deployment is faithful, not that the policy is good."""
 
 if __name__ == "__main__":
     main(parse_args(Args, __doc__))

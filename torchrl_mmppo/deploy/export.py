@@ -180,9 +180,8 @@ def _env_samples(env, n: int, *, steps_per_episode: int = 8) -> list:
     """``n`` raw observation TensorDicts ``[1]`` of the stage's env (one humanoid), each with its
     ``reference_action``: random start states, then steps with the reference action; the episodes
     alternate with and without reference."""
-    from torchrl_mmppo.rollout import env_core
-
-    base, core = env.base_env, env_core(env)
+    base = env.base_env
+    core = base.core
     samples, episode, td = [], 0, None
     while len(samples) < n:
         if td is None or len(samples) % steps_per_episode == 0:
@@ -268,6 +267,16 @@ def write_export(policy: DeployedPolicy, example: list[torch.Tensor], out: str |
     return path
 
 
+def _eval_settings(cfg, scfg) -> dict[str, Any]:
+    """What ``eval RUN`` / ``render RUN`` of the source run default to, for ``play``."""
+    from torchrl_mmppo.training.components import split_clips
+
+    train, held_out = split_clips(scfg.env)
+    return {"clips": train + held_out, "split": {**{c: "train" for c in train}, **{c: "held_out" for c in held_out}},
+            "episodes": max(1, cfg.run.eval_episodes), "seed": EVAL_SEED, "render_clip": train[0],
+            "render_steps": cfg.run.render_steps}
+
+
 def _reference_action_doc(env) -> dict[str, Any]:
     walker = env.base_env.core.walker
     lo = walker.joint_range[walker.actuator_to_mocap, 0]
@@ -328,7 +337,7 @@ def export_policy(run: str | Path, out: str | Path, *, stage: int | None = None,
         "env": {"clips": e.clips, "ref_steps": e.ref_steps, "history": e.history, "fixed_base": scfg.fixed_base,
                 "no_ref_fraction": e.no_ref_fraction, "termination_error_threshold": e.termination_error_threshold,
                 "reward_weights": dict(e.reward_weights), "nthread": e.nthread, **dict(e.kwargs)},
-        "eval": {"episodes": max(cfg.run.eval_episodes, 1), "max_steps": cfg.run.eval_max_steps, "seed": EVAL_SEED},
+        "eval": _eval_settings(cfg, scfg),
         "versions": {"torch": torch.__version__},
     }
     path = write_export(policy, example, out, format=format, metadata=metadata)

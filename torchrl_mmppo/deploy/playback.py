@@ -3,12 +3,13 @@
 :func:`play` builds the raw env from ``policy.json`` (no normaliser, no action transform: both are
 inside the export), feeds the exported module the flat observations and the reference action the
 way a robot program would, and reports what ``eval`` reports for the source run
-(:func:`torchrl_mmppo.rollout.tracking_metrics`, the same start states and seed). On this path run only
+(:func:`torchrl_mmppo.rollout.rollout_episodes`, the same clips, start states and seed). On this path run only
 the env, :mod:`torchrl_mmppo.rollout` and :mod:`torchrl_mmppo.deploy.runtime`: no TorchRL loss,
 collector or trainer, and no checkpoint.
 
 Example:
-    >>> results, files, note = play("exports/run1", clips=["CMU_016_22"])      # doctest: +SKIP
+    >>> results, files, note = play("runs/X/export", clips=["CMU_016_22"])      # doctest: +SKIP
+    >>> results["overall"]["success_rate"], results["baseline"]["overall"]["success_rate"]  # doctest: +SKIP
 """
 from __future__ import annotations
 
@@ -20,9 +21,10 @@ import numpy as np
 import torch
 
 from torchrl_mmppo.deploy.runtime import ExportedPolicy, ExportError
-from torchrl_mmppo.rollout import env_core, record_episode, tracking_metrics, write_media
+from torchrl_mmppo.rollout import clip_timing, metric_tables, record_episode, rollout_episodes, write_media
 
 __all__ = ["play", "make_play_env"]
+
 
 
 def make_play_env(metadata: dict[str, Any], *, num_envs: int, clips: Sequence[str] | None = None, seed: int):
@@ -45,7 +47,7 @@ def make_play_env(metadata: dict[str, Any], *, num_envs: int, clips: Sequence[st
 
 def _exported_actor(policy: ExportedPolicy, env):
     """A ``td -> td`` policy for ``env`` that writes the exported module's ``"action"``."""
-    core = env_core(env)
+    core = env.core
     residual = "reference_action" in policy.input_names
 
     def act(td):
@@ -55,48 +57,82 @@ def _exported_actor(policy: ExportedPolicy, env):
     return act
 
 
+def _hold_reference(env):
+    """The zero-residual control of ``eval``'s baseline on the raw env: the action holding the next reference pose."""
+    core = env.core
+    return lambda td: td.set("action", torch.as_tensor(core.reference_action(1), dtype=torch.float32))
+
+
+def _check_count(value, name: str) -> int | None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ExportError(f"{name} must be an integer >= 1, got {value!r}")
+    return value
+
+
 @torch.no_grad()
 def play(export_dir: str | Path, *, clips: Sequence[str] | None = None, episodes: int | None = None,
          max_steps: int | None = None, out: str | Path | None = None, render: bool = True,
-         render_steps: int = 90, seed: int | None = None) -> tuple[dict[str, Any], list[Path], str | None]:
-    """Evaluate (and render) an exported policy; writes ``eval.json`` (and media) into ``out``.
+         render_steps: int | None = None, baseline: bool = True,
+         seed: int | None = None) -> tuple[dict[str, Any], list[Path], str | None]:
+    """Evaluate (and render) an exported policy as ``eval`` does; writes ``eval.json`` (and media) into ``out``.
 
     Args:
         export_dir: a folder written by :func:`~torchrl_mmppo.deploy.export.export_policy`.
-        clips: clip ids to play (default: the clips of the source stage, as ``eval`` does).
-        episodes, max_steps, seed: episodes per clip, step cap, start-state seed (default: the values
-            ``eval`` of the source run uses, from ``policy.json``).
+        clips: clip ids to play, any of the library (default: the source stage's training and held-out
+            clips, as ``eval`` does).
+        episodes, max_steps: episodes per clip and step cap (default: ``eval``'s, from ``policy.json``:
+            the run's ``eval_episodes``, and no cap: to the clip's end).
         out: output folder (default ``<export_dir>/play``).
-        render: also write ``filmstrip_stage<s>.png`` and ``clip_stage<s>.mp4`` of the first clip.
-        render_steps: control steps rendered.
+        render: also write ``filmstrip_stage<s>_<clip>.png`` and ``clip_stage<s>_<clip>.mp4`` of the
+            first clip (default: the stage's first training clip, as ``render`` does).
+        render_steps: control steps rendered (default: the run's ``render_steps``).
+        baseline: also play the zero-residual control (``"baseline"``, as in ``eval``).
+        seed: start-state seed (default: ``eval``'s).
 
     Returns ``(results, files, note)``: the eval results, the files written, and a note when the
     rendering was skipped or fell back to GIF.
     """
+    from torchrl_mmppo.envs import MotionLibrary
+
     export_dir = Path(export_dir)
     policy = ExportedPolicy.load(export_dir)
     meta = policy.metadata
-    episodes = episodes or meta["eval"]["episodes"]
-    max_steps = max_steps or meta["eval"]["max_steps"]
-    seed = meta["eval"]["seed"] if seed is None else seed
+    ev = meta["eval"]
+    episodes = _check_count(episodes, "--episodes") or ev["episodes"]
+    max_steps = _check_count(max_steps, "--max-steps")
+    render_steps = _check_count(render_steps, "--steps") or ev["render_steps"]
+    seed = ev["seed"] if seed is None else seed
     out = export_dir / "play" if out is None else Path(out)
-    n_clips = len(clips) if clips is not None else None
-    if n_clips is None:
-        n_clips = len(meta["env"]["clips"] or []) or None
-    if n_clips is None:
-        from torchrl_mmppo.envs import MotionLibrary
-
-        n_clips = MotionLibrary().num_clips
-    try:
-        env = make_play_env(meta, num_envs=n_clips * episodes, clips=clips, seed=seed)
-    except (KeyError, ValueError) as err:
-        raise ExportError(f"--clips {list(clips or [])}: {err}") from err
-    result = tracking_metrics(env, _exported_actor(policy, env), episodes=episodes, max_steps=max_steps)
-    env.close()
+    ids = list(dict.fromkeys(clips)) if clips is not None else list(ev["clips"])
+    every = MotionLibrary().clip_ids
+    unknown = [c for c in ids if c not in every]
+    if unknown or not ids:
+        raise ExportError(f"--clips: unknown clip id(s) {unknown or ids} (python -m torchrl_mmppo clips lists them)")
+    split = {c: ev["split"].get(c, "other") for c in ids}
+    clip_index = np.repeat(np.arange(len(ids)), episodes)
     stage = int(meta["source"]["stage"])
+
+    def run(kind: str):
+        env = make_play_env(meta, num_envs=len(clip_index), clips=ids, seed=seed)
+        full_steps, clip_s, dt = clip_timing(env, meta["env"]["ref_steps"])
+        actor = _exported_actor(policy, env) if kind == "policy" else _hold_reference(env)
+        try:
+            metrics = rollout_episodes(env, actor, clip_index, max_steps, full_steps)
+        finally:
+            env.close()
+        return (*metric_tables(metrics, clip_index, ids, split, full_steps, clip_s, dt), dt)
+
+    per_clip, overall, by_split, dt = run("policy")
     results = {"export": str(export_dir), "format": meta["format"], "network": meta["network"], "stage": stage,
-               "iteration": int(meta["source"]["iteration"]), "episodes_per_clip": episodes,
-               "max_steps": max_steps, "deterministic": True, **result}
+               "iteration": int(meta["source"]["iteration"]), "clips": ids, "episodes_per_clip": episodes,
+               "max_steps": max_steps, "deterministic": True, "control_dt": dt, "overall": overall,
+               "per_clip": per_clip}
+    if by_split:
+        results["overall_by_split"] = by_split
+    if baseline:
+        b_clip, b_overall, b_split, _ = run("baseline")
+        results["baseline"] = {"name": "zero_residual", "description": "holds the next reference pose (residual 0)",
+                               "overall": b_overall, "per_clip": b_clip, **({"overall_by_split": b_split} if b_split else {})}
     out.mkdir(parents=True, exist_ok=True)
     files = [out / "eval.json"]
     files[0].write_text(json.dumps(results, indent=2))
@@ -107,9 +143,10 @@ def play(export_dir: str | Path, *, clips: Sequence[str] | None = None, episodes
         reason = gl_backend_error()
         if reason is not None:
             return results, files, f"rendering skipped: {reason}"
-        env = make_play_env(meta, num_envs=1, clips=clips, seed=seed)
-        agent, reference = record_episode(env, _exported_actor(policy, env), steps=render_steps, clip=0)
+        clip = ids[0] if clips is not None else ev["render_clip"]
+        env = make_play_env(meta, num_envs=1, clips=[clip], seed=seed)
+        agent, reference = record_episode(env, _exported_actor(policy, env), steps=render_steps)
         env.close()
-        media, note = write_media(np.asarray(agent), np.asarray(reference), out, stage=stage)
+        media, note = write_media(agent, reference, out, stem=f"stage{stage}_{clip}", dt=dt, label=clip)
         files += media
     return results, files, note

@@ -46,17 +46,13 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_mmppo.rollout import METRICS, clip_timing, metric_tables, record_episode, rollout_episodes, write_media
 from torchrl_mmppo.training.checkpoint import CheckpointManager
 from torchrl_mmppo.training.components import make_env, make_networks, split_clips
 from torchrl_mmppo.training.config import config_from_dict
 
 __all__ = ["evaluate_checkpoint", "render_checkpoint", "load_policy", "check_positive_int", "METRICS",
            "ZeroResidualPolicy"]
-
-#: Per-clip metrics of :func:`evaluate_checkpoint`, in table order.
-METRICS = ("success_rate", "episode_steps", "episode_s", "full_episode_steps", "full_episode_s", "clip_s",
-           "joint_error_rad", "mpjpe_mm", "mpjpe_local_mm", "cut_rate")
-
 
 def check_positive_int(value, name: str, *, allow_none: bool = False) -> int | None:
     """``value`` as an int >= 1 (``None`` passes if ``allow_none``); else ``ValueError`` naming ``name``.
@@ -141,62 +137,6 @@ class ZeroResidualPolicy(torch.nn.Module):
         return td.set("action", torch.zeros(*td.batch_size, self.action_dim))
 
 
-def _rollout(env, policy, clip_index: np.ndarray, max_steps: int | None, full_steps: np.ndarray) -> dict:
-    """Run every env from its clip's first frame until done (or ``max_steps``); per-episode metrics."""
-    n = len(clip_index)
-    alive = torch.ones(n, dtype=torch.bool)
-    success = torch.zeros(n, dtype=torch.bool)
-    steps = torch.zeros(n)
-    sums = {k: torch.zeros(n) for k in ("joint_error", "mpjpe", "mpjpe_local")}
-    limit = int(full_steps.max()) + 1 if max_steps is None else max_steps
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset(clip_index=clip_index, frame_index=0, ref_mask=True)
-        for _ in range(limit):
-            td = policy(td)
-            td, td_next = env.step_and_maybe_reset(td)
-            nxt = td.get("next")
-            for k in sums:
-                sums[k] += torch.where(alive, nxt.get(k).reshape(-1), torch.zeros(()))
-            steps += alive.float()
-            done = nxt.get("done").reshape(-1)
-            reached_end = nxt.get("truncated").reshape(-1) & ~nxt.get("terminated").reshape(-1)
-            success |= alive & reached_end
-            alive &= ~done
-            if not bool(alive.any()):
-                break
-            td = td_next
-    per_step = steps.clamp_min(1)
-    return {"success": success.float(), "cut": alive.float(), "episode_steps": steps,
-            "joint_error_rad": sums["joint_error"] / per_step, "mpjpe_mm": sums["mpjpe"] / per_step,
-            "mpjpe_local_mm": sums["mpjpe_local"] / per_step}
-
-
-def _tables(episodes_metrics: dict, clip_index: np.ndarray, ids: list[str], split: dict[str, str],
-            full_steps: np.ndarray, clip_s: np.ndarray, dt: float) -> tuple[dict, dict, dict]:
-    """``(per_clip, overall, overall_by_split)`` from per-episode metrics."""
-    m = dict(episodes_metrics)
-    m["episode_s"] = m["episode_steps"] * dt
-    m["full_episode_steps"] = torch.as_tensor(full_steps[clip_index], dtype=torch.float32)
-    m["full_episode_s"] = m["full_episode_steps"] * dt
-    m["clip_s"] = torch.as_tensor(clip_s[clip_index], dtype=torch.float32)
-    m["success_rate"], m["cut_rate"] = m.pop("success"), m.pop("cut")
-
-    def summary(sel: torch.Tensor) -> dict[str, float]:
-        return {k: float(m[k][sel].mean()) for k in METRICS}
-
-    per_clip = {}
-    for c, clip_id in enumerate(ids):
-        per_clip[clip_id] = {"split": split[clip_id], **summary(torch.as_tensor(clip_index == c))}
-    overall = summary(torch.ones(len(clip_index), dtype=torch.bool))
-    by_split = {}
-    splits = np.array([split[ids[c]] for c in clip_index])
-    for name in ("train", "held_out", "other"):
-        sel = splits == name
-        if sel.any() and not sel.all():
-            by_split[name] = summary(torch.as_tensor(sel))
-    return per_clip, overall, by_split
-
-
 @torch.no_grad()
 def evaluate_checkpoint(ckpt: str | Path, *, clips: Sequence[str] | None = None, episodes: int = 2,
                         max_steps: int | None = None, baseline: bool = True) -> dict[str, Any]:
@@ -220,17 +160,13 @@ def evaluate_checkpoint(ckpt: str | Path, *, clips: Sequence[str] | None = None,
     def run(policy_kind: str) -> tuple[dict, dict, dict, float]:
         env, actor, _, _ = load_policy(ckpt, num_envs=len(clip_index), clips=ids,
                                        residual_actions=True if policy_kind == "baseline" else None)
-        library = env.base_env.motion_library
-        lengths = library.lengths.cpu().numpy().astype(np.int64)
-        full_steps = lengths - 1 - scfg.env.ref_steps
-        clip_s = library.duration(torch.arange(len(ids))).cpu().numpy()
-        dt = float(env.base_env.control_dt)
+        full_steps, clip_s, dt = clip_timing(env, scfg.env.ref_steps)
         policy = actor if policy_kind == "policy" else ZeroResidualPolicy(env.action_spec.shape[-1])
         try:
-            metrics = _rollout(env, policy, clip_index, max_steps, full_steps)
+            metrics = rollout_episodes(env, policy, clip_index, max_steps, full_steps)
         finally:
             env.close()
-        return (*_tables(metrics, clip_index, ids, split, full_steps, clip_s, dt), dt)
+        return (*metric_tables(metrics, clip_index, ids, split, full_steps, clip_s, dt), dt)
 
     per_clip, overall, by_split, dt = run("policy")
     out = {"checkpoint": str(ckpt), "stage": int(state["stage"]), "iteration": int(state["iteration"]),
@@ -263,7 +199,7 @@ def render_checkpoint(ckpt: str | Path, out_dir: str | Path, *, steps: int | Non
     steps = check_positive_int(steps, "steps", allow_none=True)
     frames_in_strip = check_positive_int(frames_in_strip, "frames_in_strip")
     out_dir = Path(out_dir)
-    from torchrl_mmppo.envs.render import gl_backend_error, render_filmstrip, render_video
+    from torchrl_mmppo.envs.render import gl_backend_error
 
     reason = gl_backend_error()
     if reason is not None:
@@ -275,32 +211,7 @@ def render_checkpoint(ckpt: str | Path, out_dir: str | Path, *, steps: int | Non
     dt = float(env.base_env.control_dt)
     limit = steps if steps is not None else int(env.base_env.motion_library.lengths[0])
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset(clip_index=np.array([0]), frame_index=0, ref_mask=True)
-        env.base_env.start_recording(0)
-        ended = False
-        for _ in range(limit):
-            td = actor(td)
-            td, td_next = env.step_and_maybe_reset(td)
-            if bool(td.get(("next", "done")).any()):
-                ended = True
-                break
-            td = td_next
-        agent, reference = env.base_env.stop_recording()
-    if ended:  # the recorder also saw the automatic reset that followed the last step
-        agent, reference = agent[:-1], reference[:-1]
+        agent, reference = record_episode(env, actor, steps=limit)
     env.close()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stage = int(state["stage"])
-    stem = name or f"stage{stage}_{clip_id}"
-    strip = out_dir / f"filmstrip_{stem}.png"
-    render_filmstrip(agent, reference, strip, n_frames=frames_in_strip, dt=dt, label=clip_id)
-    files = [strip]
-    try:
-        import imageio_ffmpeg  # noqa: F401
-
-        ext = ".mp4"
-    except ImportError:
-        ext = ".gif"
-    files.append(Path(render_video(agent, reference, out_dir / f"clip_{stem}{ext}")))
-    note = None if ext == ".mp4" else "the clip is a GIF: install imageio-ffmpeg (torchrl-mmppo[video]) for MP4"
-    return files, note
+    stem = name or f"stage{int(state['stage'])}_{clip_id}"
+    return write_media(agent, reference, out_dir, stem=stem, dt=dt, label=clip_id, frames_in_strip=frames_in_strip)
