@@ -32,6 +32,9 @@ BACKBONES = {
     "mlp": ["network.actor_kwargs={hidden_sizes: [32, 32]}", "network.critic_kwargs={hidden_sizes: [32, 32]}"],
     "transformer": ["network.backbone=transformer", "network.actor_kwargs={transformer: cpu}",
                     "network.critic_kwargs={transformer: cpu}"],
+    # a reference-free student pi(o): the export takes no ref_observation / ref_mask inputs
+    "transformer_noref": ["network.backbone=transformer", "network.actor_kwargs={transformer: cpu, use_reference: false}",
+                          "network.critic_kwargs={transformer: cpu}"],
 }
 TOLERANCE = 1e-5
 NUM_ENVS, ROUNDS, STEPS = 16, 2, 4  # 16 envs x 2 rounds x (reset + 3 steps) = 128 observations
@@ -137,7 +140,8 @@ def _paired_actions(run, export_dir, network):
     return torch.cat(exported), torch.cat(eager), torch.cat(masks), inputs, policy
 
 
-CASES = [(b, f, "student") for b in BACKBONES for f in ("torchscript", "onnx")]
+CASES = [(b, f, "student") for b in ("mlp", "transformer") for f in ("torchscript", "onnx")]
+CASES += [("transformer_noref", "onnx", "student")]
 CASES += [("mlp", "onnx", "dagger"), ("transformer", "torchscript", "dagger")]
 
 
@@ -156,6 +160,9 @@ def test_exported_policy_matches_the_training_stack(runs, exports, backbone, fmt
     for n in (1, 3):
         assert torch.allclose(policy(*[x[:n] for x in last_inputs]), full[:n], atol=1e-6, rtol=0)
     meta = json.loads((out / "policy.json").read_text())
+    expected = ["observation", "reference_action"] if backbone.endswith("noref") else \
+        ["observation", "ref_observation", "ref_mask", "reference_action"]
+    assert [i["name"] for i in meta["inputs"]] == expected
     assert meta["parity"]["samples"] >= 100 and meta["parity"]["max_abs_diff"] <= TOLERANCE
 
 
