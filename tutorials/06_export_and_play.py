@@ -93,7 +93,8 @@ def main(args: Args) -> None:
         obs, ref = flat(td, meta["inputs"][0]), flat(td, meta["inputs"][1])
         q_next = td["ref_observation", "joints"].numpy()[:, :56]  # the first of the K reference frames: t + 1
         ref_action = np.clip((2 * q_next[:, to_mocap] - (high + low)) / (high - low), -1, 1).astype(np.float32)
-        worst_formula_error = max(worst_formula_error, float(np.abs(ref_action - env.core.reference_action(1)).max()))
+        env_ref_action = np.asarray(env.core.reference_action(1), dtype=np.float32)
+        worst_formula_error = max(worst_formula_error, float(np.abs(ref_action - env_ref_action).max()))
         action = policy(obs, ref, td["ref_mask"].numpy(), ref_action)
         td = env.step(td.set("action", torch.from_numpy(action)))["next"]
         if bool(td["done"].any()):
