@@ -270,3 +270,84 @@ def test_gae_on_collection_values_equals_torchrl_gae_and_mini_batches_are_the_ro
             assert torch.equal(mb[key], flat[key][rows]), key
     finally:
         trainer.close()
+
+
+def _metrics_rows(folder):
+    return (folder / "metrics.csv").read_text().splitlines()
+
+
+def test_checkpoints_do_not_change_the_training(tmp_path):
+    """A checkpoint every iteration gives the same run as one at the end: episodes go on through them.
+
+    (Until checkpoints carried the collection state, episodes restarted at every checkpoint, so the
+    checkpoint schedule changed the data the policy trained on.)
+    """
+    often = _run(tiny_config("run.checkpoint_interval=1", "iterations=3"), 1, tmp_path / "often")
+    once = _run(tiny_config("run.checkpoint_interval=3", "iterations=3"), 1, tmp_path / "once")
+    a, b = _params(often), _params(once)
+    assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])]
+    drop_timing = lambda rows: [",".join(c for c, h in zip(r.split(","), rows[0].split(",")) if not h.startswith("perf/"))
+                                for r in rows]  # noqa: E731
+    assert drop_timing(_metrics_rows(tmp_path / "often")) == drop_timing(_metrics_rows(tmp_path / "once"))
+
+
+def test_resume_continues_the_episodes_in_flight(tmp_path):
+    """The resumed run's first batch continues the episodes (same clip, frame and return) it left."""
+    cfg = tiny_config("run.checkpoint_interval=1", "iterations=2")
+    first = _run(cfg, 1, tmp_path / "s", stop_after=1)
+    left = first.collector._carrier.clone()
+    resumed = StageTrainer(cfg, 1, tmp_path / "s", resume=True)
+    try:
+        carried = resumed.collector._carrier
+        for key in ("clip_index", "frame_index", "episode_reward", ("observation", "joint_pos")):
+            assert torch.equal(carried.get(key), left.get(key)), key
+        assert int(left.get("frame_index").max()) > 0, "the tiny run must have episodes in progress"
+    finally:
+        resumed.close()
+
+
+def test_checkpoint_without_collection_state_is_refused_with_the_reason(tmp_path):
+    from torchrl_mmppo.training import CheckpointManager
+
+    cfg = tiny_config("run.checkpoint_interval=1", "iterations=2")
+    _run(cfg, 1, tmp_path / "s", stop_after=1)
+    manager = CheckpointManager(tmp_path / "s" / "checkpoints")
+    state = CheckpointManager.load(manager.latest())
+    del state["collection"]
+    manager.save(state, 1)
+    with pytest.raises(RunError, match="no collection state"):
+        StageTrainer(cfg, 1, tmp_path / "s", resume=True)
+
+
+def test_termination_threshold_schedule(tmp_path):
+    cfg = tiny_config("iterations=3", "curriculum.termination_start=0.6", "curriculum.termination_iterations=2",
+                      "env.termination_error_threshold=0.3")
+    trainer = StageTrainer(cfg, 1, tmp_path / "stage1")
+    try:
+        assert [trainer.termination_threshold(k) for k in range(4)] == pytest.approx([0.6, 0.45, 0.3, 0.3])
+        metrics = trainer.train(stop_after=2)
+        assert metrics["curriculum/termination_threshold"] == pytest.approx(0.45)
+        assert trainer.base_env.termination_error_threshold == pytest.approx(0.45)
+    finally:
+        trainer.close()
+
+
+def test_failure_curriculum_sets_the_env_start_weights_and_resumes_exactly(tmp_path):
+    # a tight threshold: the untrained policy loses track (terminates) within the batch
+    over = ("curriculum.enabled=true", "curriculum.uniform_mix=0.5", "env.termination_error_threshold=0.05",
+            "run.checkpoint_interval=1", "iterations=3")
+    straight = StageTrainer(tiny_config(*over), 1, tmp_path / "a")
+    try:
+        straight.train()
+        weights = straight.base_env.start_weights
+        assert torch.allclose(weights.double(), straight.curriculum.weights().to(weights.device))
+        assert float(straight.curriculum.falls.sum()) > 0
+        assert float(weights.max()) > 1.5 * float(weights.min())  # no longer uniform
+        a = _params(straight)
+    finally:
+        straight.close()
+    _run(tiny_config(*over), 1, tmp_path / "b", stop_after=1)
+    resumed = _run(tiny_config(*over), 1, tmp_path / "b", resume=True)
+    b = _params(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])]
+    assert torch.equal(resumed.curriculum.falls, straight.curriculum.falls)

@@ -43,6 +43,7 @@ __all__ = [
     "AMPConfig",
     "RNDConfig",
     "SymmetryConfig",
+    "CurriculumConfig",
     "RunConfig",
     "StageConfig",
     "TrainConfig",
@@ -363,6 +364,37 @@ class SymmetryConfig:
 
 
 @dataclass
+class CurriculumConfig:
+    """Where episodes start and when they end, adapted during the stage (:mod:`torchrl_mmppo.training.curriculum`)."""
+
+    enabled: bool = False
+    """Start episodes more often where the policy recently fell (``FailureCurriculum``)."""
+    bin_frames: int = 30
+    """Start frames per curriculum bin (30 = 1 s of a clip)."""
+    lead_frames: int = 15
+    """A fall at frame f counts for the start bin of frame f - lead_frames."""
+    uniform_mix: float = 0.5
+    """Share of starts kept uniform over every clip's valid starts (1 = no curriculum)."""
+    decay: float = 0.95
+    """Decay of the fall counts per iteration."""
+    termination_start: Optional[float] = None
+    """Termination threshold at the stage's first iteration, tightened linearly to
+    ``env.termination_error_threshold``; ``None``: the env's threshold throughout."""
+    termination_iterations: int = 0
+    """Iterations over which the threshold goes from ``termination_start`` to the env's."""
+
+    def validate(self, path: str) -> None:
+        _check(self.bin_frames >= 1, f"{path}.bin_frames", self.bin_frames, "must be >= 1")
+        _check(self.lead_frames >= 0, f"{path}.lead_frames", self.lead_frames, "must be >= 0")
+        _check(0.0 < self.uniform_mix <= 1.0, f"{path}.uniform_mix", self.uniform_mix, "must be in (0, 1]")
+        _check(0.0 < self.decay <= 1.0, f"{path}.decay", self.decay, "must be in (0, 1]")
+        _check(self.termination_start is None or (math.isfinite(self.termination_start) and self.termination_start > 0),
+               f"{path}.termination_start", self.termination_start, "must be a positive number or None")
+        _check(self.termination_iterations >= 0, f"{path}.termination_iterations", self.termination_iterations,
+               "must be >= 0")
+
+
+@dataclass
 class RunConfig:
     """Run-level settings: seeding, precision, checkpoints, reporting."""
 
@@ -400,8 +432,12 @@ class RunConfig:
     """Control steps of the rendered episode (3 s at 0.03 s per step)."""
     progress: bool = True
     """Show a tqdm progress bar (rank 0)."""
+    stages: list[int] = field(default_factory=lambda: [1, 2])
+    """Stages a ``train`` run trains when ``--stage`` is not given: ``[1, 2]`` (DAgger-MMPPO) or
+    ``[2]`` (stage 2 alone: PPO from scratch when the teacher is off)."""
 
     def validate(self, path: str) -> None:
+        _check(self.stages in ([1, 2], [1], [2]), f"{path}.stages", self.stages, "must be [1, 2], [1] or [2]")
         _check(self.precision in ("fp32", "bf16"), f"{path}.precision", self.precision, "must be one of ['fp32', 'bf16']")
         _check(self.device in ("cpu", "cuda", "auto"), f"{path}.device", self.device, "must be one of ['cpu', 'cuda', 'auto']")
         _check(self.num_threads is None or self.num_threads >= 1, f"{path}.num_threads", self.num_threads, "must be >= 1 or None")
@@ -429,10 +465,11 @@ class StageConfig:
     amp: AMPConfig = field(default_factory=AMPConfig)
     rnd: RNDConfig = field(default_factory=RNDConfig)
     symmetry: SymmetryConfig = field(default_factory=SymmetryConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 
     def validate(self, path: str) -> None:
         _check(self.iterations >= 1, f"{path}.iterations", self.iterations, "must be >= 1")
-        for name in ("env", "ppo", "teacher", "amp", "rnd", "symmetry"):
+        for name in ("env", "ppo", "teacher", "amp", "rnd", "symmetry", "curriculum"):
             getattr(self, name).validate(f"{path}.{name}")
         frames = self.env.num_envs * self.ppo.steps_per_env
         _check(frames >= self.ppo.num_minibatches, f"{path}.ppo.num_minibatches", self.ppo.num_minibatches,
@@ -519,7 +556,32 @@ def _smoke() -> TrainConfig:
     return cfg
 
 
-PRESETS = {"quickstart": _quickstart, "smoke": _smoke}
+# the learning benchmark's four walks (2.5-4.5 s each), the `walk` preset's clips
+BENCHMARK_CLIPS = ("CMU_016_22", "CMU_016_31", "CMU_069_01", "CMU_069_20")
+
+
+def _walk() -> TrainConfig:
+    """PPO from scratch on full physics tracking the four benchmark walks, ~2 h on 2 CPU cores (resumable).
+
+    The recipe the study in ``benchmarks/results/recipe`` measured best on this machine: 256 humanoids x
+    32 steps per iteration (the env's most efficient size), a fixed learning rate of 3e-4.
+    """
+    cfg = TrainConfig(preset="walk")
+    cfg.run.stages = [2]
+    cfg.run.checkpoint_interval = 25
+    cfg.run.eval_episodes = 2
+    s = cfg.stage2
+    s.iterations = 1100  # 9.0M frames
+    s.teacher.enabled = False
+    s.env.clips = list(BENCHMARK_CLIPS)
+    s.env.num_envs = 256
+    s.ppo.steps_per_env = 32
+    s.ppo.schedule = "fixed"
+    s.ppo.lr = 3e-4
+    return cfg
+
+
+PRESETS = {"quickstart": _quickstart, "smoke": _smoke, "walk": _walk}
 
 
 def _is_config(obj: Any) -> bool:

@@ -16,9 +16,17 @@ than a random one, and GAE re-fits it within a few iterations) and the observati
 stage 1's statistics; the DAgger network is ``make_dagger_network(stage-1 actor)``.
 
 Resumable exactly. Every ``run.checkpoint_interval`` iterations the stage writes a checkpoint with
-every weight, optimiser, normaliser, schedule, counter and RNG state (all ranks'), and the collector
-starts fresh episodes from a seed that depends only on (seed, rank, iteration). Checkpoints are
-episode boundaries, so a run resumed from one continues exactly as the uninterrupted run does.
+every weight, optimiser, normaliser, schedule, counter and RNG state, and each rank's collection
+state: the env's (physics state incl. MuJoCo's solver warm start, clip and frame, reference mask,
+previous action, history, its RNG), the collector's in-flight transition (the observation the next
+action is computed from, episode return and step counters) and the start curriculum. Episodes run
+through checkpoints untouched, so a run resumed from one continues exactly as the uninterrupted
+run does, and the checkpoint schedule does not change the training.
+
+Curriculum (``curriculum.*`` of the stage): a :class:`~torchrl_mmppo.training.curriculum.FailureCurriculum`
+updated from every collected batch sets the env's start weights (where the policy falls, episodes
+start more often), and the termination threshold can start looser and tighten linearly to
+``env.termination_error_threshold`` over ``curriculum.termination_iterations`` iterations.
 
 Multi-process (``torchrun``): each rank collects with its own seed; parameters are broadcast from
 rank 0 at the start, every optimiser's gradients are averaged every mini-batch, the adaptive-LR KL is
@@ -41,7 +49,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -203,6 +211,7 @@ class StageTrainer:
 
             self.augment = SymmetryAugment(self.mirror_normalized)
         self._build_loss()
+        self.curriculum = self._build_curriculum()
 
         self.frames_per_batch = self.scfg.env.num_envs * p.steps_per_env
         # the critic's values are stored at collection (as rsl_rl does) and read by GAE
@@ -315,6 +324,15 @@ class StageTrainer:
             control_dt=float(self.base_env.control_dt), lr=r.lr,
         ).to(self.device)
 
+    def _build_curriculum(self):
+        c = self.scfg.curriculum
+        if not c.enabled:
+            return None
+        from torchrl_mmppo.training.curriculum import FailureCurriculum
+
+        return FailureCurriculum(self.base_env.task.num_start_frames.tolist(), bin_frames=c.bin_frames,
+                                 lead_frames=c.lead_frames, uniform_mix=c.uniform_mix, decay=c.decay)
+
     def _build_loss(self) -> None:
         from torchrl_mmppo.objectives import MMPPOLoss
         from torchrl_mmppo.schedules import make_lr_schedule
@@ -426,6 +444,13 @@ class StageTrainer:
                 f"--resume: the checkpoint was written by {len(ranks)} process(es), this run has {self.ctx.world_size}"
             )
         set_rng_state(ranks[self.ctx.rank])
+        collection = state.get("collection")
+        if collection is None:
+            raise RunError(
+                f"--resume: checkpoint {str(latest)!r} has no collection state (it was written by a version that "
+                "restarted episodes at every checkpoint); continue it with that version or start the stage anew"
+            )
+        self._load_collection_state(collection[self.ctx.rank])
 
     def _reapply_settings(self, saved_ppo: dict) -> None:
         """Settings changed on ``--resume`` (recorded by run.py) win over the values the checkpoint restored."""
@@ -439,15 +464,17 @@ class StageTrainer:
             self.lr_schedule.load_state_dict({**self.lr_schedule.state_dict(), "lr": p.lr})
 
     def _save(self) -> Path | None:
-        rngs = self._gather_rng()
+        rngs = self._gather(rng_state())
+        collection = self._gather(self._collection_state())
         if not self.ctx.is_rank0:
             return None
         state = self.state_dict()
         state["rng"] = rngs
+        state["collection"] = collection
         return self.checkpoints.save(state, self.iteration)
 
-    def _gather_rng(self) -> list:
-        mine = rng_state()
+    def _gather(self, mine: Any) -> list:
+        """``mine`` of every rank, in rank order (a one-element list in a single process)."""
         if not self.ctx.active:
             return [mine]
         import torch.distributed as dist
@@ -456,10 +483,34 @@ class StageTrainer:
         dist.all_gather_object(out, mine)
         return out
 
+    def _collection_state(self) -> dict[str, Any]:
+        """This rank's episodes in flight: env state, the collector's carried transition, the curriculum."""
+        # TorchRL's collector has no public accessor for the transition it carries between batches
+        # (the observation the next action is computed from, episode return and step count)
+        carrier = self.collector._carrier
+        state = {"env": self.base_env.state_dict(), "carrier": carrier.to_dict(),
+                 "carrier_batch_size": list(carrier.batch_size)}
+        if self.curriculum is not None:
+            state["curriculum"] = self.curriculum.state_dict()
+        return state
+
+    def _load_collection_state(self, state: dict[str, Any]) -> None:
+        self.base_env.load_state_dict(state["env"])
+        carrier = TensorDict.from_dict(state["carrier"], batch_size=state["carrier_batch_size"])
+        self.collector._carrier = carrier.to(self.collector._carrier.device) if self.collector._carrier.device else carrier
+        if self.curriculum is not None:
+            self.curriculum.load_state_dict(state["curriculum"])
+            self.base_env.start_weights = self.curriculum.weights()
+
     # ------------------------------------------------------------------ one iteration
-    def _restart_episodes(self, k: int) -> None:
-        self.env.set_seed(self.seed + 7919 * (k + 1))
-        self.collector.reset()
+    def termination_threshold(self, k: int) -> float:
+        """The termination threshold on iteration ``k``: linear from ``curriculum.termination_start``
+        to ``env.termination_error_threshold`` over ``curriculum.termination_iterations`` iterations."""
+        c, final = self.scfg.curriculum, self.scfg.env.termination_error_threshold
+        if c.termination_start is None or c.termination_iterations == 0:
+            return final
+        alpha = min(1.0, k / c.termination_iterations)
+        return (1.0 - alpha) * c.termination_start + alpha * final
 
     def _collect(self) -> TensorDictBase:
         if self.dagger is not None:
@@ -609,9 +660,12 @@ class StageTrainer:
         flags = {}
         if self.teacher_schedule is not None:
             flags = self.teacher_schedule.apply(k, self.loss, self.dagger_loss)
-        if k % self.cfg.run.checkpoint_interval == 0:
-            self._restart_episodes(k)
+        threshold = self.termination_threshold(k)
+        self.base_env.termination_error_threshold = threshold
         batch = self._collect()
+        if self.curriculum is not None:
+            self.curriculum.update(batch)
+            self.base_env.start_weights = self.curriculum.weights()
         t_collect = time.perf_counter() - t0
         with torch_threads(self.update_threads):
             metrics = self._learn(batch, k, flags)
@@ -624,7 +678,11 @@ class StageTrainer:
             "perf/collect_s": t_collect,
             "perf/iteration_s": dt,
             "frames": float(self.frames),
+            "curriculum/termination_threshold": threshold,
         })
+        if self.curriculum is not None:
+            w = self.curriculum.weights()
+            metrics["curriculum/start_weight_max_over_uniform"] = float(w.max() * w.numel())
         if self.teacher_schedule is not None:
             metrics["schedule/rho"] = float(self.dagger_loss.teacher_coef)
             metrics["schedule/lambda_I"] = float(flags["teacher_loss_coef"])
