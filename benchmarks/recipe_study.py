@@ -77,12 +77,12 @@ def run_arm(arm: str, seed: int, args) -> dict:
             if trainer.iteration in done:
                 continue
             ckpt = CheckpointManager(run_dir / "checkpoints").latest()
-            ev = evaluate_checkpoint(ckpt, episodes=args.eval_episodes, max_steps=args.eval_max_steps)
+            ev = evaluate_checkpoint(ckpt, episodes=args.eval_episodes, baseline=False)  # to each clip's end
             record["points"].append({"iteration": trainer.iteration, "frames": trainer.frames,
                                      "train_wall_s": round(record["wall_time_s"], 1),
-                                     **ev["summary"], "per_clip": ev["per_clip"]})
+                                     **ev["overall"], "per_clip": ev["per_clip"]})
             write_json(path, record)
-            s = ev["summary"]
+            s = ev["overall"]
             print(f"{arm} seed {seed} it {trainer.iteration} frames {trainer.frames}: success "
                   f"{s['success_rate']:.2f} steps {s['episode_steps']:.0f} mpjpe_l {s['mpjpe_local_mm']:.0f} mm",
                   flush=True)
@@ -139,7 +139,6 @@ def main(argv=None) -> dict:
     parser.add_argument("--iterations", type=int, default=400)
     parser.add_argument("--eval-every", type=int, default=25)
     parser.add_argument("--eval-episodes", type=int, default=1)
-    parser.add_argument("--eval-max-steps", type=int, default=200, help="longer than every benchmark clip")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra override")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/recipe"))
     parser.add_argument("--runs", type=Path, default=Path("runs/recipe"))
