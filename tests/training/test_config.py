@@ -16,11 +16,20 @@ from torchrl_mmppo.training.config import (
 
 def test_presets_validate_and_differ():
     smoke, quick = make_config("smoke"), make_config("quickstart")
-    assert set(PRESETS) == {"smoke", "quickstart"}
+    assert set(PRESETS) == {"smoke", "quickstart", "walk"}
     assert smoke.stage1.fixed_base and not smoke.stage2.fixed_base
     assert not smoke.stage1.teacher.enabled and smoke.stage2.teacher.enabled
     frames = lambda c: sum(s.iterations * s.env.num_envs * s.ppo.steps_per_env for s in (c.stage1, c.stage2))  # noqa: E731
     assert frames(smoke) * 20 < frames(quick)
+
+
+def test_walk_preset_is_ppo_from_scratch_on_the_benchmark_walks():
+    from torchrl_mmppo.training.config import BENCHMARK_CLIPS
+
+    walk = make_config("walk")
+    assert walk.run.stages == [2] and not walk.stage2.teacher.enabled and not walk.stage2.fixed_base
+    assert walk.stage2.env.clips == list(BENCHMARK_CLIPS)
+    assert (walk.stage2.env.num_envs, walk.stage2.ppo.steps_per_env, walk.stage2.ppo.schedule) == (256, 32, "fixed")
 
 
 def test_dotted_overrides_typed_and_stage_shorthand():

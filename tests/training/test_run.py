@@ -240,3 +240,16 @@ def test_torchrun_two_ranks_keep_parameters_identical(tmp_path):
     ckpt = CheckpointManager(tmp_path / "dist" / "stage2" / "checkpoints").load_latest()
     assert len(ckpt["rng"]) == 2 and ckpt["rng"][0]["torch"].ne(ckpt["rng"][1]["torch"]).any()  # per-rank seeds
     assert ckpt["frames"] == 2 * 2 * 4 * 8  # iterations * ranks * envs * steps
+
+
+def test_run_stages_from_the_config_train_stage2_alone(tmp_path):
+    """``run.stages=[2]`` with the teacher off (the ``walk`` preset's plan): PPO from scratch, no stage 1."""
+    from tests.training.conftest import TINY
+    from torchrl_mmppo.training import train_run
+
+    root = tmp_path / "run"
+    report = train_run(preset="walk", out=root, overrides=TINY + [
+        "iterations=1", "run.eval_episodes=1", "run.render=false", "env.clips=[CMU_016_22]"])
+    assert report == root / "report.md" and report.exists()
+    assert (root / "stage2" / "checkpoints").is_dir() and not (root / "stage1").exists()
+    assert json.loads((root / "run.json").read_text())["stages"] == [2]

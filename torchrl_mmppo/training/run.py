@@ -271,14 +271,15 @@ def train_run(*, preset: str | None = None, yaml_path=None, overrides=(), precis
         if precision is not None:
             cfg.run.precision = precision
             cfg.validate()
-        stages = [1, 2] if stage is None else [stage]
+        stages = list(cfg.run.stages) if stage is None else [stage]
         if init_from is not None:
             if stages != [2]:
                 raise RunError("--init-from starts stage 2 from another run's stage 1: use it with --stage 2 "
                                "(a two-stage run starts stage 2 from its own stage 1)")
             init_from = _check_init_from(init_from)
         elif stages == [2] and cfg.stage2.teacher.enabled:
-            raise RunError("--stage 2 needs --init-from RUN (a run whose stage1/checkpoints hold the stage-1 actor)")
+            raise RunError("--stage 2 needs --init-from RUN (a run whose stage1/checkpoints hold the stage-1 actor), "
+                           "or stage2.teacher.enabled=false for PPO from scratch")
         if out is not None and Path(out).exists() and not Path(out).is_dir():
             raise RunError(f"--out {str(out)!r} is a file, not a folder")
         if out is not None and is_run_folder(out) and not overwrite:
