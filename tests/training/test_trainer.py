@@ -294,8 +294,12 @@ def test_checkpoints_do_not_change_the_training(tmp_path):
 def test_resume_continues_the_episodes_in_flight(tmp_path):
     """The resumed run's first batch continues the episodes (same clip, frame and return) it left."""
     cfg = tiny_config("run.checkpoint_interval=1", "iterations=2")
-    first = _run(cfg, 1, tmp_path / "s", stop_after=1)
-    left = first.collector._carrier.clone()
+    first = StageTrainer(cfg, 1, tmp_path / "s")
+    try:
+        first.train(stop_after=1)
+        left = first.collector._carrier.clone()
+    finally:
+        first.close()
     resumed = StageTrainer(cfg, 1, tmp_path / "s", resume=True)
     try:
         carried = resumed.collector._carrier

@@ -168,12 +168,15 @@ class PPOConfig:
     """Value loss: ``"l2"`` (rsl_rl's squared error, the recipe's), ``"l1"`` or ``"smooth_l1"`` (TorchRL's default)."""
     normalize_advantage: bool = True
     """Normalise advantages over the whole batch after GAE (per-mini-batch normalisation is off)."""
-    lr: float = 1e-3
+    lr: float = 3e-4
     """Initial learning rate of the actor-critic optimiser (Adam)."""
-    schedule: str = "adaptive"
-    """``"fixed"``, ``"adaptive"`` (KL rule), ``"linear"`` or ``"cosine"`` (over the stage's iterations)."""
+    schedule: str = "fixed"
+    """``"fixed"``, ``"adaptive"`` (KL rule), ``"linear"`` or ``"cosine"`` (over the stage's iterations).
+    Fixed by default: with 56 action dims and 5 epochs x 4 mini-batches an update that learns ends
+    at a KL of 0.02-0.07 to the behaviour policy, so rsl_rl's rule with its 0.01 target only ever
+    lowers the lr (``benchmarks/kl_within_update.py``; ``benchmarks/README.md``)."""
     desired_kl: float = 0.01
-    """Target KL of the adaptive schedule."""
+    """Target KL of the adaptive schedule (the KL is summed over the action dims)."""
     adaptive_decide: str = "minibatch"
     """When the adaptive schedule decides: ``"minibatch"`` (rsl_rl's rule: the lr climbs during each
     update and falls back at its end) or ``"iteration"`` (once per update, from its last KL)."""
@@ -415,8 +418,8 @@ class RunConfig:
     then, so the update can use every core. ``None``: the cores this process may run on divided by
     the number of ranks. On a machine shared with other busy processes set it to ``num_threads``."""
     checkpoint_interval: int = 10
-    """Iterations between checkpoints (the last iteration is always saved). Also an episode boundary:
-    the collector restarts its episodes after every checkpoint, so a resumed run continues exactly."""
+    """Iterations between checkpoints (the last iteration is always saved). A checkpoint holds the
+    episodes in flight too, so a resumed run continues exactly and the interval does not change training."""
     keep_checkpoints: int = 3
     """Checkpoints kept per stage (older ones are deleted)."""
     eval_episodes: int = 1
@@ -534,7 +537,7 @@ def _quickstart() -> TrainConfig:
         stage.env.num_envs = 64
         stage.ppo.steps_per_env = 32
         stage.ppo.lr = 3e-4
-        stage.ppo.min_lr = 5e-5
+        stage.ppo.schedule = "fixed"
     return cfg
 
 

@@ -368,9 +368,8 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
     from torchrl_mmppo.training.report import StageReport, stage_facts
 
     notes: list[str] = [
-        f"Every {cfg.run.checkpoint_interval} iterations (run.checkpoint_interval) the collector restarts all "
-        "episodes at fresh reference states so that a resumed run continues exactly; the short bumps in the "
-        "curves at those iterations are these restarts.",
+        f"A checkpoint every {cfg.run.checkpoint_interval} iterations (run.checkpoint_interval) holds the "
+        "episodes in flight as well, so a resumed run continues exactly where it stopped.",
         "Training reward and tracking error are averages over the collected steps with the exploration noise; "
         "eval numbers use deterministic actions from the first frame of every clip.",
     ]

@@ -330,7 +330,7 @@ class StageTrainer:
             return None
         from torchrl_mmppo.training.curriculum import FailureCurriculum
 
-        return FailureCurriculum(self.base_env.task.num_start_frames.tolist(), bin_frames=c.bin_frames,
+        return FailureCurriculum(self.base_env.num_start_frames.tolist(), bin_frames=c.bin_frames,
                                  lead_frames=c.lead_frames, uniform_mix=c.uniform_mix, decay=c.decay)
 
     def _build_loss(self) -> None:
@@ -360,7 +360,7 @@ class StageTrainer:
             teacher_coef_mode=t.teacher_coef_mode,
             teacher_loss_coef=t.teacher_loss_coef if t.enabled else None,
             return_student_loc=self.dagger_loss is not None,  # read by the DAgger step
-            return_behavior_kl=self.lr_schedule.needs_kl,  # the KL the adaptive lr rule watches
+            return_behavior_kl=True,  # train/kl: the adaptive lr rule watches it, the report shows it
             **mirror_kwargs,
         )
         # GAE reads the values stored at collection and runs the critic only on the next observations
@@ -591,11 +591,13 @@ class StageTrainer:
                     total = total + out["loss_mirror"]
                     add("loss/mirror", out["loss_mirror"].detach())
                 add("loss/objective", out["loss_objective"].detach())
+                # KL(behaviour || current) from the loss's own forward pass: no extra actor pass
                 if self.lr_schedule.needs_kl:
-                    # KL(behaviour || current) from the loss's own forward pass: no extra actor pass
                     kl = self.ctx.mean(float(out["kl_gaussian"]))
-                    add("train/kl", kl)
                     self.lr_schedule.step_minibatch(kl)
+                    add("train/kl", kl)
+                else:
+                    add("train/kl", out["kl_gaussian"])  # a tensor: synced once per update
                 lr_steps.append(self.optim.param_groups[0]["lr"])  # the lr this mini-batch's step uses
                 groups = [(self.optim, self.params, p.max_grad_norm)]
                 if dagger_on:
