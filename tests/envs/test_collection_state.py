@@ -171,3 +171,15 @@ def test_curriculum_setters_reach_the_env_through_a_transformed_env(library):
     assert torch.equal(env.base_env.start_weights, weights) and env.base_env.termination_error_threshold == 0.2
     td = env.reset()
     assert (td["clip_index"] == 3).all() and (td["frame_index"] == 2).all()
+
+
+def test_reset_with_an_all_false_mask_starts_nothing_and_returns_the_last_observation(library):
+    env = _env(library, num_envs=3)
+    task = env.task
+    task.reset()
+    task.step(env.reference_action().to(task.dtype))
+    before = {k: v.clone() for k, v in task._last_obs.items()}
+    clip, frame = task.clip.clone(), task.frame.clone()
+    obs = task.reset(torch.zeros(3, dtype=torch.bool))
+    assert torch.equal(task.clip, clip) and torch.equal(task.frame, frame)
+    assert set(obs) == set(before) and all(torch.equal(obs[k], before[k]) for k in before)

@@ -432,6 +432,8 @@ class MimicTask:
                 raise ValueError(f"reset mask must have {self.num_envs} entries, got shape {tuple(mask.shape)}")
             ids = torch.nonzero(mask.bool()).flatten()
         clip, frame, coin = self._check_starts(len(ids), clip_index, frame_index, ref_mask)
+        if self._started and len(ids) == 0:  # nothing to start: every env's observation is the last one
+            return {key: value.clone() for key, value in self._last_obs.items()}
         if not self._started:
             if clip is None and coin is None:
                 ids = everyone
