@@ -5,7 +5,8 @@ import pytest
 
 PUBLIC = {
     "torchrl_mmppo.objectives": [
-        "MMPPOLoss", "SmoothL2Loss", "L2Loss", "DAggerLoRALoss", "AMPLoss", "style_reward", "ReuseValueGAE",
+        "MMPPOLoss", "SmoothL2Loss", "L2Loss", "DAggerLoRALoss", "DAggerMMPPOLoss", "AMPLoss", "style_reward",
+        "ReuseValueGAE",
     ],
     "torchrl_mmppo.modules": [
         "MMTransformer", "make_actor", "make_critic", "LoRALinear", "inject_lora", "lora_parameters",

@@ -15,6 +15,7 @@ from torchrl_mmppo.schedules import (
     CosineDecayLR,
     FixedLR,
     LinearDecayLR,
+    TeacherFlags,
     TeacherSchedule,
     make_lr_schedule,
 )
@@ -134,12 +135,13 @@ class TestTeacherSchedule:
             expected_lambda = sched.lambda_I(k) if (k + 1) % 2 == 0 else 0.0
             assert float(coef_buffer) == pytest.approx(expected_lambda)
             assert float(rho_buffer) == pytest.approx(sched.rho(k))
-            assert values == {
-                "imitation_applies": (k + 1) % 2 == 0,
-                "dagger_update": True,
-                "teacher_coef": sched.rho(k),
-                "teacher_loss_coef": sched.lambda_I(k),
-            }
+            assert values == TeacherFlags(
+                imitation_applies=(k + 1) % 2 == 0,
+                dagger_update=True,
+                teacher_coef=sched.rho(k),
+                teacher_loss_coef=sched.lambda_I(k),
+                imitation_coef=expected_lambda,
+            )
         assert float(coef_buffer) == pytest.approx(0.1)  # k = 7: max(0.1, 0.5 * 0.5**3)
         assert sched.last_iteration == 7
 

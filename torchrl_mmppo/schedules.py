@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from numbers import Integral, Real
 
 import torch
@@ -21,6 +22,7 @@ from torch.optim.lr_scheduler import LambdaLR
 
 __all__ = [
     "TeacherSchedule",
+    "TeacherFlags",
     "LRSchedule",
     "FixedLR",
     "AdaptiveKLLR",
@@ -53,6 +55,31 @@ def _check_decay(name: str, value) -> float | None:
 
 def _check_iteration(k) -> int:
     return _check_int("iteration", k, 0)
+
+
+@dataclass(frozen=True)
+class TeacherFlags:
+    """What :meth:`TeacherSchedule.apply` decided for one iteration (and wrote into the losses).
+
+    Attributes:
+        imitation_applies: the imitation term counts on this iteration (``loss_imitation`` carries
+            ``teacher_loss_coef``; otherwise its coefficient is 0).
+        dagger_update: the DAgger network is updated on this iteration.
+        teacher_coef: rho, written into ``DAggerLoRALoss.teacher_coef`` (``None`` when disabled).
+        teacher_loss_coef: lambda_I before the apply gate (``None`` when disabled).
+        imitation_coef: the coefficient written into ``MMPPOLoss.teacher_loss_coef``: lambda_I, or 0.
+
+    Example:
+        >>> flags = TeacherSchedule(0.8, 0.5, teacher_apply_interval=2).apply(0)
+        >>> flags.imitation_applies, flags.dagger_update, flags.imitation_coef
+        (False, True, 0.0)
+    """
+
+    imitation_applies: bool
+    dagger_update: bool
+    teacher_coef: float | None
+    teacher_loss_coef: float | None
+    imitation_coef: float
 
 
 class TeacherSchedule:
@@ -196,18 +223,29 @@ class TeacherSchedule:
         """The coefficient the imitation term gets on iteration ``k``: ``lambda_I(k)`` or 0."""
         return self.lambda_I(k) if self.imitation_applies(k) else 0.0
 
-    def apply(self, k: int, mmppo_loss=None, dagger_loss=None) -> dict:
-        """Write iteration ``k``'s coefficients into the losses; return them for logging.
+    def apply(self, k: int, mmppo_loss=None, dagger_loss=None) -> TeacherFlags:
+        """Write iteration ``k``'s coefficients into the losses; return them as :class:`TeacherFlags`.
 
         ``mmppo_loss.teacher_loss_coef`` gets :meth:`imitation_coef` ``(k)`` (0 when DAgger is
-        disabled); ``dagger_loss.teacher_coef`` gets ``rho(k)``.
+        disabled or imitation does not apply: the coefficient is the imitation term's only gate);
+        ``dagger_loss.teacher_coef`` gets ``rho(k)``. Given a
+        :class:`~torchrl_mmppo.objectives.DAggerMMPPOLoss` as ``mmppo_loss``, its two parts are
+        written and its ``dagger_update`` gate is set to :meth:`dagger_update` ``(k)``.
         """
-        values = {
-            "imitation_applies": self.imitation_applies(k),
-            "dagger_update": self.dagger_update(k),
-            "teacher_coef": self.rho(k),
-            "teacher_loss_coef": self.lambda_I(k),
-        }
+        flags = TeacherFlags(
+            imitation_applies=self.imitation_applies(k),
+            dagger_update=self.dagger_update(k),
+            teacher_coef=self.rho(k),
+            teacher_loss_coef=self.lambda_I(k),
+            imitation_coef=self.imitation_coef(k) if self.enabled else 0.0,
+        )
+        from torchrl_mmppo.objectives.composite import DAggerMMPPOLoss
+
+        if isinstance(mmppo_loss, DAggerMMPPOLoss):
+            if dagger_loss is not None:
+                raise ValueError("pass either a DAggerMMPPOLoss or the two losses, not both")
+            mmppo_loss.dagger_update = flags.dagger_update
+            mmppo_loss, dagger_loss = mmppo_loss.ppo_loss, mmppo_loss.dagger_loss
         if mmppo_loss is not None:
             buffer = getattr(mmppo_loss, "teacher_loss_coef", None)
             if buffer is None:
@@ -217,16 +255,16 @@ class TeacherSchedule:
                         "teacher_loss_coef=None (no imitation term); build it with a float teacher_loss_coef"
                     )
             else:
-                buffer.fill_(self.imitation_coef(k) if self.enabled else 0.0)
+                buffer.fill_(flags.imitation_coef)
         if dagger_loss is not None:
             if not self.enabled:
                 raise ValueError("a DAgger loss was given but this TeacherSchedule has teacher_coef=None (disabled)")
             buffer = getattr(dagger_loss, "teacher_coef", None)
             if not isinstance(buffer, torch.Tensor):
                 raise AttributeError(f"{type(dagger_loss).__name__} has no tensor buffer 'teacher_coef' to write rho into")
-            buffer.fill_(values["teacher_coef"])
+            buffer.fill_(flags.teacher_coef)
         self.last_iteration = _check_iteration(k)
-        return values
+        return flags
 
     def config(self) -> dict:
         return {name: getattr(self, name) for name in self._CONFIG}

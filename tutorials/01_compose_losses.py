@@ -3,10 +3,12 @@
 The whole DAgger-MMPPO update, visible in one file (no trainer): a batched humanoid env, a TorchRL
 Collector whose policy is the student followed by the DAgger network, GAE, a replay buffer of
 mini-batches, then per mini-batch PPO + imitation for the student (one optimizer) and the LoRA
-update of the DAgger network (its own AdamW). The DAgger loss takes the student's mean from the PPO
-forward (``return_student_loc=True``) and depends on LoRA parameters only, so one backward of the
-sum gives each optimizer exactly its own loss's gradient. The teacher schedule writes rho and
-lambda_I into the two losses every iteration.
+update of the DAgger network (its own AdamW). ``DAggerMMPPOLoss`` runs the two losses in one call
+(the DAgger loss takes the student's mean from the PPO forward), so the mini-batch loss is the sum
+of every ``loss_*`` of its output, as with any TorchRL loss; the two losses touch disjoint
+parameters, so one backward gives each optimizer exactly its own loss's gradient. The teacher
+schedule is the one gate: every iteration it writes rho, lambda_I (0 when imitation does not
+apply) and whether the DAgger term runs into the loss; the loop has no flags to check.
 
 Here the "stage-1 policy" is just a freshly initialised actor (tutorial 02 trains a real one); the
 point is the wiring. Run:  python tutorials/01_compose_losses.py --frames 2048
@@ -24,7 +26,7 @@ from torchrl.objectives.value import GAE
 
 from torchrl_mmppo.envs import HumanoidMimicEnv
 from torchrl_mmppo.modules import lora_parameters, make_actor, make_critic, make_dagger_network
-from torchrl_mmppo.objectives import DAggerLoRALoss, MMPPOLoss
+from torchrl_mmppo.objectives import DAggerLoRALoss, DAggerMMPPOLoss, MMPPOLoss
 from torchrl_mmppo.schedules import TeacherSchedule
 from _cli import parse_args  # tutorials/_cli.py: the Args dataclass becomes the CLI
 
@@ -61,8 +63,10 @@ def main(args: Args) -> None:
     collector = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=args.frames,
                           auto_register_policy_transforms=False)
 
-    loss = MMPPOLoss(actor, critic, teacher_coef_mode="kl", teacher_loss_coef=1.0, return_student_loc=True)
-    dagger_loss = DAggerLoRALoss(dagger, actor, teacher_coef=0.9)
+    # TorchRL's ClipPPOLoss arguments (here rsl_rl's choices: no entropy bonus, clipped l2 value loss)
+    ppo_loss = MMPPOLoss(actor, critic, entropy_coeff=0.0, clip_value=True, loss_critic_type="l2",
+                         teacher_coef_mode="kl", teacher_loss_coef=1.0, return_student_loc=True)
+    loss = DAggerMMPPOLoss(ppo_loss, DAggerLoRALoss(dagger, actor, teacher_coef=0.9))
     schedule = TeacherSchedule(0.9, 1.0, teacher_coef_range=(0.1, 0.9), teacher_coef_decay=0.9,
                                teacher_coef_decay_interval=1, teacher_apply_interval=2)
     gae = GAE(gamma=0.95, lmbda=0.95, value_network=critic, vectorized=True)
@@ -75,7 +79,7 @@ def main(args: Args) -> None:
 
     rewards = []
     for k, batch in enumerate(collector):
-        flags = schedule.apply(k, loss, dagger_loss)  # rho -> dagger_loss, lambda_I (or 0) -> loss
+        flags = schedule.apply(k, loss)  # rho, lambda_I (or 0) and the DAgger gate, written into the loss
         with torch.no_grad():
             gae(batch)  # advantage and value_target, bootstrapping through truncations
         buffer.empty()
@@ -83,26 +87,20 @@ def main(args: Args) -> None:
         for _ in range(args.epochs):
             for _ in range(args.minibatches):
                 mb = buffer.sample()
-                out = loss(mb)
-                total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"] + out["loss_imitation"]
-                if flags["dagger_update"]:
-                    # the DAgger network's mean follows the student's (LoRA only), whose mean
-                    # comes from the PPO forward above: no second student pass
-                    d = dagger_loss(mb.set("student_loc", out["student_loc"]))
-                    total = total + d["loss_dagger"]
+                out = loss(mb)  # PPO + imitation, and the DAgger term on DAgger-update iterations
+                total = sum(value for key, value in out.items() if key.startswith("loss_"))
                 optim.zero_grad()
-                dagger_optim.zero_grad()
+                dagger_optim.zero_grad()  # grads to None: a skipped DAgger term leaves LoRA untouched
                 total.backward()  # ONE backward; the two losses touch disjoint parameters
                 torch.nn.utils.clip_grad_norm_(actor_critic, 1.0)
                 optim.step()
-                if flags["dagger_update"]:
-                    dagger_optim.step()
+                dagger_optim.step()
         collector.update_policy_weights_()
         rewards.append(float(batch["next", "reward"].mean()))
         print(f"iter {k}: reward {batch['next', 'reward'].mean():.3f}  tracking error "
               f"{batch['next', 'tracking_error'].mean():.3f}  imitation {float(out['imitation']):.2f} "
-              f"(applied: {flags['imitation_applies']})  rho {flags['teacher_coef']:.2f}  "
-              f"loss_dagger {float(d['loss_dagger'].detach()) if flags['dagger_update'] else float('nan'):.2e}")
+              f"(applied: {flags.imitation_applies})  rho {flags.teacher_coef:.2f}  "
+              f"loss_dagger {float(out['loss_dagger'].detach()) if 'loss_dagger' in out.keys() else float('nan'):.2e}")
     collector.shutdown()
     print(f"\nmean step reward, first -> last iteration: {rewards[0]:.3f} -> {rewards[-1]:.3f}")
     print(WHAT_THE_NUMBERS_MEAN)

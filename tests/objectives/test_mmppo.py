@@ -8,7 +8,8 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.objectives import ClipPPOLoss
 
-from torchrl_mmppo.envs.mirror import MirrorOperator, TermMirror, mirror_loss
+from torchrl_mmppo.envs.mirror import MirrorOperator, TermMirror
+from torchrl_mmppo.objectives.mirror import mirror_loss
 from torchrl_mmppo.objectives import L2Loss, MMPPOLoss, SmoothL2Loss
 from torchrl_mmppo.objectives.mmppo import TEACHER_COEF_MODES
 

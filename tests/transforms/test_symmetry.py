@@ -10,7 +10,7 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
 from torchrl_mmppo.envs.mirror import MirrorOperator, TermMirror
 from torchrl_mmppo.transforms import SymmetryAugment
-from torchrl_mmppo.transforms.symmetry import mirror_loss
+from torchrl_mmppo.objectives.mirror import mirror_loss
 
 torch.set_num_threads(1)
 OBS, ACT = 4, 3

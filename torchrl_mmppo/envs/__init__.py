@@ -8,7 +8,6 @@ _EXPORTS = {
     "MotionLibrary": ".motions",
     "TermMirror": ".mirror",
     "MirrorOperator": ".mirror",
-    "mirror_loss": ".mirror",
     "cmu_humanoid_mirror": ".cmu_mirror",
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -1,4 +1,4 @@
-"""Losses: MMPPOLoss (PPO + imitation), DAggerLoRALoss, AMPLoss, the seed's SmoothL2Loss / L2Loss, ReuseValueGAE."""
+"""Losses: MMPPOLoss (PPO + imitation), DAggerLoRALoss, DAggerMMPPOLoss (the two composed), AMPLoss, the seed's SmoothL2Loss / L2Loss, ReuseValueGAE."""
 from torchrl_mmppo._lazy import lazy_exports
 
 _EXPORTS = {
@@ -6,8 +6,10 @@ _EXPORTS = {
     "SmoothL2Loss": ".mmppo",
     "L2Loss": ".mmppo",
     "DAggerLoRALoss": ".dagger",
+    "DAggerMMPPOLoss": ".composite",
     "AMPLoss": ".amp",
     "style_reward": ".amp",
+    "mirror_loss": ".mirror",
     "gaussian_loc_scale": ".utils",
     "ReuseValueGAE": ".value",
 }

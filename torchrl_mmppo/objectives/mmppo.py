@@ -18,7 +18,8 @@ from tensordict.utils import NestedKey
 from torch import distributions as D, nn
 from torchrl.objectives import ClipPPOLoss
 
-from torchrl_mmppo.envs.mirror import MirrorOperator, mirror_loss
+from torchrl_mmppo.envs.mirror import MirrorOperator
+from torchrl_mmppo.objectives.mirror import mirror_loss
 from torchrl_mmppo.objectives.utils import batch_mask, eval_mode, gaussian_kl, gaussian_loc_scale, masked_mean
 
 __all__ = ["MMPPOLoss", "SmoothL2Loss", "L2Loss", "TEACHER_COEF_MODES"]

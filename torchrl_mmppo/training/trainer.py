@@ -119,6 +119,17 @@ def _clock(seconds: float) -> str:
     return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
 
 
+# every loss term of the update's objective, in the order they are summed, and the metric each is logged as
+_LOSS_TERMS = {
+    "loss_objective": "loss/objective",
+    "loss_critic": "loss/critic",
+    "loss_entropy": None,
+    "loss_imitation": None,  # logged without its coefficient, as "imitation"
+    "loss_mirror": "loss/mirror",
+    "loss_dagger": "loss/dagger",
+}
+
+
 def _mean(values: list) -> float:
     """Mean of floats and/or 0-d tensors, as a float."""
     return float(sum(values) / len(values)) if values else float("nan")
@@ -334,7 +345,7 @@ class StageTrainer:
                                  lead_frames=c.lead_frames, uniform_mix=c.uniform_mix, decay=c.decay)
 
     def _build_loss(self) -> None:
-        from torchrl_mmppo.objectives import MMPPOLoss
+        from torchrl_mmppo.objectives import DAggerMMPPOLoss, MMPPOLoss
         from torchrl_mmppo.schedules import make_lr_schedule
 
         p, t, sym = self.scfg.ppo, self.scfg.teacher, self.scfg.symmetry
@@ -363,6 +374,8 @@ class StageTrainer:
             return_behavior_kl=True,  # train/kl: the adaptive lr rule watches it, the report shows it
             **mirror_kwargs,
         )
+        # the update's one call: every loss_* of its output sums into the mini-batch's loss
+        self.objective = self.loss if self.dagger_loss is None else DAggerMMPPOLoss(self.loss, self.dagger_loss)
         # GAE reads the values stored at collection and runs the critic only on the next observations
         # that are not the following step's (after a reset and at the last step)
         self.gae = ReuseValueGAE(gamma=p.gamma, lmbda=p.lmbda, value_network=self.critic, vectorized=True,
@@ -555,7 +568,7 @@ class StageTrainer:
             optim.step()
         return norms
 
-    def _update(self, batch: TensorDictBase, k: int, flags: dict) -> dict[str, float]:
+    def _update(self, batch: TensorDictBase, k: int) -> dict[str, float]:
         p = self.scfg.ppo
         logs: dict[str, list] = {}
 
@@ -568,29 +581,24 @@ class StageTrainer:
         rb.empty()
         with quiet_storage_init():  # torchrl's INFO line on the first extend would cut into the progress bar
             rb.extend(flat.exclude("next"))  # the losses read only the current step (GAE already ran)
-        imitation_on = flags.get("imitation_applies", False)
-        dagger_on = flags.get("dagger_update", False)
         lr_steps: list[float] = []
         for _ in range(p.num_epochs):
             for _ in range(p.num_minibatches):
                 mb = rb.sample()
                 if self.augment is not None:
                     mb = self.augment(mb.exclude("index"))
-                out = self.loss(mb)
-                total = out["loss_objective"]
-                if "loss_critic" in out.keys():  # absent with critic_coeff=0: the critic is not trained
-                    total = total + out["loss_critic"]
-                    add("loss/critic", out["loss_critic"].detach())
-                if "loss_entropy" in out.keys():
-                    total = total + out["loss_entropy"]
-                if "loss_imitation" in out.keys():
-                    add("loss/imitation", out["imitation"])
-                    if imitation_on:
-                        total = total + out["loss_imitation"]
-                if "loss_mirror" in out.keys():
-                    total = total + out["loss_mirror"]
-                    add("loss/mirror", out["loss_mirror"].detach())
-                add("loss/objective", out["loss_objective"].detach())
+                # the teacher schedule gated this call: lambda_I is 0 off-schedule, and loss_dagger
+                # is present only on DAgger-update iterations
+                out = self.objective(mb)
+                terms = [key for key in _LOSS_TERMS if key in out.keys()]
+                terms += [key for key in out.keys() if key.startswith("loss_") and key not in _LOSS_TERMS]
+                total = sum(out[key] for key in terms)
+                for key in terms:
+                    if _LOSS_TERMS.get(key, key) is not None:
+                        add(_LOSS_TERMS.get(key, key), out[key].detach())
+                for key, name in (("imitation", "loss/imitation"), ("dagger_student_distance", "train/dagger_student_distance")):
+                    if key in out.keys():
+                        add(name, out[key])
                 # KL(behaviour || current) from the loss's own forward pass: no extra actor pass
                 if self.lr_schedule.needs_kl:
                     kl = self.ctx.mean(float(out["kl_gaussian"]))
@@ -600,14 +608,8 @@ class StageTrainer:
                     add("train/kl", out["kl_gaussian"])  # a tensor: synced once per update
                 lr_steps.append(self.optim.param_groups[0]["lr"])  # the lr this mini-batch's step uses
                 groups = [(self.optim, self.params, p.max_grad_norm)]
-                if dagger_on:
-                    # the student mean of the PPO forward above: no second student pass; the
-                    # DAgger loss touches only LoRA parameters, so one backward serves both
-                    d = self.dagger_loss(mb.set("student_loc", out["student_loc"]))
-                    total = total + d["loss_dagger"]
+                if "loss_dagger" in out.keys():  # the DAgger loss touches only LoRA parameters
                     groups.append((self.dagger_optim, self.lora_params, self.scfg.teacher.max_grad_norm))
-                    add("loss/dagger", d["loss_dagger"].detach())
-                    add("train/dagger_student_distance", d["dagger_student_distance"])
                 add("grad_norm/actor_critic", self._joint_step(total, groups)[0])
         if self.amp_loss is not None:
             a = self.scfg.amp
@@ -634,7 +636,7 @@ class StageTrainer:
             metrics["train/kl_last"] = float(logs["train/kl"][-1])  # the policy's whole move over the update
         return metrics
 
-    def _learn(self, batch: TensorDictBase, k: int, flags: dict) -> dict[str, float]:
+    def _learn(self, batch: TensorDictBase, k: int) -> dict[str, float]:
         """The learner phase of an iteration: batch metrics, reward transforms, GAE, the update."""
         metrics = self._episode_metrics(batch)
         with torch.no_grad():
@@ -653,15 +655,15 @@ class StageTrainer:
                 adv = batch.get("advantage")
                 batch.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
         start = time.perf_counter()
-        metrics.update(self._update(batch, k, flags))
+        metrics.update(self._update(batch, k))
         metrics["perf/update_s"] = time.perf_counter() - start
         return metrics
 
     def _iteration(self, k: int) -> dict[str, float]:
         t0 = time.perf_counter()
-        flags = {}
+        flags = None
         if self.teacher_schedule is not None:
-            flags = self.teacher_schedule.apply(k, self.loss, self.dagger_loss)
+            flags = self.teacher_schedule.apply(k, self.objective)
         threshold = self.termination_threshold(k)
         self.base_env.termination_error_threshold = threshold
         batch = self._collect()
@@ -670,7 +672,7 @@ class StageTrainer:
             self.base_env.start_weights = self.curriculum.weights()
         t_collect = time.perf_counter() - t0
         with torch_threads(self.update_threads):
-            metrics = self._learn(batch, k, flags)
+            metrics = self._learn(batch, k)
         self.lr_schedule.step_iteration()
         self.collector.update_policy_weights_()
         self.frames += batch.numel() * self.ctx.world_size
@@ -685,11 +687,11 @@ class StageTrainer:
         if self.curriculum is not None:
             w = self.curriculum.weights()
             metrics["curriculum/start_weight_max_over_uniform"] = float(w.max() * w.numel())
-        if self.teacher_schedule is not None:
+        if flags is not None:
             metrics["schedule/rho"] = float(self.dagger_loss.teacher_coef)
-            metrics["schedule/lambda_I"] = float(flags["teacher_loss_coef"])
-            metrics["schedule/imitation_applied"] = float(bool(flags.get("imitation_applies", False)))
-            metrics["schedule/dagger_updated"] = float(bool(flags.get("dagger_update", False)))
+            metrics["schedule/lambda_I"] = float(flags.teacher_loss_coef)
+            metrics["schedule/imitation_applied"] = float(flags.imitation_applies)
+            metrics["schedule/dagger_updated"] = float(flags.dagger_update)
         return metrics
 
     # ------------------------------------------------------------------ loop

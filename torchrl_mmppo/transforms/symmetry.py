@@ -8,9 +8,9 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
-from torchrl_mmppo.envs.mirror import MirrorOperator, mirror_loss
+from torchrl_mmppo.envs.mirror import MirrorOperator
 
-__all__ = ["SymmetryAugment", "mirror_loss"]
+__all__ = ["SymmetryAugment"]
 
 
 class SymmetryAugment(Transform):
