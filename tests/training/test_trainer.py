@@ -8,6 +8,7 @@ import torch
 
 from tests.training.conftest import tiny_config
 from torchrl_mmppo.training import RunError, StageTrainer
+from torchrl_mmppo.transforms.normalize import normalizer_moments
 
 
 def _params(trainer):
@@ -78,7 +79,7 @@ def test_stage2_starts_from_stage1_and_keeps_its_normaliser(stage1_run, tmp_path
         assert base and all(p.data_ptr() not in {q.data_ptr() for q in trainer.actor.parameters()}
                             for p in trainer.dagger.parameters())
         # stage 1's statistics, plus the one reset the collector made at construction (4 envs)
-        grown = trainer.vecnorm._count - s1.vecnorm._count
+        grown = normalizer_moments(trainer.vecnorm)["count"] - normalizer_moments(s1.vecnorm)["count"]
         assert all(int(c) == 4 for c in grown.values(True, True))
         assert trainer.env.base_env.core.fixed_base is False and s1.env.base_env.core.fixed_base is True
         trainable = [n for n, p in trainer.dagger.named_parameters() if p.requires_grad]
@@ -171,7 +172,8 @@ def test_symmetric_normaliser_commutes_with_the_mirror(stage1_run):
 
     The CMU actuator mirror is affine (offset), so the check also covers the offset cancelling.
     """
-    from torchrl_mmppo.training.components import get_vecnorm, make_env, normalized_mirror, symmetrize_vecnorm
+    from torchrl_mmppo.training.components import make_env
+    from torchrl_mmppo.transforms.normalize import get_vecnorm, normalized_mirror, symmetrize_vecnorm
 
     _, s1 = stage1_run
     env = make_env(tiny_config().stage1, seed=3, normalizer_state=s1.vecnorm.state_dict())

@@ -1,5 +1,5 @@
-"""Builders that turn the typed config into TorchRL objects: the env (with observation normalisation),
-the networks, and the helpers that keep the normaliser consistent across ranks and mirror-symmetric.
+"""Builders that turn the typed config into TorchRL objects: the env (with observation normalisation
+and residual actions, both transforms of :mod:`torchrl_mmppo.transforms`) and the networks.
 
 Observation normalisation is TorchRL's :class:`~torchrl.envs.transforms.VecNormV2` on the env, over
 every term of the ``observation``, ``ref_observation`` and ``privileged`` groups, with one set of
@@ -16,84 +16,16 @@ Example:
 """
 from __future__ import annotations
 
-import warnings
 from typing import Any
 
 import torch
-from tensordict import TensorDict
-from torchrl.envs import RewardSum, Transform, TransformedEnv, VecNormV2
+from torchrl.envs import RewardSum, TransformedEnv
 
 from torchrl_mmppo.training.config import NetworkConfig, StageConfig
+from torchrl_mmppo.transforms.normalize import ObservationNormalizer, normalized_keys
+from torchrl_mmppo.transforms.residual_action import ReferenceResidualAction
 
-__all__ = [
-    "NORMALIZED_GROUPS",
-    "ObservationNormalizer",
-    "ReferenceResidualAction",
-    "make_env",
-    "split_clips",
-    "make_networks",
-    "normalized_keys",
-    "get_vecnorm",
-    "sync_vecnorm",
-    "symmetrize_vecnorm",
-    "normalized_mirror",
-]
-
-NORMALIZED_GROUPS = ("observation", "ref_observation", "privileged")
-
-# VecNormV2 warns that batched containers are "experimental" whenever it is attached to one (also when
-# a collector re-attaches it); one statistic over the batch (reduce_batch_dims=True) is what we use.
-warnings.filterwarnings("ignore", message="Support of ObservationNormalizer for containers with non-empty batch-size")
-
-
-class ObservationNormalizer(VecNormV2):
-    """TorchRL's ``VecNormV2`` with the variance floored at zero before its square root.
-
-    ``VecNormV2`` keeps the first and second moments and normalises with ``sqrt(E[x^2] - E[x]^2)``;
-    for a (nearly) constant feature rounding makes that difference slightly negative and the
-    normalised value NaN. Flooring ``E[x^2]`` at ``E[x]^2`` gives variance 0 there, which the
-    transform's ``eps`` then clamps (statistics, state dict and updates are TorchRL's).
-    """
-
-    def _norm(self, data, loc, var, count):
-        return super()._norm(data, loc, var.apply(lambda v, m: torch.maximum(v, m * m), loc), count)
-
-
-def normalized_keys(observation_spec) -> list[tuple[str, str]]:
-    """The ``(group, term)`` keys the normaliser covers, read from the spec."""
-    keys = []
-    for group in NORMALIZED_GROUPS:
-        if group in observation_spec.keys():
-            keys += [(group, term) for term in observation_spec[group].keys()]
-    if not keys:
-        raise KeyError(f"the env's observation spec has none of the groups {NORMALIZED_GROUPS}")
-    return keys
-
-
-class ReferenceResidualAction(Transform):
-    """The policy's action is a residual around the action that holds the reference pose.
-
-    ``env_action = residual_scale * action + pose_to_action(q_ref[t + 1])``, where ``q_ref[t + 1]`` is
-    the reference joint angles of the frame the step moves to (``pose_to_action`` is dm_control's
-    ``cmu_pose_to_actuation``), clipped to [-1, 1] by the env. A zero action therefore tracks the
-    reference with the actuators' own PD lag; the policy learns the corrections (balance, contacts,
-    lag). The reference pose is read from the simulator's current (clip, frame), so the transform
-    holds no state. Applied on the way in only (``inv``): the collected ``"action"`` is the residual.
-
-    The mirror of a residual is the LINEAR part of the action mirror (its offset cancels, because
-    the actuator mirror maps the reference-pose action of a pose to that of the mirrored pose).
-    """
-
-    def __init__(self, residual_scale: float = 1.0):
-        super().__init__(in_keys_inv=["action"], out_keys_inv=["action"])
-        self.residual_scale = float(residual_scale)
-
-    def reference_action(self) -> torch.Tensor:
-        return torch.as_tensor(self.parent.base_env.core.reference_action(1), dtype=torch.float32)
-
-    def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
-        ref = self.reference_action().to(device=action.device, dtype=action.dtype)
-        return self.residual_scale * action + ref
+__all__ = ["make_env", "split_clips", "make_networks"]
 
 
 def split_clips(env_config) -> tuple[list[str], list[str]]:
@@ -160,77 +92,6 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
     if freeze_normalizer:
         vecnorm.freeze()
     return env
-
-
-def get_vecnorm(env: TransformedEnv) -> VecNormV2:
-    for t in env.transform:
-        if isinstance(t, VecNormV2):
-            return t
-    raise LookupError("the env has no VecNormV2 transform")
-
-
-def _stats(vecnorm: VecNormV2) -> tuple[TensorDict, TensorDict, torch.Tensor]:
-    if vecnorm._loc is None:
-        raise RuntimeError("the observation normaliser has no statistics yet (the env was never reset)")
-    return vecnorm._loc, vecnorm._var, vecnorm._count
-
-
-def sync_vecnorm(vecnorm: VecNormV2, ctx) -> None:
-    """Average the normaliser's first and second moments across ranks (same statistics everywhere).
-
-    With a cumulative normaliser the pooled moments over ranks are the mean of the per-rank moments
-    (equal counts); every rank then normalises its data in the same way.
-    """
-    if not ctx.active:
-        return
-    import torch.distributed as dist
-
-    loc, var, _ = _stats(vecnorm)
-    for td in (loc, var):
-        for value in td.values(True, True):
-            dist.all_reduce(value, op=dist.ReduceOp.SUM)
-            value /= ctx.world_size
-
-
-def symmetrize_vecnorm(vecnorm: VecNormV2, mirror) -> None:
-    """Make the statistics mirror-symmetric, so that normalising commutes with the mirror.
-
-    For a term mirror ``M x = sign * x[perm] + offset`` (an involution), with mean ``m`` and variance
-    ``v = E[x^2] - m^2``: ``m <- (m + M m) / 2`` and ``v <- (v + v[perm]) / 2`` (the stored second
-    moment becomes ``v + m^2``). Then ``M m = m`` and ``v[perm] = v``, so for normalised data
-    ``z = (x - m) / sd`` the mirror is LINEAR: ``(M x - m) / sd = sign * z[perm]``. Use
-    :func:`normalized_mirror` for that operator (SymmetryAugment, the mirror loss).
-    """
-    loc, var, _ = _stats(vecnorm)
-    for group, term in loc.keys(True, True):
-        m = mirror.terms[group][term]
-        mean = loc.get((group, term))
-        second = var.get((group, term))
-        variance = (second - mean * mean).clamp_min(0.0)
-        perm = m.perm.to(mean.device)
-        new_mean = 0.5 * (mean + m(mean))
-        new_var = 0.5 * (variance + variance[..., perm])
-        mean.copy_(new_mean)
-        second.copy_(new_var + new_mean * new_mean)
-
-
-def normalized_mirror(mirror, residual_actions: bool = False):
-    """The env's mirror operator acting on normalised observation groups (offsets dropped there).
-
-    With statistics made symmetric by :func:`symmetrize_vecnorm`, the mirror of a normalised term is
-    ``sign * z[perm]``: the affine offset of a raw-space term mirror (e.g. the CMU actuator mirror,
-    whose joint ranges are not centred) cancels. Actions and AMP features stay raw, so their mirrors
-    are kept as they are, unless ``residual_actions`` (:class:`ReferenceResidualAction`): a residual
-    mirrors with the linear part of the action mirror.
-    """
-    from torchrl_mmppo.envs.mirror import MirrorOperator, TermMirror
-
-    def linear(group):
-        return {t: TermMirror(m.perm, m.sign) for t, m in mirror.terms[group].items()}
-
-    action = TermMirror(mirror.action.perm, mirror.action.sign) if residual_actions else mirror.action
-    return MirrorOperator(linear("observation"), action, ref_observation=linear("ref_observation"),
-                          privileged=linear("privileged"), amp=mirror.amp)
 
 
 def make_networks(env, network: NetworkConfig) -> tuple[Any, Any]:

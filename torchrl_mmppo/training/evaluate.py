@@ -15,7 +15,7 @@ deterministic actions (the Gaussian mean) and reports per clip and under ``"over
 - ``mpjpe_mm`` / ``mpjpe_local_mm``: mean per-body position error, global and root-relative.
 
 The same numbers for the zero-residual control (a policy that only holds the next reference pose:
-residual 0 on :class:`~torchrl_mmppo.training.components.ReferenceResidualAction`) come under
+residual 0 on :class:`~torchrl_mmppo.transforms.ReferenceResidualAction`) come under
 ``"baseline"``: every learning result needs it beside it (in stage 1 it tracks every clip too).
 Clips of the run's held-out split (``env.eval_clips``) are marked ``"held_out"`` and summarised
 separately under ``"overall_by_split"``.

@@ -58,20 +58,19 @@ from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl_mmppo._quiet import quiet_storage_init
 from torchrl_mmppo.objectives.value import ReuseValueGAE
 from torchrl_mmppo.training.checkpoint import CheckpointError, CheckpointManager, rng_state, set_rng_state
-from torchrl_mmppo.training.components import (
-    get_vecnorm,
-    make_env,
-    make_networks,
-    normalized_keys,
-    normalized_mirror,
-    symmetrize_vecnorm,
-    sync_vecnorm,
-)
+from torchrl_mmppo.training.components import make_env, make_networks
 from torchrl_mmppo.training.config import TrainConfig, config_to_dict
 from torchrl_mmppo.training.distributed import DistContext
 from torchrl_mmppo.training.precision import autocast_forward
 from torchrl_mmppo.training.report import MetricsLogger
 from torchrl_mmppo.training.threads import learner_threads, torch_threads
+from torchrl_mmppo.transforms.normalize import (
+    get_vecnorm,
+    normalized_keys,
+    normalized_mirror,
+    symmetrize_vecnorm,
+    sync_vecnorm,
+)
 from torchrl_mmppo.transforms.pack import PackTensors
 
 __all__ = ["StageTrainer", "RunError", "DivergenceError", "seed_everything", "find_stage_checkpoint"]

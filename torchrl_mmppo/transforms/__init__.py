@@ -1,4 +1,4 @@
-"""Transforms: RNDTransform, SymmetryAugment, StyleRewardTransform (AMP), PackTensors (replay buffers)."""
+"""Transforms: RNDTransform, SymmetryAugment, StyleRewardTransform (AMP), PackTensors (replay buffers), ObservationNormalizer, ReferenceResidualAction."""
 from torchrl_mmppo._lazy import lazy_exports
 
 _EXPORTS = {
@@ -6,5 +6,7 @@ _EXPORTS = {
     "SymmetryAugment": ".symmetry",
     "PackTensors": ".pack",
     "StyleRewardTransform": ".amp_reward",
+    "ObservationNormalizer": ".normalize",
+    "ReferenceResidualAction": ".residual_action",
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)
