@@ -101,11 +101,13 @@ def test_schedule_follows_env_steps_in_env_and_batch_modes(toy_env):
     kw = dict(weight=1.0, final_weight=0.0, weight_schedule="linear", initial_step=2, final_step=6, control_dt=0.5)
     rnd = RNDTransform(*nets(), **kw)
     env = TransformedEnv(toy_env, rnd)
+    assert not rnd.training  # TorchRL puts an env's transforms in eval mode ...
+    rnd.freeze()
     env.rollout(2, policy=lambda td: td.set("action", torch.zeros(3, 2)))
-    assert rnd.env_steps.item() == 0, "TorchRL puts an env's transforms in eval mode: nothing is counted"
-    env.train()
+    assert rnd.env_steps.item() == 0, "frozen: nothing is counted"
+    rnd.unfreeze()
     td = env.rollout(8, policy=lambda td: td.set("action", torch.zeros(3, 2)), break_when_any_done=False)
-    assert rnd.env_steps.item() == 8
+    assert rnd.env_steps.item() == 8, "... which does not stop an env-side RNDTransform"
     w = torch.tensor([1.0, 1.0, 1.0, 0.75, 0.5, 0.25, 0.0, 0.0]).reshape(1, 8, 1)
     r_task = -td["next", "observation"].mean(-1, keepdim=True) / 100.0
     torch.testing.assert_close(td["next", "reward"], r_task + 0.5 * w * td["next", "intrinsic_reward"])
@@ -188,3 +190,19 @@ def test_loss_uses_torchrl_rndloss_and_shares_obs_stats():
     with torch.no_grad():
         expected = (rnd.predictor_network(s) - rnd.target_network(s)).pow(2).mean()
     torch.testing.assert_close(loss.detach(), expected)
+
+
+def test_env_side_statistics_advance_in_eval_mode_until_frozen(toy_env):
+    rnd = RNDTransform(*nets(), normalize_reward=True)
+    env = TransformedEnv(toy_env, rnd)
+    policy = lambda td: td.set("action", torch.zeros(3, 2))  # noqa: E731
+    env.rollout(4, policy=policy, break_when_any_done=False)
+    assert not rnd.training and rnd.env_steps.item() == 4
+    stats = {k: v.clone() for k, v in rnd.state_dict().items() if "rms" in k}
+    assert stats and all(v.abs().sum() > 0 for k, v in stats.items() if k.endswith("count"))
+    rnd.freeze()
+    env.rollout(3, policy=policy, break_when_any_done=False)
+    assert rnd.env_steps.item() == 4
+    for k, v in rnd.state_dict().items():
+        if k in stats:
+            assert torch.equal(v, stats[k]), k

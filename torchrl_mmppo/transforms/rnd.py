@@ -43,8 +43,11 @@ class RNDTransform(_TorchRLRNDTransform):
       STEPS its own Adam optimizer (``self.optimizer``; checkpoint ``optimizer.state_dict()``
       alongside the transform's ``state_dict``, which holds the networks, running statistics and
       ``env_steps``);
-    - running statistics and ``env_steps`` advance only in training mode, as in TorchRL: a
-      ``TransformedEnv`` puts its transforms in eval mode, so call ``env.train()`` for collection;
+    - inside an env (the transform's step) the running statistics and ``env_steps`` advance unless
+      :meth:`freeze` was called, like TorchRL's ``VecNormV2``: a ``TransformedEnv`` puts its
+      transforms in eval mode, which would otherwise stop them silently (TorchRL's ``RNDTransform``
+      needs ``env.train()``). Offline (``forward``) they advance in training mode and when not
+      frozen, as for any module; :meth:`freeze` / :meth:`unfreeze` fix them for evaluation;
     - ``forward(batch)`` scores a collected batch (time last: ``[T]`` or ``[N, T]``) offline, with the
       weight of step ``env_steps + t`` at time index ``t``. Use either the env transform or
       ``forward``, not both (the bonus would be added twice).
@@ -125,12 +128,23 @@ class RNDTransform(_TorchRLRNDTransform):
         self.register_buffer("control_dt", torch.tensor(float(control_dt)))
         self.register_buffer("env_steps", torch.zeros((), dtype=torch.long))
         self.max_grad_norm = max_grad_norm
+        self.frozen = False
         self.optimizer = torch.optim.Adam(self.predictor_network.parameters(), lr=lr)
         # Not registered as a submodule: it shares the networks and obs_rms, which this module owns.
         self.__dict__["loss_module"] = RNDLoss(
             self.predictor_network, self.target_network, obs_clip=obs_clip, update_fraction=update_fraction
         )
         self.loss_module.set_keys(observation=("next", "_rnd_state"))
+
+    def freeze(self) -> RNDTransform:
+        """Stop the running statistics and the weight schedule (evaluation); returns ``self``."""
+        self.frozen = True
+        return self
+
+    def unfreeze(self) -> RNDTransform:
+        """Let the statistics and the schedule advance again; returns ``self``."""
+        self.frozen = False
+        return self
 
     def weight_at(self, step: torch.Tensor | int) -> torch.Tensor:
         """The scheduled weight (without ``control_dt``) at env step(s) ``step``."""
@@ -153,11 +167,14 @@ class RNDTransform(_TorchRLRNDTransform):
             parts.append(x.float().reshape(*td.batch_size, -1))
         return torch.cat(parts, dim=-1)
 
-    def intrinsic_reward(self, state: torch.Tensor) -> torch.Tensor:
-        """``r_int`` ``[..., 1]`` of RND states ``[..., S]`` (updates the running stats in training mode)."""
+    def intrinsic_reward(self, state: torch.Tensor, update: bool | None = None) -> torch.Tensor:
+        """``r_int`` ``[..., 1]`` of RND states ``[..., S]``; ``update`` the running statistics
+        (default: in training mode, when not frozen)."""
+        if update is None:
+            update = self.training and not self.frozen
         self._maybe_init_rms(state)
         if self._obs_rms is not None:
-            if self.training:
+            if update:
                 self._obs_rms.update(state)
             state = self._obs_rms.normalize(state).clamp(-self.obs_clip, self.obs_clip)
         with torch.no_grad():
@@ -167,7 +184,7 @@ class RNDTransform(_TorchRLRNDTransform):
         else:
             intrinsic = err.pow(2).mean(dim=-1, keepdim=True)
         if self._reward_rms is not None:
-            if self.training:
+            if update:
                 self._reward_rms.update(intrinsic)
             intrinsic = (intrinsic / self._reward_rms.var.clamp_min(1e-8).sqrt()).clamp(
                 -self.reward_clip, self.reward_clip
@@ -184,9 +201,11 @@ class RNDTransform(_TorchRLRNDTransform):
             next_td.set(self.reward_key, reward + bonus.reshape(reward.shape))
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        intrinsic = self.intrinsic_reward(self.rnd_state(next_tensordict))
+        # an env keeps its transforms in eval mode: here only freeze() stops the statistics and schedule
+        update = not self.frozen
+        intrinsic = self.intrinsic_reward(self.rnd_state(next_tensordict), update=update)
         self._write(next_tensordict, intrinsic, self.weight_at(self.env_steps))
-        if self.training:
+        if update:
             self.env_steps += 1
         return next_tensordict
 
@@ -199,7 +218,7 @@ class RNDTransform(_TorchRLRNDTransform):
         weight = self.weight_at(self.env_steps + torch.arange(steps, device=self.env_steps.device))
         self._write(next_td, intrinsic, weight.reshape(steps, 1))
         tensordict.set("next", next_td)
-        if self.training:
+        if self.training and not self.frozen:
             self.env_steps += steps
         return tensordict
 
