@@ -21,8 +21,9 @@ import dataclasses
 import torch
 from torchrl.modules import MLP
 
-from torchrl_mmppo.envs import HumanoidMimicEnv, mirror_loss
+from torchrl_mmppo.envs import HumanoidMimicEnv
 from torchrl_mmppo.modules import make_actor
+from torchrl_mmppo.objectives import mirror_loss
 from torchrl_mmppo.training import StageTrainer, make_config
 from torchrl_mmppo.transforms import RNDTransform, SymmetryAugment
 from _cli import parse_args  # tutorials/_cli.py: the Args dataclass becomes the CLI
