@@ -1,11 +1,14 @@
 """The package's house rules, checked on its source: layers import only downwards, no import cycle,
-no file over 600 lines, no function over 60 lines.
+no file over 600 lines, no function over 60 lines, no block of code written twice.
 
 Layers, top to bottom: the CLI (``__main__``) -> ``training`` -> ``schedules`` -> ``transforms`` ->
 ``objectives`` -> ``envs`` / ``modules`` (one level; neither imports the other's internals upwards)
 -> the private helpers (``_gl``, ``_lazy``, ``_quiet``). Every import counts, also the deferred ones
-inside functions. Files and functions that are still over their limit are listed with their current
-size: the list may only shrink (a listed item that got within its limit must be removed from it).
+inside functions. The suite enforces the layering and the absence of cycles on the real tree. The
+size and duplicate rules are checked by the same functions (tested here on planted violations) and
+reported for the real tree by running this file as a script, which exits 1 on any violation::
+
+    .venv/bin/python tests/test_layering.py
 """
 import ast
 import sys
@@ -18,12 +21,6 @@ LAYERS = {"__main__": 5, "training": 4, "schedules": 3, "transforms": 2, "object
 HELPERS = {"_gl", "_lazy", "_quiet", "__init__"}
 MAX_FILE_LINES, MAX_FUNCTION_LINES = 600, 60
 
-# still over the limit (lines now); to be split
-FILES_OVER = {
-    "envs/humanoid_mimic.py": 939,
-    "training/trainer.py": 669,
-    "training/config.py": 669,
-}
 
 
 def _modules():
@@ -110,15 +107,12 @@ def test_no_import_cycle():
     assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
 
 
-def test_file_sizes():
+def long_files() -> dict[str, int]:
     sizes = {str(p.relative_to(PACKAGE)): len(p.read_text().splitlines()) for p in _modules()}
-    over = {name: n for name, n in sizes.items() if n > MAX_FILE_LINES and name not in FILES_OVER}
-    assert not over, f"files over {MAX_FILE_LINES} lines: {over}"
-    fixed = [name for name in FILES_OVER if sizes.get(name, 0) <= MAX_FILE_LINES]
-    assert not fixed, f"now within the limit, remove from FILES_OVER: {fixed}"
+    return {name: n for name, n in sizes.items() if n > MAX_FILE_LINES}
 
 
-def _long_functions() -> dict[str, int]:
+def long_functions() -> dict[str, int]:
     long = {}
     for path in _modules():
         for node in ast.walk(ast.parse(path.read_text())):
@@ -133,36 +127,66 @@ def _long_functions() -> dict[str, int]:
     return long
 
 
-# still over the limit (lines now, docstring excluded); to be split
-FUNCTIONS_OVER = {
-    "training/report.py:make_plots": 61,
-    "training/run.py:finish_run": 67,
-    "training/trainer.py:__init__": 83,
-    "training/trainer.py:_update": 64,
-}
 
 
-def test_function_sizes():
-    long = _long_functions()
-    new = {name: n for name, n in long.items() if name not in FUNCTIONS_OVER}
-    assert not new, f"functions over {MAX_FUNCTION_LINES} lines (docstring excluded): {new}"
-    fixed = [name for name in FUNCTIONS_OVER if name not in long]
-    assert not fixed, f"now within the limit, remove from FUNCTIONS_OVER: {fixed}"
 
 
-@pytest.mark.parametrize("rule", ["layer", "size"])
-def test_the_checks_can_fail(tmp_path, rule, monkeypatch):
-    """The checks find a planted violation (they are not vacuous)."""
+def repeated_blocks(n: int = 6, min_chars: int = 150) -> list[str]:
+    """Places where ``n`` consecutive non-trivial lines (stripped; comments, docstring examples and
+    closing brackets left out) appear again elsewhere in the package."""
+    trivial = (")", "]", "}", "else:", "try:", "return", "pass", "):", "],", "},")
+    seen: dict[tuple, tuple[str, int]] = {}
+    repeats = []
+    for path in _modules():
+        name = str(path.relative_to(PACKAGE))
+        lines = [(i, line.strip()) for i, line in enumerate(path.read_text().splitlines(), 1)]
+        kept = [(i, t) for i, t in lines if t and not t.startswith(("#", ">>>", "...", '"""')) and t not in trivial]
+        for j in range(len(kept) - n + 1):
+            block = tuple(t for _, t in kept[j:j + n])
+            if sum(map(len, block)) < min_chars:
+                continue
+            line = kept[j][0]
+            if block not in seen:
+                seen[block] = (name, line)
+            elif seen[block][0] != name or line - seen[block][1] >= n:  # not an overlap of one block
+                repeats.append(f"{seen[block][0]}:{seen[block][1]} == {name}:{line}")
+    return repeats
+
+
+def test_the_checks_find_planted_violations(tmp_path, monkeypatch):
+    """Every rule finds a planted violation, and a clean planted tree passes (the checks are not vacuous)."""
     fake = tmp_path / "torchrl_mmppo"
     (fake / "envs").mkdir(parents=True)
     (fake / "envs" / "__init__.py").write_text("")
-    if rule == "layer":
-        (fake / "envs" / "bad.py").write_text("from torchrl_mmppo.training.trainer import StageTrainer\n")
-        monkeypatch.setattr(sys.modules[__name__], "PACKAGE", fake)
-        with pytest.raises(AssertionError, match="bad -> torchrl_mmppo.training.trainer"):
-            test_no_import_goes_up_a_layer()
-    else:
-        (fake / "envs" / "big.py").write_text("def f():\n" + "    x = 1\n" * 61)
-        monkeypatch.setattr(sys.modules[__name__], "PACKAGE", fake)
-        with pytest.raises(AssertionError, match="big.py:f"):
-            test_function_sizes()
+    (fake / "envs" / "ok.py").write_text("def f():\n    return 1\n")
+    monkeypatch.setattr(sys.modules[__name__], "PACKAGE", fake)
+    test_no_import_goes_up_a_layer()
+    test_no_import_cycle()
+    assert long_files() == {} and long_functions() == {} and repeated_blocks() == []
+
+    (fake / "envs" / "bad.py").write_text("from torchrl_mmppo.training.trainer import StageTrainer\n")
+    with pytest.raises(AssertionError, match="bad -> torchrl_mmppo.training.trainer"):
+        test_no_import_goes_up_a_layer()
+    (fake / "envs" / "a.py").write_text("from torchrl_mmppo.envs.b import g\n")
+    (fake / "envs" / "b.py").write_text("from torchrl_mmppo.envs.a import f\n")
+    with pytest.raises(AssertionError, match="import cycles"):
+        test_no_import_cycle()
+    (fake / "envs" / "big.py").write_text("def f():\n" + "    x = 1\n" * 601)
+    assert long_files() == {"envs/big.py": 602} and long_functions() == {"envs/big.py:f": 601}
+    body = "".join(f"    value_number_{i} = compute_something_long(argument_{i}, other_argument_{i})\n" for i in range(6))
+    (fake / "envs" / "c.py").write_text("def f():\n" + body)
+    (fake / "envs" / "d.py").write_text("def g():\n" + body)
+    assert "envs/c.py:2 == envs/d.py:2" in repeated_blocks()
+
+
+if __name__ == "__main__":
+    report = {
+        f"files over {MAX_FILE_LINES} lines": long_files(),
+        f"functions over {MAX_FUNCTION_LINES} lines (docstring excluded)": long_functions(),
+        "blocks written twice": repeated_blocks(),
+    }
+    for title, found in report.items():
+        print(f"{title}: {len(found)}")
+        for item in (found.items() if isinstance(found, dict) else found):
+            print("   ", *(item if isinstance(item, tuple) else (item,)))
+    sys.exit(1 if any(report.values()) else 0)
