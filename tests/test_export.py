@@ -106,7 +106,7 @@ def _paired_actions(run, export_dir, network):
     from torchrl_mmppo.deploy import ExportedPolicy
     from torchrl_mmppo.deploy.export import EVAL_SEED, find_checkpoint
     from torchrl_mmppo.deploy.playback import make_play_env
-    from torchrl_mmppo.training.components import ReferenceResidualAction
+    from torchrl_mmppo.transforms.residual_action import ReferenceResidualAction
     from torchrl_mmppo.training.evaluate import load_policy
 
     ckpt = find_checkpoint(run)

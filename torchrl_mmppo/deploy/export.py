@@ -98,7 +98,7 @@ def _policy_module(network):
 
 def _normalizer_stats(env) -> dict[tuple[str, str], tuple[torch.Tensor, torch.Tensor]]:
     """``key -> (loc, scale)`` of the env's frozen normaliser, computed as ``ObservationNormalizer`` does."""
-    from torchrl_mmppo.training.components import get_vecnorm
+    from torchrl_mmppo.transforms.normalize import get_vecnorm
 
     vecnorm = get_vecnorm(env)
     if vecnorm._loc is None:
@@ -369,7 +369,8 @@ def _eager_actions(eager, env, samples: list) -> torch.Tensor:
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from torchrl_mmppo.training.components import ReferenceResidualAction, get_vecnorm
+    from torchrl_mmppo.transforms.normalize import get_vecnorm
+    from torchrl_mmppo.transforms.residual_action import ReferenceResidualAction
 
     vecnorm = get_vecnorm(env)
     vecnorm.set_missing_tolerance(True)
