@@ -87,13 +87,28 @@ class PhysicsBackend(abc.ABC):
         error, non-finite state) are flagged; they keep a finite state and the task terminates them.
         """
 
-    @abc.abstractmethod
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Copies of every env's :data:`STATE_FIELDS` (``[N, ...]`` each), enough to replay the next steps exactly."""
+        return {field: getattr(self, field).clone() for field in STATE_FIELDS}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore a :meth:`state_dict` (every env) and recompute the kinematics and velocities at it."""
+        missing = [f for f in STATE_FIELDS if f not in state]
+        if missing:
+            raise KeyError(f"physics state lacks {missing}; a state_dict() holds {list(STATE_FIELDS)}")
+        for field in STATE_FIELDS:
+            target = getattr(self, field)
+            if tuple(state[field].shape) != tuple(target.shape):
+                raise ValueError(f"physics state {field!r} has shape {tuple(state[field].shape)}, "
+                                 f"expected {tuple(target.shape)} ({self.num_envs} envs)")
+        for field in ("qpos", "qvel", "act", "ctrl"):
+            getattr(self, field).copy_(state[field])
+        self._forward_all()
+        self.qacc_warmstart.copy_(state["qacc_warmstart"])  # after the forward pass, which may overwrite it
 
     @abc.abstractmethod
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore a :meth:`state_dict` (every env) and recompute the kinematics at it."""
+    def _forward_all(self) -> None:
+        """Kinematics and velocities (mjSTAGE_VEL) of every env at its current state."""
 
     def close(self) -> None:
         """Release the engine's resources (the backend is unusable afterwards)."""

@@ -112,22 +112,8 @@ class MujocoPhysics(PhysicsBackend):
         reset_by_mujoco = self._time < time_before + 0.5 * self._step_time
         return failed | reset_by_mujoco | ~torch.isfinite(self.qpos).all(1) | ~torch.isfinite(self.qvel).all(1)
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        return {field: getattr(self, field).clone() for field in STATE_FIELDS}
-
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        missing = [f for f in STATE_FIELDS if f not in state]
-        if missing:
-            raise KeyError(f"physics state lacks {missing}; a state_dict() holds {list(STATE_FIELDS)}")
-        for field in STATE_FIELDS:
-            target = getattr(self, field)
-            if tuple(state[field].shape) != tuple(target.shape):
-                raise ValueError(f"physics state {field!r} has shape {tuple(state[field].shape)}, "
-                                 f"expected {tuple(target.shape)} ({self.num_envs} envs)")
-        for field in ("qpos", "qvel", "act", "ctrl"):
-            getattr(self, field).copy_(state[field])
+    def _forward_all(self) -> None:
         self._batch.forward(stage=mujoco.mjtStage.mjSTAGE_VEL)
-        self.qacc_warmstart.copy_(state["qacc_warmstart"])
         self._time.fill_(_CLOCK_START)
 
     def close(self) -> None:

@@ -44,7 +44,7 @@ except ImportError as err:  # pragma: no cover - exercised where the extra is mi
         f"(mujoco-warp and warp-lang); import failed with: {err}"
     ) from err
 
-from torchrl_mmppo.envs.physics.base import STATE_FIELDS, PhysicsBackend
+from torchrl_mmppo.envs.physics.base import PhysicsBackend
 from torchrl_mmppo.envs.walker import WalkerModel
 
 __all__ = ["WarpPhysics", "BUFFER_OVERFLOWS", "warp_device"]
@@ -334,26 +334,10 @@ class WarpPhysics(PhysicsBackend):
                 self._control_step(fixed)
         return wp.to_torch(self._failed).clone()
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        """Copies of every env's ``qpos``, ``qvel``, ``act``, ``ctrl`` and ``qacc_warmstart``: the next steps replay exactly."""
-        return {field: getattr(self, field).clone() for field in STATE_FIELDS}
-
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore a :meth:`state_dict` (every env) and recompute the kinematics and velocities at it."""
-        missing = [f for f in STATE_FIELDS if f not in state]
-        if missing:
-            raise KeyError(f"physics state lacks {missing}; a state_dict() holds {list(STATE_FIELDS)}")
-        for field in STATE_FIELDS:
-            target = getattr(self, field)
-            if tuple(state[field].shape) != tuple(target.shape):
-                raise ValueError(f"physics state {field!r} has shape {tuple(state[field].shape)}, "
-                                 f"expected {tuple(target.shape)} ({self.num_envs} envs)")
-        for field in ("qpos", "qvel", "act", "ctrl"):
-            getattr(self, field).copy_(state[field])
+    def _forward_all(self) -> None:
         with self._on_torch_stream():
             mjw.fwd_position(self._m, self._d)
             mjw.fwd_velocity(self._m, self._d)
-        self.qacc_warmstart.copy_(state["qacc_warmstart"])
 
     def close(self) -> None:
         """Release the graphs and the warp arrays (the backend is unusable afterwards)."""
