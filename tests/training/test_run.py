@@ -202,9 +202,12 @@ def test_kill_9_then_resume_matches_uninterrupted(tmp_path):
     deadline = time.time() + 180
     while not ckpts.list() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before the kill: nothing would be tested"
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    assert proc.wait() == -signal.SIGKILL
     done = CheckpointManager.load(ckpts.latest())["iteration"]
+    assert 1 <= done < 4, f"the kill must land mid-run (after the first checkpoint, before the last): {done}"
+    assert not (tmp_path / "killed" / "report.md").exists()  # the killed run never finished
     _cli("train", "--resume", str(tmp_path / "killed"))
     a = CheckpointManager(tmp_path / "straight" / "stage1" / "checkpoints").load_latest()
     b = ckpts.load_latest()
