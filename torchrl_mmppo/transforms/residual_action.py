@@ -34,8 +34,9 @@ class ReferenceResidualAction(Transform):
         self.residual_scale = float(residual_scale)
 
     def reference_action(self) -> torch.Tensor:
-        """``[N, A]`` the action holding each env's reference pose one frame on."""
-        return torch.as_tensor(self.parent.base_env.core.reference_action(1), dtype=torch.float32)
+        """``[N, A]`` the action holding each env's reference pose one frame on (the env's public
+        :meth:`~torchrl_mmppo.envs.HumanoidMimicEnv.reference_action`)."""
+        return self.parent.base_env.reference_action(steps_ahead=1)
 
     def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
         ref = self.reference_action().to(device=action.device, dtype=action.dtype)
