@@ -1,4 +1,4 @@
-"""Command line: python -m torchrl_mmppo train | eval | render | clips | export | play | bench.
+"""Command line: python -m torchrl_mmppo train | eval | render | clips | export | play.
 
 train with no arguments runs the quick-start: stage 1 (fixed base, PPO) then stage 2
 (DAgger-MMPPO) on the bundled CMU walking clips, and writes a run folder with report.md.
@@ -85,7 +85,6 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--no-baseline", action="store_true", help="skip the zero-residual control")
     pl.add_argument("--out", type=Path, default=None, metavar="DIR", help="default EXPORT_DIR/play")
 
-    sub.add_parser("bench", help="benchmarks live in benchmarks/ (see `make bench`)")
     return parser
 
 
@@ -228,9 +227,6 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command in ("train", "eval", "render", "export", "play"):
         import torchrl_mmppo.envs.render  # noqa: F401  (picks an off-screen GL backend before mujoco loads)
-    if args.command == "bench":
-        print("Benchmarks are scripts in benchmarks/ (bench_env.py, bench_update.py, bench_train.py); run `make bench`.")
-        return 0
     if args.command == "clips":
         return _clips(args)
     _show_progress_messages()
