@@ -27,7 +27,8 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-__all__ = ["METRICS", "rollout_episodes", "metric_tables", "clip_timing", "record_episode", "write_media"]
+__all__ = ["METRICS", "rollout_episodes", "metric_tables", "clip_timing", "evaluate_episodes", "record_episode",
+           "write_media"]
 
 #: Per-clip metrics of :func:`metric_tables` (``eval`` and ``play``), in table order.
 METRICS = ("success_rate", "episode_steps", "episode_s", "full_episode_steps", "full_episode_s", "clip_s",
@@ -101,6 +102,20 @@ def clip_timing(env, ref_steps: int) -> tuple[np.ndarray, np.ndarray, float]:
     lengths = library.lengths.cpu().numpy().astype(np.int64)
     clip_s = library.duration(torch.arange(len(lengths))).cpu().numpy()
     return lengths - 1 - ref_steps, clip_s, float(base.control_dt)
+
+
+def evaluate_episodes(env, policy, clip_index: np.ndarray, ids: list[str], split: dict[str, str], *,
+                      ref_steps: int, max_steps: int | None) -> tuple[dict, dict, dict, float]:
+    """Roll ``policy`` out in ``env`` (closed afterwards) and tabulate it: ``(per_clip, overall, by_split, dt)``.
+
+    The one evaluation of ``eval`` and ``play``: :func:`rollout_episodes` then :func:`metric_tables`.
+    """
+    full_steps, clip_s, dt = clip_timing(env, ref_steps)
+    try:
+        metrics = rollout_episodes(env, policy, clip_index, max_steps, full_steps)
+    finally:
+        env.close()
+    return (*metric_tables(metrics, clip_index, ids, split, full_steps, clip_s, dt), dt)
 
 
 @torch.no_grad()

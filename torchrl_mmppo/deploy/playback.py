@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from torchrl_mmppo.deploy.runtime import ExportedPolicy, ExportError
-from torchrl_mmppo.rollout import clip_timing, metric_tables, record_episode, rollout_episodes, write_media
+from torchrl_mmppo.rollout import evaluate_episodes, record_episode, write_media
 
 __all__ = ["play", "make_play_env"]
 
@@ -114,13 +114,9 @@ def play(export_dir: str | Path, *, clips: Sequence[str] | None = None, episodes
 
     def run(kind: str):
         env = make_play_env(meta, num_envs=len(clip_index), clips=ids, seed=seed)
-        full_steps, clip_s, dt = clip_timing(env, meta["env"]["ref_steps"])
         actor = _exported_actor(policy, env) if kind == "policy" else _hold_reference(env)
-        try:
-            metrics = rollout_episodes(env, actor, clip_index, max_steps, full_steps)
-        finally:
-            env.close()
-        return (*metric_tables(metrics, clip_index, ids, split, full_steps, clip_s, dt), dt)
+        return evaluate_episodes(env, actor, clip_index, ids, split, ref_steps=meta["env"]["ref_steps"],
+                                 max_steps=max_steps)
 
     per_clip, overall, by_split, dt = run("policy")
     results = {"export": str(export_dir), "format": meta["format"], "network": meta["network"], "stage": stage,

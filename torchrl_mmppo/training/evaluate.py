@@ -46,7 +46,7 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_mmppo.rollout import METRICS, clip_timing, metric_tables, record_episode, rollout_episodes, write_media
+from torchrl_mmppo.rollout import METRICS, evaluate_episodes, record_episode, write_media
 from torchrl_mmppo.training.checkpoint import CheckpointManager
 from torchrl_mmppo.training.components import make_env, make_networks, split_clips
 from torchrl_mmppo.training.config import config_from_dict
@@ -160,13 +160,9 @@ def evaluate_checkpoint(ckpt: str | Path, *, clips: Sequence[str] | None = None,
     def run(policy_kind: str) -> tuple[dict, dict, dict, float]:
         env, actor, _, _ = load_policy(ckpt, num_envs=len(clip_index), clips=ids,
                                        residual_actions=True if policy_kind == "baseline" else None)
-        full_steps, clip_s, dt = clip_timing(env, scfg.env.ref_steps)
         policy = actor if policy_kind == "policy" else ZeroResidualPolicy(env.action_spec.shape[-1])
-        try:
-            metrics = rollout_episodes(env, policy, clip_index, max_steps, full_steps)
-        finally:
-            env.close()
-        return (*metric_tables(metrics, clip_index, ids, split, full_steps, clip_s, dt), dt)
+        return evaluate_episodes(env, policy, clip_index, ids, split, ref_steps=scfg.env.ref_steps,
+                                 max_steps=max_steps)
 
     per_clip, overall, by_split, dt = run("policy")
     out = {"checkpoint": str(ckpt), "stage": int(state["stage"]), "iteration": int(state["iteration"]),
