@@ -10,7 +10,9 @@ episode rules, the fixed-base mode and the reward are described in :mod:`torchrl
 Why ``GymLikeEnv``: it carries the task's tensors as they are (the action reaches the task as a
 tensor on the env's device, ``_convert_actions_to_numpy = False``, and the observation dict is wrapped
 without copies), and keeps TorchRL's reset-kwarg plumbing, which :meth:`HumanoidMimicEnv.reset`'s
-chosen starts use. Its one device sync per step is the ``done.any()`` of its frame-skip loop.
+chosen starts use. Its frame-skip loop's ``done.any()`` (a device sync every step) is skipped where
+there is nothing to skip (``frame_skip=1``, :meth:`HumanoidMimicEnv.read_done`), so on a device the
+env's step and its automatic partial resets read nothing back to the host (``MimicTask.sync_free``).
 """
 from __future__ import annotations
 
@@ -128,7 +130,10 @@ class HumanoidMimicEnv(GymLikeEnv):
             no_ref_fraction=no_ref_fraction, termination_error_threshold=termination_error_threshold,
             reward_weights=reward_weights, seed=seed, backend=backend, device=device, **task_kwargs,
         )
-        super().__init__(device=task.device, batch_size=torch.Size([task.num_envs]), task=task)
+        # convert_actions_to_numpy=False: _EnvWrapper's own default (True) would override the class
+        # attribute, sending every action through numpy (a GPU -> host -> GPU round trip per step)
+        super().__init__(device=task.device, batch_size=torch.Size([task.num_envs]), task=task,
+                         convert_actions_to_numpy=False)
         self._mirror = None
 
     # ---- _EnvWrapper / GymLikeEnv hooks
@@ -180,6 +185,18 @@ class HumanoidMimicEnv(GymLikeEnv):
             else:
                 out[key] = value
         return out
+
+    def read_done(self, terminated=None, truncated=None, done=None):
+        """GymLikeEnv's done reader without its ``done.any()`` when ``frame_skip=1`` (then it breaks nothing).
+
+        With one frame per step the "break the frame-skip loop" flag is never used, and computing it
+        is a host synchronisation on a GPU; the flags themselves are the same tensors.
+        """
+        if self.wrapper_frame_skip != 1:
+            return super().read_done(terminated=terminated, truncated=truncated, done=done)
+        if done is None:
+            done = terminated if truncated is None else truncated | terminated
+        return terminated, truncated, done, False
 
     def _output_transform(self, step_outputs_tuple):
         obs, reward, terminated, truncated, info = step_outputs_tuple
@@ -235,6 +252,14 @@ class HumanoidMimicEnv(GymLikeEnv):
         if self._mirror is None:
             self._mirror = self._env.mirror_operator()
         return self._mirror
+
+    def read_flags(self) -> dict[str, float]:
+        """What the device flagged since the last call (:meth:`MimicTask.read_flags`): call it once per iteration.
+
+        Returns the physics buffer overflows of a ``"warp"`` env as a metric; raises ``ValueError``
+        naming the envs that got non-finite actions on a device.
+        """
+        return self._env.read_flags()
 
     def reference_action(self, steps_ahead: int = 1) -> torch.Tensor:
         """``[N, 56]`` float32 actions holding each env's reference pose ``steps_ahead`` frames on (:meth:`MimicTask.reference_action`)."""

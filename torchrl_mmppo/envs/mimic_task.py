@@ -24,7 +24,17 @@ dm_control's tracking error (``0.5 * mean |body position error| + 0.5 * mean |jo
 ``termination_error_threshold`` (settable between steps) or the simulation failed; truncation when the
 last frame with ``ref_steps`` future frames is reached. Actions are in actuator order (alphabetical
 joint names, dm_control's convention), in [-1, 1]: values outside are clipped (as MuJoCo's
-``ctrlrange`` would); non-finite values raise ``ValueError`` naming the offending env indices.
+``ctrlrange`` would); non-finite values raise ``ValueError`` naming the offending env indices (on
+the CPU in that step; on a device at the next :meth:`MimicTask.read_flags`, see below).
+
+Host synchronisation (``MimicTask.sync_free``, True on every device but the CPU). On a GPU a step
+and an automatic partial reset read nothing back to the host, so the CPU can queue the next steps
+while the GPU works: non-finite actions are flagged on the device (those envs keep their previous
+action and terminate) and :meth:`MimicTask.read_flags`, called once per training iteration, raises
+the ``ValueError`` naming them; a partial reset draws a start for every env and applies it where the
+mask is True (``torch.where``, the backend's ``reset_masked``) instead of picking the reset envs'
+ids. On the CPU, where a synchronisation costs nothing, the host path is kept (the error raised in
+the step itself, resets by ids), so CPU results are unchanged.
 
 Stage-1 mode (``fixed_base=True``). The root is driven kinematically along the reference, raised by
 ``fixed_base_lift`` metres so the feet never reach the floor: before every physics substep the root
@@ -69,6 +79,7 @@ plus ``alive`` per step, minus ``energy`` times the mean squared actuator force 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import numbers
 from collections.abc import Sequence
@@ -85,6 +96,8 @@ __all__ = [
     "RewardWeights", "MimicTask", "OBSERVATION_TERMS", "REFERENCE_TERMS", "EXTRA_PRIVILEGED_TERMS",
     "OBSERVATION_KINDS", "REFERENCE_KINDS", "BASE_TERMS", "DIAGNOSTICS", "CONTROL_TIMESTEP",
 ]
+
+logger = logging.getLogger(__name__)
 
 CONTROL_TIMESTEP = 0.03
 # term -> size, for one time step
@@ -215,6 +228,8 @@ class MimicTask:
         generator: the :class:`torch.Generator` every random draw uses.
         walker: the :class:`~torchrl_mmppo.envs.walker.WalkerModel` (index tables).
         motion_library: the :class:`~torchrl_mmppo.envs.motions.MotionLibrary`.
+        sync_free: whether :meth:`step` and random partial resets avoid host synchronisations (module
+            docstring); default ``device.type != "cpu"``, settable (tests set it on the CPU).
 
     Example:
         >>> import torch
@@ -296,6 +311,9 @@ class MimicTask:
         self._recording: tuple[int, list, list] | None = None
         self._last_obs: dict | None = None
         self._started = False
+        self.sync_free = self.device.type != "cpu"
+        self._nonfinite_actions = torch.zeros(n, dtype=torch.bool, device=d)  # flagged where sync_free
+        self._overflows_read = 0
         self.generator = torch.Generator(device=d)
         self.seed(seed)
 
@@ -430,6 +448,8 @@ class MimicTask:
             mask = torch.as_tensor(mask, device=self.device).reshape(-1)
             if mask.shape != (self.num_envs,):
                 raise ValueError(f"reset mask must have {self.num_envs} entries, got shape {tuple(mask.shape)}")
+            if self.sync_free and self._started and clip_index is None and frame_index is None and ref_mask is None:
+                return self._reset_masked(mask.bool())
             ids = torch.nonzero(mask.bool()).flatten()
         clip, frame, coin = self._check_starts(len(ids), clip_index, frame_index, ref_mask)
         if self._started and len(ids) == 0:  # nothing to start: every env's observation is the last one
@@ -452,7 +472,9 @@ class MimicTask:
         """Advance every env by one control step.
 
         Args:
-            actions: ``[N, 56]`` in actuator order; clipped to [-1, 1]; non-finite rows raise ``ValueError``.
+            actions: ``[N, 56]`` in actuator order; clipped to [-1, 1]; non-finite rows raise ``ValueError``
+                (with :attr:`sync_free`: they are flagged, those envs keep their previous action and
+                terminate, and :meth:`read_flags` raises).
 
         Returns:
             ``(obs, reward [N], terminated [N] bool, truncated [N] bool, info)``, the reward in the
@@ -469,8 +491,12 @@ class MimicTask:
             raise ValueError(f"actions must be floating point, got dtype {a.dtype}")
         a = a.to(self.dtype)
         bad = ~torch.isfinite(a).all(1)
-        if bool(bad.any()):
-            raise ValueError(f"non-finite actions for env indices {torch.nonzero(bad).flatten().tolist()}")
+        if not self.sync_free:
+            if bool(bad.any()):
+                raise ValueError(f"non-finite actions for env indices {torch.nonzero(bad).flatten().tolist()}")
+        else:  # flagged on the device, raised by read_flags(); those envs hold their last action and terminate
+            self._nonfinite_actions |= bad
+            a = torch.where(bad[:, None], self.prev_action, a)
         a = a.clamp(-1.0, 1.0)
         self._ctrl[:, self._actuator_ids] = a
         failed = self.physics.step(self._ctrl, self._root_targets() if self.fixed_base else None)
@@ -479,6 +505,8 @@ class MimicTask:
         obs, ev = self._observe()
         reward, terms = self._reward(ev)
         terminated = (ev["tracking_error"] > self.termination_error_threshold) | failed.to(self.device)
+        if self.sync_free:
+            terminated = terminated | bad
         truncated = (self.frame >= self._last_frame(self.clip)) & ~terminated
         return obs, reward, terminated, truncated, {"reward_terms": terms}
 
@@ -491,6 +519,32 @@ class MimicTask:
         ev = self._evaluate()
         ev["reward"], ev["reward_terms"] = self._reward(ev)
         return ev
+
+    def read_flags(self) -> dict[str, float]:
+        """Read what the device flagged since the last call (one host synchronisation: once per iteration).
+
+        Returns ``{"physics/buffer_overflows": n}``, the world-steps since the last call that failed on a
+        contact or constraint buffer overflow, for a backend that counts them (``"warp"``), else ``{}``.
+
+        Raises:
+            ValueError: non-finite actions reached :meth:`step` since the last call (only with
+                :attr:`sync_free`; on the CPU the step raises at once), naming the env indices.
+        """
+        count = getattr(self.physics, "overflow_count", None)
+        parts = [self._nonfinite_actions.long()] + ([] if count is None else [count.reshape(-1).long()])
+        values = torch.cat(parts).tolist()  # the one read from the device
+        bad = [i for i, flag in enumerate(values[:self.num_envs]) if flag]
+        self._nonfinite_actions.zero_()
+        if bad:
+            raise ValueError(f"non-finite actions for env indices {bad} (flagged on the device since the last "
+                             "read_flags(); those envs were terminated)")
+        if count is None:
+            return {}
+        total = int(sum(values[self.num_envs:]))
+        new, self._overflows_read = total - self._overflows_read, total
+        if new:
+            logger.warning("%s", self.physics.overflow_report())
+        return {"physics/buffer_overflows": float(new)}
 
     def set_state(self, qpos: torch.Tensor, qvel: torch.Tensor, act: torch.Tensor | None = None) -> None:
         """Overwrite every env's physics state and recompute its kinematics (the solver's warm start is cleared).
@@ -671,6 +725,15 @@ class MimicTask:
         if ref_mask is None:
             ref_mask = torch.rand(n, generator=self.generator, device=self.device) >= self.no_ref_fraction
         self.clip[ids], self.frame[ids], self.ref_mask[ids] = clip, frame, ref_mask
+        qpos, qvel, act, ctrl, hold = self._start_state(clip, frame)
+        self.physics.reset_envs(ids, qpos, qvel, act, ctrl)
+        self._ctrl[ids] = ctrl
+        self.prev_action[ids] = hold
+        self._last_action[ids] = hold
+
+    def _start_state(self, clip: torch.Tensor, frame: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(qpos, qvel, act, ctrl, hold)`` of reference starts at ``(clip, frame)`` ``[M]`` (``hold``: the action holding the pose)."""
+        n = len(clip)
         g = self.reference.start[clip] + frame
         f = self.reference.fields
         qvel = torch.zeros(n, self.physics.qvel.shape[1], dtype=self.dtype, device=self.device)
@@ -682,10 +745,35 @@ class MimicTask:
         act[:, self._actuated_act] = hold
         ctrl = torch.zeros(n, self.physics.ctrl.shape[1], dtype=self.dtype, device=self.device)
         ctrl[:, self._actuator_ids] = hold
-        self.physics.reset_envs(ids, self._pose_qpos(g), qvel, act, ctrl)
-        self._ctrl[ids] = ctrl
-        self.prev_action[ids] = hold
-        self._last_action[ids] = hold
+        return self._pose_qpos(g), qvel, act, ctrl, hold
+
+    def _reset_masked(self, mask: torch.Tensor) -> dict:
+        """:meth:`reset` of the envs where ``mask`` is True at random starts, with no host synchronisation.
+
+        The device path of a partial reset (:attr:`sync_free`): a start and a reference coin are drawn
+        for every env and applied where ``mask`` is True (``torch.where``), the backend resets those
+        worlds from full rows (:meth:`~torchrl_mmppo.envs.physics.base.PhysicsBackend.reset_masked`),
+        and the observation of every env is computed, the others keeping their previous one. Nothing
+        depends on how many envs reset, so no count or index is read back from the device. It draws
+        ``num_envs`` starts where the host path draws one per reset env, so the two paths consume the
+        generator differently (the CPU default, ``sync_free=False``, keeps the host path).
+        """
+        n = self.num_envs
+        u = torch.multinomial(self._start_weights, n, replacement=True, generator=self.generator)
+        clip = torch.searchsorted(self._start_cdf, u, right=True)
+        frame = u - (self._start_cdf[clip] - self._num_starts[clip])
+        coin = torch.rand(n, generator=self.generator, device=self.device) >= self.no_ref_fraction
+        self.clip = torch.where(mask, clip, self.clip)
+        self.frame = torch.where(mask, frame, self.frame)
+        self.ref_mask = torch.where(mask, coin, self.ref_mask)
+        qpos, qvel, act, ctrl, hold = self._start_state(clip, frame)
+        self.physics.reset_masked(mask, qpos, qvel, act, ctrl)
+        rows = mask[:, None]
+        self._ctrl = torch.where(rows, ctrl, self._ctrl)
+        self.prev_action = torch.where(rows, hold, self.prev_action)
+        self._last_action = torch.where(rows, hold, self._last_action)
+        obs, _ = self._observe(reset_mask=mask)
+        return obs
 
     def _pose_qpos(self, g: torch.Tensor) -> torch.Tensor:
         """Walker qpos ``[M, nq]`` of the reference poses at global frames ``g`` (raised in fixed-base mode)."""
@@ -803,15 +891,47 @@ class MimicTask:
         block = torch.cat(flat, 1).float()
         return dict(zip(terms, block.split([f.shape[1] for f in flat], 1)))
 
-    def _observe(self, reset_ids: torch.Tensor | None = None) -> tuple[dict, dict]:
-        """Every env's observation after a step (``reset_ids=None``) or after a reset of envs ``reset_ids``.
+    def _observe(self, reset_ids: torch.Tensor | None = None, reset_mask: torch.Tensor | None = None) -> tuple[dict, dict]:
+        """Every env's observation after a step (no argument) or after a reset of envs ``reset_ids``.
 
         After a step the history buffers shift by one. After a partial reset only the reset envs are
         computed and their buffers filled with their first observation; the other envs' observations
-        are the previous ones (their state did not change). ``ev`` covers the computed envs.
+        are the previous ones (their state did not change). ``ev`` covers the computed envs. With
+        ``reset_mask`` ([N] bool, the device path of :meth:`_reset_masked`) every env is computed
+        and the rows outside the mask are taken from the previous observation with ``torch.where``.
         """
+        if reset_mask is not None:
+            return self._observe_masked(reset_mask)
         subset = reset_ids is not None and self._last_obs is not None and len(reset_ids) < self.num_envs
         ids = reset_ids if subset else None
+        new, ev = self._terms(ids)
+        if subset:  # the previous observation, with the reset envs' rows replaced
+            obs = {}
+            for key, value in new.items():
+                obs[key] = self._last_obs[key].clone()
+                obs[key][ids] = value
+        else:
+            obs = new
+        for term in OBSERVATION_TERMS:
+            # a new buffer every time: tensors handed out earlier are never written again
+            value, buf = new["privileged", term], self._history[term]
+            if reset_ids is None:
+                buf = torch.cat([buf[:, 1:], value.unsqueeze(1)], dim=1)
+            else:
+                buf = buf.clone()
+                buf[reset_ids] = (value if subset else value[reset_ids]).unsqueeze(1)
+            self._history[term] = buf
+            obs["observation", term] = buf[:, 0] if self.history == 1 else buf
+        obs["ref_mask"] = self.ref_mask.clone()
+        obs["clip_index"] = self.clip.clone()
+        obs["frame_index"] = self.frame.clone()
+        self._last_obs = obs
+        if self._recording is not None:
+            self._record()
+        return obs, ev
+
+    def _terms(self, ids=None) -> tuple[dict, dict]:
+        """The reference, privileged, AMP and diagnostic terms of envs ``ids`` (all: ``None``), and their evaluation."""
         sel = slice(None) if ids is None else ids
         ev = self._evaluate(ids)
         wf, rf = ev["walker"], ev["reference"]
@@ -832,21 +952,18 @@ class MimicTask:
         new.update({("privileged", term): value for term, value in privileged.items()})
         new["amp_observation"] = self._amp_features(wf, rf)
         new.update(self._as_float32({key: ev[key] for key in DIAGNOSTICS}))
-        if subset:  # the previous observation, with the reset envs' rows replaced
-            obs = {}
-            for key, value in new.items():
-                obs[key] = self._last_obs[key].clone()
-                obs[key][ids] = value
-        else:
-            obs = new
+        return new, ev
+
+    def _observe_masked(self, mask: torch.Tensor) -> tuple[dict, dict]:
+        new, ev = self._terms()
+        obs = {}
+        for key, value in new.items():
+            keep = mask.reshape(-1, *([1] * (value.ndim - 1)))
+            obs[key] = torch.where(keep, value, self._last_obs[key])
+        rows = mask[:, None, None]
         for term in OBSERVATION_TERMS:
-            # a new buffer every time: tensors handed out earlier are never written again
-            value, buf = privileged[term], self._history[term]
-            if reset_ids is None:
-                buf = torch.cat([buf[:, 1:], value.unsqueeze(1)], dim=1)
-            else:
-                buf = buf.clone()
-                buf[reset_ids] = (value if subset else value[reset_ids]).unsqueeze(1)
+            value = obs["privileged", term]  # the reset envs' first observation, the others' last one
+            buf = torch.where(rows, value.unsqueeze(1), self._history[term])  # a new buffer, as after a step
             self._history[term] = buf
             obs["observation", term] = buf[:, 0] if self.history == 1 else buf
         obs["ref_mask"] = self.ref_mask.clone()

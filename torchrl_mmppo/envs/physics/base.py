@@ -76,6 +76,16 @@ class PhysicsBackend(abc.ABC):
         reset does, and their kinematics and velocities (``mjSTAGE_VEL``) are computed.
         """
 
+    def reset_masked(self, mask: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, act: torch.Tensor,
+                     ctrl: torch.Tensor) -> None:
+        """:meth:`reset_envs` of the envs where ``mask`` ([N] bool) is True, from full rows ``[N, nq]`` ... ``[N, nu]``.
+
+        Rows where ``mask`` is False are ignored. The default picks the ids on the host (a device
+        synchronisation); a GPU backend overrides it so that the reset stays on the device.
+        """
+        ids = torch.nonzero(mask).flatten()
+        self.reset_envs(ids, qpos[ids], qvel[ids], act[ids], ctrl[ids])
+
     @abc.abstractmethod
     def step(self, ctrl: torch.Tensor, root_targets: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """One control step: ``n_substeps`` physics steps with ``ctrl [N, nu]`` held; returns failed ``[N]`` bool.

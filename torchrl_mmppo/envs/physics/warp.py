@@ -188,6 +188,35 @@ def _reset_worlds(
     failed[i] = False
 
 
+@wp.kernel
+def _reset_masked_worlds(
+    mask: wp.array(dtype=wp.bool), qpos_in: wp.array2d(dtype=float), qvel_in: wp.array2d(dtype=float),
+    act_in: wp.array2d(dtype=float), ctrl_in: wp.array2d(dtype=float),
+    qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float), act: wp.array2d(dtype=float),
+    ctrl: wp.array2d(dtype=float), warmstart: wp.array2d(dtype=float), qacc: wp.array2d(dtype=float),
+    act_dot: wp.array2d(dtype=float), qfrc_applied: wp.array2d(dtype=float), time: wp.array(dtype=float),
+    overflow: wp.array(dtype=int), failed: wp.array(dtype=wp.bool),
+):
+    # _reset_worlds for the worlds where mask is True, rows indexed by world: no ids, no host round trip
+    i = wp.tid()
+    if mask[i]:
+        for j in range(qpos.shape[1]):
+            qpos[i, j] = qpos_in[i, j]
+        for j in range(qvel.shape[1]):
+            qvel[i, j] = qvel_in[i, j]
+            warmstart[i, j] = 0.0
+            qacc[i, j] = 0.0
+            qfrc_applied[i, j] = 0.0
+        for j in range(act.shape[1]):
+            act[i, j] = act_in[i, j]
+            act_dot[i, j] = 0.0
+        for j in range(ctrl.shape[1]):
+            ctrl[i, j] = ctrl_in[i, j]
+        time[i] = 0.0
+        overflow[i] = 0
+        failed[i] = False
+
+
 class WarpPhysics(PhysicsBackend):
     """``num_envs`` CMU humanoids on MuJoCo Warp (float32), their state as torch views on ``device``.
 
@@ -300,6 +329,33 @@ class WarpPhysics(PhysicsBackend):
             wp.launch(
                 _reset_worlds, dim=rows,
                 inputs=[wp.from_torch(ids.contiguous(), dtype=wp.int64), *inputs],
+                outputs=[d.qpos, d.qvel, d.act, d.ctrl, d.qacc_warmstart, d.qacc, d.act_dot, d.qfrc_applied,
+                         d.time, d.overflow, self._failed],
+            )
+            mjw.fwd_position(self._m, d)
+            mjw.fwd_velocity(self._m, d)
+
+    def reset_masked(self, mask: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, act: torch.Tensor,
+                     ctrl: torch.Tensor) -> None:
+        """:meth:`reset_envs` of the worlds where ``mask`` ([N] bool) is True, from full ``[N, ...]`` rows.
+
+        One kernel over every world (a world outside the mask keeps its state) and the forward stages:
+        nothing is read back to the host, so a partial reset costs no device synchronisation.
+        """
+        m, n = self.walker.model, self.num_envs
+        mask = torch.as_tensor(mask, device=self.device).reshape(-1)
+        if mask.shape != (n,) or mask.dtype != torch.bool:
+            raise ValueError(f"mask must be a bool tensor of shape [{n}], got {tuple(mask.shape)} {mask.dtype}")
+        inputs = []
+        for name, x, dim in (("qpos", qpos, m.nq), ("qvel", qvel, m.nv), ("act", act, m.na), ("ctrl", ctrl, m.nu)):
+            x = torch.as_tensor(x)
+            if x.shape != (n, dim):
+                raise ValueError(f"{name} must have shape [{n}, {dim}] (one row per world), got {tuple(x.shape)}")
+            inputs.append(wp.from_torch(x.to(self.device, torch.float32).contiguous()))
+        d = self._d
+        with self._on_torch_stream():
+            wp.launch(
+                _reset_masked_worlds, dim=n, inputs=[wp.from_torch(mask.contiguous(), dtype=wp.bool), *inputs],
                 outputs=[d.qpos, d.qvel, d.act, d.ctrl, d.qacc_warmstart, d.qacc, d.act_dot, d.qfrc_applied,
                          d.time, d.overflow, self._failed],
             )
