@@ -29,7 +29,7 @@ def test_cuda_without_gpu_is_a_clear_error(tmp_path):
 def test_warp_backend_trains_both_stages(tmp_path):
     pytest.importorskip("mujoco_warp", reason="MuJoCo Warp missing: pip install 'torchrl-mmppo[gpu]'")
     from torchrl_mmppo.training import StageTrainer
-    from torchrl_mmppo.training.report import read_metrics
+    from torchrl_mmppo.training.report import StageReport, _facts_table, read_metrics, stage_facts
 
     cfg = tiny_config(*TRAIN)
     rows = {}
@@ -49,5 +49,12 @@ def test_warp_backend_trains_both_stages(tmp_path):
         assert any(not torch.equal(a, b.detach()) for a, b in zip(before, trainer.actor.parameters()))
         for key in ("train/reward", "loss/objective", "loss/critic"):
             assert all(math.isfinite(r[key]) for r in rows[stage]), key
+        # the backend's overflow count reaches the metrics once per iteration, and the report's facts
+        assert [r["physics/buffer_overflows"] for r in rows[stage]] == [0.0, 0.0]
+        facts = stage_facts(rows[stage], iterations=2, frames=512, wall_time=1.0, min_lr=1e-5, max_lr=1e-2,
+                            desired_kl=0.01, schedule="adaptive")
+        assert facts["buffer_overflows"] == 0
+        assert "| physics buffer overflows (warp; world-steps terminated) | 0 |" in "\n".join(
+            _facts_table([StageReport("s", facts)]))
         if stage == 2:
             assert trainer.dagger is not None  # DAgger-MMPPO: the LoRA teacher rode along on the warp env

@@ -319,6 +319,9 @@ def stage_facts(rows: Sequence[Mapping[str, float]], *, iterations: int, frames:
         vals = [r[key] for r in rows if key in r]
         if vals:
             facts[name] = _frac(int(sum(vals)), len(vals))
+    overflows = [r["physics/buffer_overflows"] for r in rows if "physics/buffer_overflows" in r]
+    if overflows:  # the warp backend counts the world-steps terminated on a contact/constraint buffer overflow
+        facts["buffer_overflows"] = int(sum(overflows))
     n = max(1, len(rows) // 10)
     for key, name in (("train/reward", "reward"), ("train/tracking_error", "tracking_error"),
                       ("train/episode_return", "episode_return"), ("train/success_rate", "train_success")):
@@ -444,6 +447,8 @@ def _facts_table(stages: Sequence[StageReport]) -> list[str]:
         ("lambda_I (imitation weight)", lambda f: coef(f, "lambda_I")),
         ("imitation term applied", lambda f: f.get("imitation_applied", "")),
         ("DAgger network updated", lambda f: f.get("dagger_updated", "")),
+        ("physics buffer overflows (warp; world-steps terminated)",
+         lambda f: f"{f['buffer_overflows']:,}" if "buffer_overflows" in f else ""),
         ("train reward per step, first -> last 10%", lambda f: arrow(f, "reward")),
         ("train tracking error, first -> last 10%", lambda f: arrow(f, "tracking_error")),
         ("train episode return, first -> last 10%", lambda f: arrow(f, "episode_return", "{:.1f}")),

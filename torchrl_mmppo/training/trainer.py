@@ -666,6 +666,7 @@ class StageTrainer:
         threshold = self.termination_threshold(k)
         self.base_env.termination_error_threshold = threshold
         batch = self._collect()
+        env_flags = self.base_env.read_flags()  # the device's flags, read once per iteration (overflows, bad actions)
         if self.curriculum is not None:
             self.curriculum.update(batch)
             self.base_env.start_weights = self.curriculum.weights()
@@ -682,6 +683,7 @@ class StageTrainer:
             "perf/iteration_s": dt,
             "frames": float(self.frames),
             "curriculum/termination_threshold": threshold,
+            **env_flags,
         })
         if self.curriculum is not None:
             w = self.curriculum.weights()
