@@ -173,3 +173,23 @@ def test_warp_reset_masked_touches_only_the_mask(warp_env):
     torch.testing.assert_close(p.xpos[mask, root], p.qpos[mask, :3], rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="mask must be a bool tensor"):
         p.reset_masked(mask.long(), new_qpos, p.qvel, p.act, p.ctrl)
+
+
+def test_masked_reset_draws_by_start_weights(library):
+    """The device path's inverse-CDF draw follows start_weights: only starts with a positive weight occur."""
+    env = _env(library)
+    env.task.sync_free = True
+    td = env.reset()
+    w = torch.zeros(len(env.start_weights), dtype=torch.float64)
+    offsets, counts = env.start_offsets, env.num_start_frames
+    last = len(counts) - 1
+    allowed = {(3, 7), (9, 0), (last, int(counts[last]) - 1)}  # the table's last start included, its first not
+    for c, f in allowed:
+        w[int(offsets[c]) + f] = 1.0
+    assert w[0] == 0.0 and w[-1] == 1.0
+    env.start_weights = w
+    seen = set()
+    for _ in range(20):
+        td = env._reset(td.clone().set("_reset", torch.ones(N, 1, dtype=torch.bool)))
+        seen |= set(zip(td["clip_index"].tolist(), td["frame_index"].tolist()))
+    assert seen == allowed

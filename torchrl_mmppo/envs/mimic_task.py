@@ -750,8 +750,8 @@ class MimicTask:
     def _reset_masked(self, mask: torch.Tensor) -> dict:
         """:meth:`reset` of the envs where ``mask`` is True at random starts, with no host synchronisation.
 
-        The device path of a partial reset (:attr:`sync_free`): a start and a reference coin are drawn
-        for every env and applied where ``mask`` is True (``torch.where``), the backend resets those
+        The device path of a partial reset (:attr:`sync_free`): a start (by inverse CDF of
+        :attr:`start_weights`, so a zero weight is never drawn) and a reference coin are drawn for every env and applied where ``mask`` is True (``torch.where``), the backend resets those
         worlds from full rows (:meth:`~torchrl_mmppo.envs.physics.base.PhysicsBackend.reset_masked`),
         and the observation of every env is computed, the others keeping their previous one. Nothing
         depends on how many envs reset, so no count or index is read back from the device. It draws
@@ -759,7 +759,10 @@ class MimicTask:
         generator differently (the CPU default, ``sync_free=False``, keeps the host path).
         """
         n = self.num_envs
-        u = torch.multinomial(self._start_weights, n, replacement=True, generator=self.generator)
+        # inverse-CDF draw of the weighted starts (torch.multinomial may check its input on the host)
+        cdf = torch.cumsum(self._start_weights, 0)
+        x = torch.rand(n, generator=self.generator, device=self.device, dtype=cdf.dtype) * cdf[-1]
+        u = torch.searchsorted(cdf, x, right=True).clamp_max(len(cdf) - 1)
         clip = torch.searchsorted(self._start_cdf, u, right=True)
         frame = u - (self._start_cdf[clip] - self._num_starts[clip])
         coin = torch.rand(n, generator=self.generator, device=self.device) >= self.no_ref_fraction
