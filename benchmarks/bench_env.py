@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import format_table, machine_info, set_threads, write_json  # noqa: E402
+from benchmarks.common import format_table, machine_info, report, set_threads  # noqa: E402
 
 
 def write_dm_control_hdf5(library, path, clip_ids=None) -> list[str]:
@@ -343,9 +343,7 @@ def main(argv=None):
         "dm_control": dm,
         "target": {"ratio_at_256": 0.8, "task_share_at_256": 0.05},
     }
-    if args.json:
-        print(f"wrote {write_json(args.json, payload)}")
-    return payload
+    return report(payload, args.json)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import format_table, load_average, machine_info, write_json  # noqa: E402
+from benchmarks.common import format_table, load_average, machine_info, report  # noqa: E402
 
 LEARNER_TARGET = 0.30
 PHASES = ("collect", "update", "learner_other", "other")
@@ -141,10 +141,7 @@ def main(argv=None) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
         out = args.out if args.out is not None else Path(tmp)
         result = run(preset, iterations, args.overrides, skip, out, config=args.config)
-    print(format_result(result))
-    if args.json is not None:
-        write_json(args.json, result)
-    return result
+    return report(result, args.json, format_result(result))
 
 
 if __name__ == "__main__":

@@ -59,9 +59,9 @@ from benchmarks.common import (  # noqa: E402
     interleaved_times,
     load_average,
     machine_info,
+    report,
     set_threads,
     synchronized,
-    write_json,
 )
 from torchrl_mmppo.training.config import PPOConfig, RunConfig, TeacherConfig  # noqa: E402
 
@@ -744,10 +744,7 @@ def main(argv=None) -> dict:
     if torch.device(cfg.device).type == "cuda" and not torch.cuda.is_available():
         parser.error(f"--device {cfg.device}: torch {torch.__version__} sees no CUDA GPU")
     result = run(cfg, args.variants, with_breakdown=args.breakdown)
-    print(format_result(result))
-    if args.json is not None:
-        write_json(args.json, result)
-    return result
+    return report(result, args.json, format_result(result))
 
 
 if __name__ == "__main__":

@@ -218,3 +218,12 @@ def write_json(path: str | os.PathLike, payload: dict) -> Path:
     tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
     tmp.replace(path)
     return path
+
+
+def report(payload: dict, json_path: str | os.PathLike | None, text: str | None = None) -> dict:
+    """The end of every benchmark's ``main()``: print its table, write its JSON when asked, return it."""
+    if text is not None:
+        print(text)
+    if json_path:
+        print(f"wrote {write_json(json_path, payload)}")
+    return payload
