@@ -279,9 +279,7 @@ def _main_backend(parser, args) -> dict:
     print(format_table(header, format_backend_result(result)))
     result["machine"] = machine_info()
     print(f"\n{result['backend']} on {result['device']}: {result['machine'].get('gpu') or result['machine']['cpu']}")
-    if args.json:
-        write_json(args.json, result)
-    return result
+    return report(result, args.json)
 
 
 def main(argv=None):
