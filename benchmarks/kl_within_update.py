@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import machine_info, write_json  # noqa: E402
+from benchmarks.common import machine_info, report  # noqa: E402
 
 SCHEDULES = {
     "adaptive_per_minibatch": ["ppo.schedule=adaptive", "ppo.lr=3e-4", "ppo.min_lr=5e-5", "ppo.adaptive_decide=minibatch"],
@@ -81,9 +81,7 @@ def main(argv=None) -> dict:
             kl = u["kl"]
             print(f"{name:26s} {i:6d} {kl[0]:8.4f}/{kl[len(kl) // 2]:.4f}/{kl[-1]:.4f} "
                   f"{min(u['lr']):10.2e}..{max(u['lr']):.2e} {u['lr_after_update']:9.2e}", flush=True)
-    if args.json is not None:
-        write_json(args.json, out)
-    return out
+    return report(out, args.json)
 
 
 if __name__ == "__main__":

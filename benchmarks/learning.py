@@ -53,7 +53,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import load_average, machine_info, write_json  # noqa: E402
+from benchmarks.common import load_average, machine_info, report, write_json  # noqa: E402
 
 CLIPS = ("CMU_016_22", "CMU_016_31", "CMU_069_01", "CMU_069_20")
 ARMS = ("dagger_mmppo", "ppo_scratch")
@@ -317,10 +317,8 @@ def main(argv=None) -> dict:
         "machine": machine_info(load_start),
     }
     png = plot(results, proto, out / "learning.png")
-    write_json(out / "learning.json", payload)
-    print(format_summary(arms))
-    print(f"wrote {out / 'learning.json'} and {png}; total {payload['wall_time_s'] / 60:.1f} min")
-    return payload
+    print(f"wrote {png}; total {payload['wall_time_s'] / 60:.1f} min")
+    return report(payload, out / "learning.json", format_summary(arms))
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ from typing import Callable
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import format_table, machine_info, write_json  # noqa: E402
+from benchmarks.common import format_table, machine_info, report  # noqa: E402
 
 TINY = ["run.progress=false", "run.num_threads=1", "run.update_threads=1", "iterations=2", "env.num_envs=4",
         "ppo.steps_per_env=8", "ppo.num_epochs=1", "ppo.num_minibatches=2",
@@ -572,12 +572,9 @@ def main(argv=None) -> dict:
         mine = Counter(r["outcome"] for r in results if r["category"] == category)
         rows.append([category, sum(mine.values()), mine["clear"], mine["works"], mine["unclear"], mine["silent"]])
     rows.append(["total", len(results), totals["clear"], totals["works"], totals["unclear"], totals["silent"]])
-    print(format_table(["category", "cases", "clear", "works", "unclear", "silent"], rows))
     payload = {"totals": {"cases": len(results), **{k: totals[k] for k in ("clear", "works", "unclear", "silent")}},
                "wall_s": round(time.perf_counter() - start, 1), "cases": results, "machine": machine_info()}
-    if args.json is not None:
-        write_json(args.json, payload)
-    return payload
+    return report(payload, args.json, format_table(["category", "cases", "clear", "works", "unclear", "silent"], rows))
 
 
 if __name__ == "__main__":
