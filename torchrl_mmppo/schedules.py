@@ -21,6 +21,7 @@ import torch
 from torch.optim.lr_scheduler import LambdaLR
 
 __all__ = [
+    "TEACHER_LOSS_COEF_DIRECTIONS",
     "TeacherSchedule",
     "TeacherFlags",
     "LRSchedule",
@@ -31,6 +32,10 @@ __all__ = [
     "make_lr_schedule",
     "LR_SCHEDULES",
 ]
+
+
+#: How lambda_I moves every ``teacher_loss_coef_decay_interval`` iterations.
+TEACHER_LOSS_COEF_DIRECTIONS = ("decay", "increase")
 
 
 def _check_int(name: str, value, minimum: int) -> int:
@@ -141,7 +146,7 @@ class TeacherSchedule:
             raise ValueError(f"teacher_coef (rho) must be in [0, 1], got {teacher_coef!r}")
         if self.enabled and not float(teacher_loss_coef) >= 0.0:
             raise ValueError(f"teacher_loss_coef (lambda_I) must be >= 0, got {teacher_loss_coef!r}")
-        if teacher_loss_coef_direction not in ("decay", "increase"):
+        if teacher_loss_coef_direction not in TEACHER_LOSS_COEF_DIRECTIONS:
             raise ValueError(
                 f"teacher_loss_coef_direction must be 'decay' or 'increase', got {teacher_loss_coef_direction!r}"
             )
@@ -185,6 +190,19 @@ class TeacherSchedule:
         "teacher_apply_interval",
         "teacher_update_interval",
     )
+
+    @classmethod
+    def from_config(cls, config) -> TeacherSchedule:
+        """Build from any object carrying the constructor's settings as attributes of the same names
+        (e.g. :class:`~torchrl_mmppo.training.config.TeacherConfig`).
+
+        Example:
+            >>> from types import SimpleNamespace
+            >>> cfg = SimpleNamespace(**TeacherSchedule(0.8, 0.5).config())
+            >>> TeacherSchedule.from_config(cfg).config() == TeacherSchedule(0.8, 0.5).config()
+            True
+        """
+        return cls(**{name: getattr(config, name) for name in cls._CONFIG})
 
     def imitation_applies(self, k: int) -> bool:
         k = _check_iteration(k)

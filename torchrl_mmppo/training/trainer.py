@@ -1,4 +1,5 @@
-"""One training stage of DAgger-MMPPO, wired from TorchRL components.
+"""One training stage of DAgger-MMPPO, wired from TorchRL components: the loop and the update here,
+the construction of the parts and the registry of their state in :mod:`torchrl_mmppo.training.build`.
 
 Data flows one way (ARCHITECTURE.md): ``HumanoidMimicEnv`` (+ ``VecNormV2`` observation
 normalisation) -> TorchRL ``Collector`` (policy: the student actor and the critic, plus in stage 2 the
@@ -49,29 +50,16 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from tensordict import TensorDictBase
 
 from torchrl_mmppo._quiet import quiet_storage_init
-from torchrl_mmppo.objectives.value import ReuseValueGAE
+from torchrl_mmppo.training.build import StageParts
 from torchrl_mmppo.training.checkpoint import CheckpointError, CheckpointManager, rng_state, set_rng_state
-from torchrl_mmppo.training.components import make_env, make_networks
-from torchrl_mmppo.training.config import TrainConfig, config_to_dict
+from torchrl_mmppo.training.config import TrainConfig
 from torchrl_mmppo.training.distributed import DistContext
-from torchrl_mmppo.training.precision import autocast_forward
 from torchrl_mmppo.training.report import MetricsLogger
 from torchrl_mmppo.training.threads import learner_threads, torch_threads
-from torchrl_mmppo.transforms.normalize import (
-    get_vecnorm,
-    normalized_keys,
-    normalized_mirror,
-    symmetrize_vecnorm,
-    sync_vecnorm,
-)
-from torchrl_mmppo.transforms.pack import PackTensors
+from torchrl_mmppo.transforms.normalize import symmetrize_vecnorm, sync_vecnorm
 
 __all__ = ["StageTrainer", "RunError", "DivergenceError", "seed_everything", "find_stage_checkpoint"]
 
@@ -134,7 +122,13 @@ def _mean(values: list) -> float:
     return float(sum(values) / len(values)) if values else float("nan")
 
 
-class StageTrainer:
+def _add(logs: dict[str, list], name: str, value) -> None:
+    """Append one mini-batch's ``value`` of metric ``name``; tensors are kept as they are (one device
+    sync per metric per update, not per mini-batch)."""
+    logs.setdefault(name, []).append(value.detach() if torch.is_tensor(value) else float(value))
+
+
+class StageTrainer(StageParts):
     """Trains one stage (1: fixed base, PPO; 2: DAgger-MMPPO) and writes its stage folder.
 
     The folder gets ``checkpoints/``, ``metrics.csv``, ``csv/`` and ``tensorboard/`` (rank 0 only).
@@ -190,65 +184,12 @@ class StageTrainer:
                 "from a stage-1 actor: pass --init-from RUN (a run folder with stage1/checkpoints) or run both stages"
             )
 
-        p = self.scfg.ppo
-        # mujoco.batch lives on the CPU; the warp backend steps on the run's device, so no frame leaves it
-        env_device = self.device if self.scfg.env.backend == "warp" else torch.device("cpu")
-        self.env = make_env(self.scfg, seed=self.seed, device=env_device,
-                            normalizer_state=None if init_state is None else init_state["normalizer"])
-        self.vecnorm = get_vecnorm(self.env)
-        self.base_env = self.env.base_env
-        self.actor, self.critic = make_networks(self.env, cfg.network)
-        if init_state is not None:
-            self._load_init(init_state)
-        self.actor.to(self.device)
-        self.critic.to(self.device)
-
-        self._build_teacher()
-        self._build_amp()
-        self._build_rnd()
-        if run.precision == "bf16":
-            nets = [self.actor, self.critic] + ([self.dagger] if self.dagger is not None else [])
-            autocast_forward(nets, self.device.type)
-
-        sym = self.scfg.symmetry
-        self.mirror = self.mirror_normalized = None
-        if sym.augment or sym.mirror_loss_coeff > 0:
-            self.mirror = self.base_env.mirror
-            self.mirror_normalized = normalized_mirror(self.mirror, residual_actions=self.scfg.env.residual_actions)
-        self.augment = None
-        if sym.augment:
-            from torchrl_mmppo.transforms import SymmetryAugment
-
-            self.augment = SymmetryAugment(self.mirror_normalized)
-        self._build_loss()
-        self.curriculum = self._build_curriculum()
-
-        self.frames_per_batch = self.scfg.env.num_envs * p.steps_per_env
-        # the critic's values are stored at collection (as rsl_rl does) and read by GAE
-        policy = TensorDictSequential(*[m for m in (self.actor, self.critic, self.dagger) if m is not None])
-        self.policy = policy
-        self.collector = Collector(
-            self.env,
-            policy,
-            frames_per_batch=self.frames_per_batch,
-            total_frames=-1,
-            policy_device=self.device,
-            storing_device=self.device,
-            env_device=env_device,
-            auto_register_policy_transforms=False,
-        )
-        self._batches = iter(self.collector)
-        self.replay_buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(self.frames_per_batch, device=self.device),
-            sampler=SamplerWithoutReplacement(drop_last=True),
-            batch_size=self.frames_per_batch // p.num_minibatches,
-            transform=PackTensors(),  # the batch laid out once as one matrix: a mini-batch is one gather
-        )
+        self._build_parts(init_state)
 
         self.iteration = 0
         self.frames = 0
         self.wall_time = 0.0
-        self.ctx.broadcast_parameters(self._synced_modules())
+        self.ctx.broadcast_parameters(list(self._synced.values()))
         if resume:
             self._resume()
 
@@ -263,184 +204,7 @@ class StageTrainer:
                     f"(network config or observation terms differ): {err}"
                 ) from err
 
-    def _build_teacher(self) -> None:
-        t = self.scfg.teacher
-        self.dagger = self.dagger_loss = self.dagger_optim = self.teacher_schedule = None
-        if not t.enabled:
-            return
-        from torchrl_mmppo.modules import lora_parameters, make_dagger_network
-        from torchrl_mmppo.objectives import DAggerLoRALoss
-        from torchrl_mmppo.schedules import TeacherSchedule
-
-        self.dagger = make_dagger_network(self.actor, r=t.lora_r, alpha=t.lora_alpha, dropout=t.lora_dropout)
-        self.dagger.to(self.device)
-        self.lora_params = list(lora_parameters(self.dagger))
-        self.dagger_loss = DAggerLoRALoss(self.dagger, self.actor, teacher_coef=t.teacher_coef)
-        self.dagger_optim = torch.optim.AdamW(self.lora_params, lr=t.teacher_lr, fused=True)
-        self.teacher_schedule = TeacherSchedule(
-            t.teacher_coef,
-            t.teacher_loss_coef,
-            teacher_coef_range=t.teacher_coef_range,
-            teacher_coef_decay=t.teacher_coef_decay,
-            teacher_coef_decay_interval=t.teacher_coef_decay_interval,
-            teacher_loss_coef_range=t.teacher_loss_coef_range,
-            teacher_loss_coef_decay=t.teacher_loss_coef_decay,
-            teacher_loss_coef_decay_interval=t.teacher_loss_coef_decay_interval,
-            teacher_loss_coef_direction=t.teacher_loss_coef_direction,
-            teacher_supervising_intervals=t.teacher_supervising_intervals,
-            teacher_updating_intervals=t.teacher_updating_intervals,
-            teacher_apply_interval=t.teacher_apply_interval,
-            teacher_update_interval=t.teacher_update_interval,
-        )
-
-    def _build_amp(self) -> None:
-        a = self.scfg.amp
-        self.amp_loss = self.amp_optim = self.style = self.amp_replay = None
-        if not a.enabled:
-            return
-        from torchrl_mmppo.modules import Discriminator
-        from torchrl_mmppo.objectives import AMPLoss
-        from torchrl_mmppo.transforms import StyleRewardTransform
-        from torchrl_mmppo.transforms.amp_reward import AMPReplay
-
-        feature_dim = self.env.observation_spec["amp_observation"].shape[-1]
-        disc = Discriminator(feature_dim, hidden=a.hidden_sizes).to(self.device)
-        self.discriminator = disc
-        self.amp_loss = AMPLoss(disc, loss_type=a.loss_type, gradient_penalty_coeff=a.gradient_penalty_coeff)
-        self.amp_optim = torch.optim.Adam(disc.parameters(), lr=a.lr)
-        self.style = StyleRewardTransform(disc, loss_type=a.loss_type, mixing=a.mix, style_weight=a.style_weight,
-                                          amp_reward_scale=a.reward_scale)
-        self.amp_generator = torch.Generator().manual_seed(self.seed + 17)
-        library = self.base_env.motion_library
-        self.amp_replay = AMPReplay(lambda n: library.sample_amp_pairs(n, generator=self.amp_generator),
-                                    generator=self.amp_generator)
-
-    def _build_rnd(self) -> None:
-        r = self.scfg.rnd
-        self.rnd = None
-        if not r.enabled:
-            return
-        from torchrl.modules import MLP
-
-        from torchrl_mmppo.transforms import RNDTransform
-
-        keys = [k for k in normalized_keys(self.env.observation_spec) if k[0] == "observation"]
-        dim = sum(int(np.prod(self.env.observation_spec[k].shape[1:])) for k in keys)
-        target = MLP(in_features=dim, out_features=64, num_cells=[128, 128])
-        predictor = MLP(in_features=dim, out_features=64, num_cells=[128, 128])
-        self.rnd = RNDTransform(
-            target, predictor, in_keys=keys, weight=r.weight, final_weight=r.final_weight,
-            weight_schedule=r.weight_schedule, final_step=r.schedule_steps,
-            control_dt=float(self.base_env.control_dt), lr=r.lr,
-        ).to(self.device)
-
-    def _build_curriculum(self):
-        c = self.scfg.curriculum
-        if not c.enabled:
-            return None
-        from torchrl_mmppo.training.curriculum import FailureCurriculum
-
-        return FailureCurriculum(self.base_env.num_start_frames.tolist(), bin_frames=c.bin_frames,
-                                 lead_frames=c.lead_frames, uniform_mix=c.uniform_mix, decay=c.decay)
-
-    def _build_loss(self) -> None:
-        from torchrl_mmppo.objectives import DAggerMMPPOLoss, MMPPOLoss
-        from torchrl_mmppo.schedules import make_lr_schedule
-
-        p, t, sym = self.scfg.ppo, self.scfg.teacher, self.scfg.symmetry
-        self.params = [q for q in list(self.actor.parameters()) + list(self.critic.parameters()) if q.requires_grad]
-        self.optim = torch.optim.Adam(self.params, lr=p.lr, fused=True)  # one kernel per step (PyTorch's fused CPU/CUDA Adam)
-        kwargs = {"fixed": dict(lr=p.lr), "linear": dict(min_lr=p.min_lr), "cosine": dict(min_lr=p.min_lr),
-                  "adaptive": dict(lr=p.lr, desired_kl=p.desired_kl, min_lr=p.min_lr, max_lr=p.max_lr,
-                                decide=p.adaptive_decide)}[p.schedule]
-        self.lr_schedule = make_lr_schedule(p.schedule, self.optim, total_iterations=self.scfg.iterations, **kwargs)
-        mirror_kwargs = {}
-        if sym.mirror_loss_coeff > 0:
-            mirror_kwargs = dict(mirror_loss_coeff=sym.mirror_loss_coeff, mirror=self.mirror_normalized)
-        self.loss = MMPPOLoss(
-            self.actor,
-            self.critic,
-            dagger_network=self.dagger if t.enabled and t.teacher_coef_mode != "kl" else None,
-            clip_epsilon=p.clip_epsilon,
-            entropy_coeff=p.entropy_coeff,
-            critic_coeff=p.critic_coeff,
-            clip_value=p.clip_value,
-            loss_critic_type=p.loss_critic_type,
-            normalize_advantage=False,  # the trainer normalises over the whole batch (ppo.normalize_advantage)
-            teacher_coef_mode=t.teacher_coef_mode,
-            teacher_loss_coef=t.teacher_loss_coef if t.enabled else None,
-            return_student_loc=self.dagger_loss is not None,  # read by the DAgger step
-            return_behavior_kl=True,  # train/kl: the adaptive lr rule watches it, the report shows it
-            **mirror_kwargs,
-        )
-        # the update's one call: every loss_* of its output sums into the mini-batch's loss
-        self.objective = self.loss if self.dagger_loss is None else DAggerMMPPOLoss(self.loss, self.dagger_loss)
-        # GAE reads the values stored at collection and runs the critic only on the next observations
-        # that are not the following step's (after a reset and at the last step)
-        self.gae = ReuseValueGAE(gamma=p.gamma, lmbda=p.lmbda, value_network=self.critic, vectorized=True,
-                                 skip_existing=True)
-
-    def _synced_modules(self) -> list[torch.nn.Module]:
-        mods = [self.actor, self.critic]
-        if self.dagger is not None:
-            mods.append(self.dagger)
-        if self.amp_loss is not None:
-            mods.append(self.discriminator)
-        if self.rnd is not None:
-            mods.append(self.rnd)
-        return mods
-
     # ------------------------------------------------------------------ state
-    def state_dict(self) -> dict[str, Any]:
-        state = {
-            "iteration": self.iteration,
-            "stage": self.stage,
-            "frames": self.frames,
-            "wall_time": self.wall_time,
-            "config": config_to_dict(self.cfg),
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "normalizer": self.vecnorm.state_dict(),
-            "optim": self.optim.state_dict(),
-            "loss": self.loss.state_dict(),
-            "lr_schedule": self.lr_schedule.state_dict(),
-        }
-        if self.dagger is not None:
-            state.update(dagger=self.dagger.state_dict(), dagger_optim=self.dagger_optim.state_dict(),
-                         dagger_loss=self.dagger_loss.state_dict(), teacher_schedule=self.teacher_schedule.state_dict())
-        if self.amp_loss is not None:
-            state.update(discriminator=self.discriminator.state_dict(), amp_optim=self.amp_optim.state_dict(),
-                         amp_loss=self.amp_loss.state_dict(), style=self.style.state_dict(),
-                         amp_generator=self.amp_generator.get_state())
-        if self.rnd is not None:
-            state.update(rnd=self.rnd.state_dict(), rnd_optim=self.rnd.optimizer.state_dict())
-        return state
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.iteration = int(state["iteration"])
-        self.frames = int(state["frames"])
-        self.wall_time = float(state["wall_time"])
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.vecnorm.load_state_dict(state["normalizer"])
-        self.optim.load_state_dict(state["optim"])
-        self.loss.load_state_dict(state["loss"])
-        self.lr_schedule.load_state_dict(state["lr_schedule"])
-        if self.dagger is not None:
-            self.dagger.load_state_dict(state["dagger"])
-            self.dagger_optim.load_state_dict(state["dagger_optim"])
-            self.dagger_loss.load_state_dict(state["dagger_loss"])
-            self.teacher_schedule.load_state_dict(state["teacher_schedule"])
-        if self.amp_loss is not None:
-            self.discriminator.load_state_dict(state["discriminator"])
-            self.amp_optim.load_state_dict(state["amp_optim"])
-            self.amp_loss.load_state_dict(state["amp_loss"])
-            self.style.load_state_dict(state["style"])
-            self.amp_generator.set_state(state["amp_generator"])
-        if self.rnd is not None:
-            self.rnd.load_state_dict(state["rnd"])
-            self.rnd.optimizer.load_state_dict(state["rnd_optim"])
-
     def _resume(self) -> None:
         latest = self.checkpoints.latest()
         if latest is None:
@@ -495,25 +259,6 @@ class StageTrainer:
         dist.all_gather_object(out, mine)
         return out
 
-    def _collection_state(self) -> dict[str, Any]:
-        """This rank's episodes in flight: env state, the collector's carried transition, the curriculum."""
-        # TorchRL's collector has no public accessor for the transition it carries between batches
-        # (the observation the next action is computed from, episode return and step count)
-        carrier = self.collector._carrier
-        state = {"env": self.base_env.state_dict(), "carrier": carrier.to_dict(),
-                 "carrier_batch_size": list(carrier.batch_size)}
-        if self.curriculum is not None:
-            state["curriculum"] = self.curriculum.state_dict()
-        return state
-
-    def _load_collection_state(self, state: dict[str, Any]) -> None:
-        self.base_env.load_state_dict(state["env"])
-        carrier = TensorDict.from_dict(state["carrier"], batch_size=state["carrier_batch_size"])
-        self.collector._carrier = carrier.to(self.collector._carrier.device) if self.collector._carrier.device else carrier
-        if self.curriculum is not None:
-            self.curriculum.load_state_dict(state["curriculum"])
-            self.base_env.start_weights = self.curriculum.weights()
-
     # ------------------------------------------------------------------ one iteration
     def termination_threshold(self, k: int) -> float:
         """The termination threshold on iteration ``k``: linear from ``curriculum.termination_start``
@@ -549,84 +294,37 @@ class StageTrainer:
             m["train/episodes"] = float(done.sum())
         return m
 
-    def _step(self, optim, params, loss: torch.Tensor, max_norm: float) -> torch.Tensor:
-        return self._joint_step(loss, [(optim, params, max_norm)])[0]
-
     def _joint_step(self, loss: torch.Tensor, groups: list[tuple]) -> list[torch.Tensor]:
         """One backward of ``loss``, then per ``(optimizer, params, max_norm)`` group its own
-        all-reduce, grad clipping and step. The groups' parameters must be disjoint and each term
-        of ``loss`` must depend on one group only, so every optimizer sees exactly the gradient
-        of its own loss (one autograd pass instead of one per loss)."""
+        all-reduce, grad clipping (none when ``max_norm`` is ``None``: its norm is then ``None``) and
+        step. The groups' parameters must be disjoint and each term of ``loss`` must depend on one
+        group only, so every optimizer sees exactly the gradient of its own loss (one autograd pass
+        instead of one per loss)."""
         for optim, _, _ in groups:
             optim.zero_grad(set_to_none=True)
         loss.backward()
         norms = []
         for optim, params, max_norm in groups:
             self.ctx.all_reduce_grads(params)
-            norms.append(torch.nn.utils.clip_grad_norm_(params, max_norm))
+            norms.append(None if max_norm is None else torch.nn.utils.clip_grad_norm_(params, max_norm))
             optim.step()
         return norms
 
     def _update(self, batch: TensorDictBase, k: int) -> dict[str, float]:
+        """The update of iteration ``k``: PPO (+ imitation, mirror, DAgger) epochs, the discriminator, RND."""
         p = self.scfg.ppo
         logs: dict[str, list] = {}
-
-        def add(name, value):
-            # keep tensors as they are: one device sync per metric per update, not per mini-batch
-            logs.setdefault(name, []).append(value.detach() if torch.is_tensor(value) else float(value))
-
-        flat = batch.reshape(-1)
         rb = self.replay_buffer
         rb.empty()
         with quiet_storage_init():  # torchrl's INFO line on the first extend would cut into the progress bar
-            rb.extend(flat.exclude("next"))  # the losses read only the current step (GAE already ran)
-        lr_steps: list[float] = []
-        for _ in range(p.num_epochs):
-            for _ in range(p.num_minibatches):
-                mb = rb.sample()
-                if self.augment is not None:
-                    mb = self.augment(mb.exclude("index"))
-                # the teacher schedule gated this call: lambda_I is 0 off-schedule, and loss_dagger
-                # is present only on DAgger-update iterations
-                out = self.objective(mb)
-                terms = [key for key in _LOSS_TERMS if key in out.keys()]
-                terms += [key for key in out.keys() if key.startswith("loss_") and key not in _LOSS_TERMS]
-                total = sum(out[key] for key in terms)
-                for key in terms:
-                    if _LOSS_TERMS.get(key, key) is not None:
-                        add(_LOSS_TERMS.get(key, key), out[key].detach())
-                for key, name in (("imitation", "loss/imitation"), ("dagger_student_distance", "train/dagger_student_distance")):
-                    if key in out.keys():
-                        add(name, out[key])
-                # KL(behaviour || current) from the loss's own forward pass: no extra actor pass
-                if self.lr_schedule.needs_kl:
-                    kl = self.ctx.mean(float(out["kl_gaussian"]))
-                    self.lr_schedule.step_minibatch(kl)
-                    add("train/kl", kl)
-                else:
-                    add("train/kl", out["kl_gaussian"])  # a tensor: synced once per update
-                lr_steps.append(self.optim.param_groups[0]["lr"])  # the lr this mini-batch's step uses
-                groups = [(self.optim, self.params, p.max_grad_norm)]
-                if "loss_dagger" in out.keys():  # the DAgger loss touches only LoRA parameters
-                    groups.append((self.dagger_optim, self.lora_params, self.scfg.teacher.max_grad_norm))
-                add("grad_norm/actor_critic", self._joint_step(total, groups)[0])
+            rb.extend(batch.reshape(-1).exclude("next"))  # the losses read only the current step (GAE already ran)
+        lr_steps = [self._minibatch_step(rb.sample(), logs) for _ in range(p.num_epochs * p.num_minibatches)]
         if self.amp_loss is not None:
-            a = self.scfg.amp
-            if k % a.update_interval == 0 or k < a.pretrain_steps:
-                n = max(1, self.amp_replay.current.numel() // a.num_minibatches)
-                for _ in range(a.num_minibatches):
-                    out = self.amp_loss(self.amp_replay.sample(n))
-                    loss = out["loss_discriminator"] + out["loss_gradient_penalty"]
-                    self._step(self.amp_optim, list(self.discriminator.parameters()), loss, 1e9)
-                    add("loss/discriminator", out["loss_discriminator"].detach())
-                    add("loss/gradient_penalty", out["loss_gradient_penalty"].detach())
-                    add("amp/expert_accuracy", out["expert_accuracy"])
-                    add("amp/policy_accuracy", out["policy_accuracy"])
+            self._discriminator_update(k, logs)
         if self.rnd is not None:
-            rnd_params = list(self.rnd.predictor_network.parameters())
             loss = self.rnd.loss(batch)
-            self._step(self.rnd.optimizer, rnd_params, loss, 1e9)
-            add("loss/rnd", loss.detach())
+            self._joint_step(loss, [(self.rnd.optimizer, list(self.rnd.predictor_network.parameters()), None)])
+            _add(logs, "loss/rnd", loss.detach())
         metrics = {name: _mean(v) for name, v in logs.items()}
         # the lr the update's steps used (an adaptive lr moves within an update: its end value alone misleads)
         metrics.update({"schedule/lr": _mean(lr_steps), "schedule/lr_min": min(lr_steps),
@@ -634,6 +332,50 @@ class StageTrainer:
         if "train/kl" in logs:
             metrics["train/kl_last"] = float(logs["train/kl"][-1])  # the policy's whole move over the update
         return metrics
+
+    def _minibatch_step(self, mb: TensorDictBase, logs: dict[str, list]) -> float:
+        """One optimiser step of the objective on mini-batch ``mb``; returns the lr the step used."""
+        if self.augment is not None:
+            mb = self.augment(mb.exclude("index"))
+        # the teacher schedule gated this call: lambda_I is 0 off-schedule, and loss_dagger
+        # is present only on DAgger-update iterations
+        out = self.objective(mb)
+        terms = [key for key in _LOSS_TERMS if key in out.keys()]
+        terms += [key for key in out.keys() if key.startswith("loss_") and key not in _LOSS_TERMS]
+        total = sum(out[key] for key in terms)
+        for key in terms:
+            if _LOSS_TERMS.get(key, key) is not None:
+                _add(logs, _LOSS_TERMS.get(key, key), out[key].detach())
+        for key, name in (("imitation", "loss/imitation"), ("dagger_student_distance", "train/dagger_student_distance")):
+            if key in out.keys():
+                _add(logs, name, out[key])
+        # KL(behaviour || current) from the loss's own forward pass: no extra actor pass
+        if self.lr_schedule.needs_kl:
+            kl = self.ctx.mean(float(out["kl_gaussian"]))
+            self.lr_schedule.step_minibatch(kl)
+            _add(logs, "train/kl", kl)
+        else:
+            _add(logs, "train/kl", out["kl_gaussian"])  # a tensor: synced once per update
+        lr = self.optim.param_groups[0]["lr"]  # the lr this mini-batch's step uses
+        groups = [(self.optim, self.params, self.scfg.ppo.max_grad_norm)]
+        if "loss_dagger" in out.keys():  # the DAgger loss touches only LoRA parameters
+            groups.append((self.dagger_optim, self.lora_params, self.scfg.teacher.max_grad_norm))
+        _add(logs, "grad_norm/actor_critic", self._joint_step(total, groups)[0])
+        return lr
+
+    def _discriminator_update(self, k: int, logs: dict[str, list]) -> None:
+        a = self.scfg.amp
+        if not (k % a.update_interval == 0 or k < a.pretrain_steps):
+            return
+        n = max(1, self.amp_replay.current.numel() // a.num_minibatches)
+        params = list(self.discriminator.parameters())
+        for _ in range(a.num_minibatches):
+            out = self.amp_loss(self.amp_replay.sample(n))
+            self._joint_step(out["loss_discriminator"] + out["loss_gradient_penalty"], [(self.amp_optim, params, None)])
+            _add(logs, "loss/discriminator", out["loss_discriminator"].detach())
+            _add(logs, "loss/gradient_penalty", out["loss_gradient_penalty"].detach())
+            _add(logs, "amp/expert_accuracy", out["expert_accuracy"])
+            _add(logs, "amp/policy_accuracy", out["policy_accuracy"])
 
     def _learn(self, batch: TensorDictBase, k: int) -> dict[str, float]:
         """The learner phase of an iteration: batch metrics, reward transforms, GAE, the update."""
@@ -750,11 +492,8 @@ class StageTrainer:
         """What is non-finite after an update: losses, gradient norms, parameters (None: all finite)."""
         bad = [f"{name}={value}" for name, value in metrics.items()
                if name.startswith(("loss/", "grad_norm/")) and not math.isfinite(value)]
-        named = {"actor": self.actor, "critic": self.critic, "dagger": self.dagger,
-                 "discriminator": getattr(self, "discriminator", None) if self.amp_loss is not None else None,
-                 "rnd": self.rnd}
-        for name, module in named.items():
-            params = [q for q in module.parameters()] if module is not None else []
+        for name, module in self._synced.items():  # the trained modules (actor, critic, dagger, discriminator, rnd)
+            params = list(module.parameters())
             if params and not bool(torch.stack([torch.isfinite(q).all() for q in params]).all()):
                 bad.append(f"{name} parameters")
         return bad or None
@@ -778,7 +517,7 @@ class StageTrainer:
             return 0.0
         import torch.distributed as dist
 
-        flat = torch.cat([q.detach().reshape(-1).float() for m in self._synced_modules() for q in m.parameters()])
+        flat = torch.cat([q.detach().reshape(-1).float() for m in self._synced.values() for q in m.parameters()])
         ref = flat.clone()
         dist.broadcast(ref, src=0)
         diff = (flat - ref).abs().max()
