@@ -32,7 +32,7 @@ from typing import Any, Optional
 
 import yaml
 
-from torchrl_mmppo.schedules import AdaptiveKLLR
+from torchrl_mmppo.schedules import LR_SCHEDULES, TEACHER_LOSS_COEF_DIRECTIONS, AdaptiveKLLR
 
 __all__ = [
     "ConfigError",
@@ -65,6 +65,11 @@ class ConfigError(ValueError):
 def _check(ok: bool, path: str, value: Any, what: str) -> None:
     if not ok:
         raise ConfigError(f"{path}={value!r}: {what}")
+
+
+def _check_choice(value: Any, choices, path: str) -> None:
+    """``value`` must be one of ``choices``: the valid values the component itself defines."""
+    _check(value in choices, path, value, f"must be one of {list(choices)}")
 
 
 @dataclass
@@ -110,14 +115,18 @@ class EnvConfig:
         _check(self.termination_error_threshold > 0, f"{path}.termination_error_threshold",
                self.termination_error_threshold, "must be > 0")
         _check(self.nthread >= 1, f"{path}.nthread", self.nthread, "must be >= 1")
-        _check(self.backend in ("mujoco", "warp"), f"{path}.backend", self.backend, "must be one of ['mujoco', 'warp']")
+        from torchrl_mmppo.envs.physics import BACKENDS
+
+        _check_choice(self.backend, BACKENDS, f"{path}.backend")
         _check(self.residual_scale > 0, f"{path}.residual_scale", self.residual_scale, "must be > 0")
         if self.eval_clips is not None:
             _check(len(self.eval_clips) >= 1, f"{path}.eval_clips", self.eval_clips, "must name at least one clip or be None")
             left = [c for c in (self.clips or []) if c not in self.eval_clips]
             _check(self.clips is None or bool(left), f"{path}.eval_clips", self.eval_clips,
                    f"holds out every training clip of {path}.clips={self.clips}: keep at least one to train on")
-        known = ("comic", "alive", "energy", "action_rate")
+        from torchrl_mmppo.envs.humanoid_mimic import RewardWeights
+
+        known = tuple(f.name for f in dataclasses.fields(RewardWeights))
         for name in self.reward_weights:
             _check(name in known, f"{path}.reward_weights", self.reward_weights, f"unknown term {name!r}; known: {list(known)}")
 
@@ -134,8 +143,9 @@ class NetworkConfig:
     """Extra keyword arguments of ``make_critic``."""
 
     def validate(self, path: str) -> None:
-        _check(self.backbone in ("mlp", "transformer"), f"{path}.backbone", self.backbone,
-               "must be one of ['mlp', 'transformer']")
+        from torchrl_mmppo.modules.builders import BACKBONES
+
+        _check_choice(self.backbone, BACKBONES, f"{path}.backbone")
 
 
 @dataclass
@@ -199,11 +209,9 @@ class PPOConfig:
         _check(self.loss_critic_type in ("l1", "l2", "smooth_l1"), f"{path}.loss_critic_type", self.loss_critic_type,
                "must be one of ['l1', 'l2', 'smooth_l1']")
         _check(self.lr > 0, f"{path}.lr", self.lr, "must be > 0")
-        _check(self.schedule in ("fixed", "adaptive", "linear", "cosine"), f"{path}.schedule", self.schedule,
-               "must be one of ['fixed', 'adaptive', 'linear', 'cosine']")
+        _check_choice(self.schedule, LR_SCHEDULES, f"{path}.schedule")
         _check(self.desired_kl > 0, f"{path}.desired_kl", self.desired_kl, "must be > 0")
-        _check(self.adaptive_decide in AdaptiveKLLR.DECISIONS, f"{path}.adaptive_decide", self.adaptive_decide,
-               f"must be one of {list(AdaptiveKLLR.DECISIONS)}")
+        _check_choice(self.adaptive_decide, AdaptiveKLLR.DECISIONS, f"{path}.adaptive_decide")
         _check(self.max_lr > 0, f"{path}.max_lr", self.max_lr, "must be > 0")
         _check(0 < self.min_lr <= self.max_lr, f"{path}.min_lr", self.min_lr, f"must be in (0, max_lr={self.max_lr}]")
         if self.schedule == "adaptive":
@@ -271,11 +279,10 @@ class TeacherConfig:
         for name in ("teacher_coef_decay", "teacher_loss_coef_decay"):
             value = getattr(self, name)
             _check(value is None or 0.0 <= value <= 1.0, f"{path}.{name}", value, "must be in [0, 1] or None")
-        _check(self.teacher_loss_coef_direction in ("decay", "increase"), f"{path}.teacher_loss_coef_direction",
-               self.teacher_loss_coef_direction, "must be one of ['decay', 'increase']")
-        modes = ["kl", "original_kl", "norm", "mse", "huber"]
-        _check(self.teacher_coef_mode in modes, f"{path}.teacher_coef_mode", self.teacher_coef_mode,
-               f"must be one of {modes}")
+        from torchrl_mmppo.objectives.mmppo import TEACHER_COEF_MODES
+
+        _check_choice(self.teacher_loss_coef_direction, TEACHER_LOSS_COEF_DIRECTIONS, f"{path}.teacher_loss_coef_direction")
+        _check_choice(self.teacher_coef_mode, TEACHER_COEF_MODES, f"{path}.teacher_coef_mode")
         for name in ("teacher_coef_decay_interval", "teacher_loss_coef_decay_interval", "teacher_apply_interval",
                      "teacher_update_interval", "lora_r"):
             _check(getattr(self, name) >= 1, f"{path}.{name}", getattr(self, name), "must be >= 1")
@@ -315,12 +322,16 @@ class AMPConfig:
     """Discriminator MLP hidden sizes."""
 
     def validate(self, path: str) -> None:
-        _check(self.loss_type in ("lsgan", "bce"), f"{path}.loss_type", self.loss_type, "must be one of ['lsgan', 'bce']")
+        from torchrl_mmppo.objectives.amp import LOSS_TYPES
+
+        _check_choice(self.loss_type, LOSS_TYPES, f"{path}.loss_type")
         _check(self.gradient_penalty_coeff is None or self.gradient_penalty_coeff >= 0,
                f"{path}.gradient_penalty_coeff", self.gradient_penalty_coeff, "must be >= 0 or None")
         _check(0.0 <= self.style_weight <= 1.0, f"{path}.style_weight", self.style_weight, "must be in [0, 1]")
         _check(self.reward_scale >= 0, f"{path}.reward_scale", self.reward_scale, "must be >= 0")
-        _check(self.mix in ("interpolate", "add"), f"{path}.mix", self.mix, "must be one of ['interpolate', 'add']")
+        from torchrl_mmppo.transforms.amp_reward import MIXING_MODES
+
+        _check_choice(self.mix, [m for m in MIXING_MODES if m is not None], f"{path}.mix")
         _check(self.lr > 0, f"{path}.lr", self.lr, "must be > 0")
         for name in ("update_interval", "num_minibatches"):
             _check(getattr(self, name) >= 1, f"{path}.{name}", getattr(self, name), "must be >= 1")
@@ -347,8 +358,9 @@ class RNDConfig:
     def validate(self, path: str) -> None:
         _check(self.weight >= 0, f"{path}.weight", self.weight, "must be >= 0")
         _check(self.final_weight >= 0, f"{path}.final_weight", self.final_weight, "must be >= 0")
-        _check(self.weight_schedule in ("constant", "step", "linear"), f"{path}.weight_schedule",
-               self.weight_schedule, "must be one of ['constant', 'step', 'linear']")
+        from torchrl_mmppo.transforms.rnd import WEIGHT_SCHEDULES
+
+        _check_choice(self.weight_schedule, WEIGHT_SCHEDULES, f"{path}.weight_schedule")
         _check(self.schedule_steps >= 1, f"{path}.schedule_steps", self.schedule_steps, "must be >= 1")
         _check(self.lr > 0, f"{path}.lr", self.lr, "must be > 0")
 
@@ -441,7 +453,9 @@ class RunConfig:
 
     def validate(self, path: str) -> None:
         _check(self.stages in ([1, 2], [1], [2]), f"{path}.stages", self.stages, "must be [1, 2], [1] or [2]")
-        _check(self.precision in ("fp32", "bf16"), f"{path}.precision", self.precision, "must be one of ['fp32', 'bf16']")
+        from torchrl_mmppo.training.precision import PRECISIONS
+
+        _check_choice(self.precision, PRECISIONS, f"{path}.precision")
         _check(self.device in ("cpu", "cuda", "auto"), f"{path}.device", self.device, "must be one of ['cpu', 'cuda', 'auto']")
         _check(self.num_threads is None or self.num_threads >= 1, f"{path}.num_threads", self.num_threads, "must be >= 1 or None")
         _check(self.update_threads is None or self.update_threads >= 1, f"{path}.update_threads", self.update_threads,
