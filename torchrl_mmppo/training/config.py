@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -33,6 +31,7 @@ from typing import Any, Optional
 import yaml
 
 from torchrl_mmppo.schedules import LR_SCHEDULES, TEACHER_LOSS_COEF_DIRECTIONS, AdaptiveKLLR
+from torchrl_mmppo.training.overrides import ConfigError, flatten, is_config, set_dotted, yaml_problem
 
 __all__ = [
     "ConfigError",
@@ -56,10 +55,6 @@ __all__ = [
     "load_config",
     "read_yaml",
 ]
-
-
-class ConfigError(ValueError):
-    """An invalid configuration key or value; the message names the dotted key and the value."""
 
 
 def _check(ok: bool, path: str, value: Any, what: str) -> None:
@@ -532,7 +527,7 @@ def _check_finite(obj: Any, path: str) -> None:
     pass the range checks of the ``validate`` methods (``inf > 0``) but never make a sensible setting."""
     for f in dataclasses.fields(obj):
         value, key = getattr(obj, f.name), f"{path}{f.name}"
-        if _is_config(value):
+        if is_config(value):
             _check_finite(value, key + ".")
             continue
         items = value if isinstance(value, (list, tuple)) else [value]
@@ -603,15 +598,11 @@ def _walk() -> TrainConfig:
 PRESETS = {"quickstart": _quickstart, "smoke": _smoke, "walk": _walk}
 
 
-def _is_config(obj: Any) -> bool:
-    return dataclasses.is_dataclass(obj) and not isinstance(obj, type)
-
-
 def config_to_dict(cfg: Any) -> dict:
     """A plain, YAML-friendly dict (tuples become lists)."""
 
     def plain(v):
-        if _is_config(v):
+        if is_config(v):
             return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
         if isinstance(v, (list, tuple)):
             return [plain(x) for x in v]
@@ -620,99 +611,6 @@ def config_to_dict(cfg: Any) -> dict:
         return v
 
     return plain(cfg)
-
-
-_MAPPING_FIELDS = ("kwargs", "reward_weights")
-
-
-def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict) and v and not key.endswith(_MAPPING_FIELDS):
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
-def _coerce(value: Any, tp: Any, path: str) -> Any:
-    """Convert ``value`` (possibly a string from the CLI) to the annotated type ``tp``."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        if value is None or (isinstance(value, str) and value.lower() in ("none", "null", "~")):
-            if type(None) in args:
-                return None
-        inner = [a for a in args if a is not type(None)]
-        return _coerce(value, inner[0], path)
-    if isinstance(value, str) and tp is not str:
-        try:
-            parsed = yaml.safe_load(value) if value.strip() else value
-        except yaml.YAMLError as err:
-            raise ConfigError(f"{path}={value!r}: not a valid YAML value ({_yaml_problem(err)})") from err
-        if tp is float and isinstance(parsed, str):
-            try:
-                parsed = float(parsed)
-            except ValueError:
-                pass
-        value = parsed
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(f"{path}={value!r}: expected a boolean (true/false)")
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
-            raise ConfigError(f"{path}={value!r}: expected an integer")
-        return int(value)
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{path}={value!r}: expected a number")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{path}={value!r}: expected a string")
-        return value
-    if origin in (list, tuple):
-        if isinstance(value, (str, int, float)):
-            value = [value]
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{path}={value!r}: expected a list")
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                raise ConfigError(f"{path}={value!r}: expected {len(args)} values")
-            return tuple(_coerce(v, a, path) for v, a in zip(value, args))
-        elem = args[0] if args else Any
-        items = [v if elem is Any else _coerce(v, elem, path) for v in value]
-        return tuple(items) if origin is tuple else items
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{path}={value!r}: expected a mapping")
-        return dict(value)
-    return value
-
-
-def _set_dotted(cfg: TrainConfig, key: str, value: Any) -> None:
-    parts = key.split(".")
-    obj: Any = cfg
-    for i, part in enumerate(parts):
-        if not _is_config(obj):
-            raise ConfigError(f"{key}: {'.'.join(parts[:i])} is not a section")
-        names = {f.name for f in dataclasses.fields(obj)}
-        if part not in names:
-            where = ".".join(parts[:i]) or "the top level"
-            raise ConfigError(f"{key}: unknown key {part!r} in {where}; valid keys: {sorted(names)}")
-        if i == len(parts) - 1:
-            hints = typing.get_type_hints(type(obj))
-            if _is_config(getattr(obj, part)):
-                if not isinstance(value, dict):
-                    raise ConfigError(f"{key}={value!r}: is a section; set one of its keys instead")
-                for sub, v in _flatten(value).items():
-                    _set_dotted(cfg, f"{key}.{sub}", v)
-                return
-            setattr(obj, part, _coerce(value, hints[part], key))
-        else:
-            obj = getattr(obj, part)
 
 
 _STAGE_FIELDS = {f.name for f in dataclasses.fields(StageConfig)}
@@ -731,12 +629,12 @@ def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any] | list[str]) -> 
             k, v = item.split("=", 1)
             pairs[k.strip()] = v.strip()
         overrides = pairs
-    for key, value in _flatten(dict(overrides)).items():
+    for key, value in flatten(dict(overrides)).items():
         if key.split(".")[0] in _STAGE_FIELDS:
-            _set_dotted(cfg, f"stage1.{key}", value)
-            _set_dotted(cfg, f"stage2.{key}", value)
+            set_dotted(cfg, f"stage1.{key}", value)
+            set_dotted(cfg, f"stage2.{key}", value)
         else:
-            _set_dotted(cfg, key, value)
+            set_dotted(cfg, key, value)
     return cfg.validate()
 
 
@@ -753,13 +651,6 @@ def make_config(preset: str = "quickstart", *, yaml_path: str | Path | None = No
     return cfg.validate()
 
 
-def _yaml_problem(err: yaml.YAMLError) -> str:
-    """``"line L, column C: problem"`` of a YAML parser error (1-based, as editors count)."""
-    mark = getattr(err, "problem_mark", None) or getattr(err, "context_mark", None)
-    problem = getattr(err, "problem", None) or str(err)
-    if mark is None:
-        return problem
-    return f"line {mark.line + 1}, column {mark.column + 1}: {problem}"
 
 
 def read_yaml(path: str | Path) -> dict:
@@ -772,7 +663,7 @@ def read_yaml(path: str | Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as err:
-        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {_yaml_problem(err)}") from err
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {yaml_problem(err)}") from err
     except UnicodeDecodeError as err:
         raise ConfigError(f"config file {str(path)!r} is not a text file ({err})") from err
     if not isinstance(data, dict):
