@@ -30,11 +30,22 @@ from typing import Any
 
 import yaml
 
-__all__ = ["ConfigError", "is_config", "flatten", "set_dotted", "yaml_problem"]
+__all__ = ["ConfigError", "check", "check_choice", "is_config", "flatten", "set_dotted", "yaml_problem"]
 
 
 class ConfigError(ValueError):
     """An invalid configuration key or value; the message names the dotted key and the value."""
+
+
+def check(ok: bool, path: str, value: Any, what: str) -> None:
+    """Raise :class:`ConfigError` ``"{path}={value!r}: {what}"`` unless ``ok``."""
+    if not ok:
+        raise ConfigError(f"{path}={value!r}: {what}")
+
+
+def check_choice(value: Any, choices, path: str) -> None:
+    """``value`` must be one of ``choices``: the valid values the component itself defines."""
+    check(value in choices, path, value, f"must be one of {list(choices)}")
 
 
 def is_config(obj: Any) -> bool:
