@@ -19,11 +19,8 @@ default_headless_gl()  # before anything imports mujoco: film strips render off-
 __all__ = ["main", "build_parser"]
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m torchrl_mmppo", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_train(sub) -> None:
+    """The ``train`` verb and its options."""
     train = sub.add_parser(
         "train", help="train stage 1, stage 2, or both (default) and write a run folder",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -46,6 +43,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--precision", choices=("fp32", "bf16"), default=None, help="network forward precision")
     train.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="dotted override, repeatable (e.g. --set ppo.lr=3e-4 --set stage2.iterations=50)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m torchrl_mmppo", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_train(sub)
 
     ev = sub.add_parser("eval", help="evaluate a stage's final policy per clip against the zero-residual control")
     ev.add_argument("run", type=Path, help="a run folder written by train")
