@@ -181,60 +181,73 @@ def make_plots(stage_dirs: Mapping[str, str | Path], out_dir: str | Path, *,
     starts = _stage_starts(stages)
     ends = {label: start + rows[-1]["iteration"] + 1 for (label, start), (_, rows) in
             zip(starts, [s for s in stages if s[1]])}
-    bounds = bounds or {}
     color = {label: f"C{i}" for i, (label, _) in enumerate(stages)}  # one colour per stage in every panel
     written = {}
-
-    def decorate(ax, ylabel):
-        for _, start in starts[1:]:
-            ax.axvline(start - 0.5, color="grey", lw=0.8, ls="--")
-        ax.set_ylabel(ylabel, fontsize=8)
-        ax.grid(alpha=0.3)
-
     for panel, (title, ylabel, keys) in PLOT_PANELS.items():
         drawn = [(key, _series(stages, key)) for key in keys]
         drawn = [(key, series) for key, series in drawn if series]
         if not drawn:
             continue
         if panel == "losses":
-            fig, axes = plt.subplots(len(drawn), 1, figsize=(6, 1.5 + 1.3 * len(drawn)), sharex=True, squeeze=False)
-            axes = axes[:, 0]
-            for ax, (key, series) in zip(axes, drawn):
-                for label, xs, ys in series:
-                    ax.plot(xs, ys, marker="." if len(xs) < 30 else None, label=label, color=color[label])
-                decorate(ax, key.split("/", 1)[-1])
-                ax.legend(fontsize=6, loc="upper right")
-            axes[0].set_title(title)
-            axes[-1].set_xlabel("iteration (stages back to back)")
+            fig = _draw_losses(plt, title, drawn, color, starts)
         else:
-            fig, ax = plt.subplots(figsize=(6, 3.4))
-            if panel == "lr":  # the range the update's steps used, around their mean
-                for (label, xs, lo), (_, _, hi) in zip(_series(stages, "schedule/lr_min"),
-                                                       _series(stages, "schedule/lr_max")):
-                    ax.fill_between(xs, lo, hi, color=color[label], alpha=0.2, lw=0, label=f"{label}: min..max")
-            for style, (key, series) in zip(("-", "--", ":", "-."), drawn):
-                for label, xs, ys in series:
-                    ax.plot(xs, ys, ls=style, marker="." if len(xs) < 30 else None, color=color[label],
-                            label=f"{label}: {key.split('/', 1)[-1]}")
-            for label, start in starts:
-                b = bounds.get(label, {})
-                lines = {"lr": ("min_lr", "max_lr"), "kl": ("desired_kl",)}.get(panel, ())
-                for name in lines:
-                    if name in b:
-                        ax.hlines(b[name], start, ends[label] - 1, colors="k", linestyles=":", lw=1)
-                        ax.annotate(f"{name} {b[name]:.2g}", (start, b[name]), fontsize=6, va="bottom")
-            if panel in ("lr", "kl"):
-                ax.set_yscale("log")
-            ax.set_title(title)
-            ax.set_xlabel("iteration (stages back to back)")
-            decorate(ax, ylabel)
-            ax.legend(fontsize=7)
+            fig = _draw_panel(plt, panel, title, ylabel, drawn, color, starts,
+                              stages=stages, ends=ends, bounds=bounds or {})
         fig.tight_layout()
         path = out_dir / f"{panel}.png"
         atomic_write_with(path, lambda f: fig.savefig(f, dpi=90, format="png"))
         written[panel] = path
         plt.close(fig)
     return written
+
+
+def _decorate(ax, ylabel: str, starts) -> None:
+    """The stage boundaries (dashed), the y label and the grid of one panel."""
+    for _, start in starts[1:]:
+        ax.axvline(start - 0.5, color="grey", lw=0.8, ls="--")
+    ax.set_ylabel(ylabel, fontsize=8)
+    ax.grid(alpha=0.3)
+
+
+def _draw_losses(plt, title: str, drawn, color, starts):
+    """The losses panel: one row per loss, stages side by side."""
+    fig, axes = plt.subplots(len(drawn), 1, figsize=(6, 1.5 + 1.3 * len(drawn)), sharex=True, squeeze=False)
+    axes = axes[:, 0]
+    for ax, (key, series) in zip(axes, drawn):
+        for label, xs, ys in series:
+            ax.plot(xs, ys, marker="." if len(xs) < 30 else None, label=label, color=color[label])
+        _decorate(ax, key.split("/", 1)[-1], starts)
+        ax.legend(fontsize=6, loc="upper right")
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("iteration (stages back to back)")
+    return fig
+
+
+def _draw_panel(plt, panel: str, title: str, ylabel: str, drawn, color, starts, *, stages, ends, bounds):
+    """One single-axis panel: its series, the lr band (``lr``) and each stage's bounds (``lr``, ``kl``)."""
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    if panel == "lr":  # the range the update's steps used, around their mean
+        for (label, xs, lo), (_, _, hi) in zip(_series(stages, "schedule/lr_min"),
+                                               _series(stages, "schedule/lr_max")):
+            ax.fill_between(xs, lo, hi, color=color[label], alpha=0.2, lw=0, label=f"{label}: min..max")
+    for style, (key, series) in zip(("-", "--", ":", "-."), drawn):
+        for label, xs, ys in series:
+            ax.plot(xs, ys, ls=style, marker="." if len(xs) < 30 else None, color=color[label],
+                    label=f"{label}: {key.split('/', 1)[-1]}")
+    for label, start in starts:
+        b = bounds.get(label, {})
+        lines = {"lr": ("min_lr", "max_lr"), "kl": ("desired_kl",)}.get(panel, ())
+        for name in lines:
+            if name in b:
+                ax.hlines(b[name], start, ends[label] - 1, colors="k", linestyles=":", lw=1)
+                ax.annotate(f"{name} {b[name]:.2g}", (start, b[name]), fontsize=6, va="bottom")
+    if panel in ("lr", "kl"):
+        ax.set_yscale("log")
+    ax.set_title(title)
+    ax.set_xlabel("iteration (stages back to back)")
+    _decorate(ax, ylabel, starts)
+    ax.legend(fontsize=7)
+    return fig
 
 
 def _fmt(v: Any) -> str:

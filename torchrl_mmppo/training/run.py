@@ -267,23 +267,7 @@ def train_run(*, preset: str | None = None, yaml_path=None, overrides=(), precis
         plan = _Resume(root, yaml_path, overrides, precision)
         cfg, stages, init_from = plan.cfg, plan.info["stages"], plan.info["init_from"]
     else:
-        cfg = make_config(preset or "quickstart", yaml_path=yaml_path, overrides=overrides)
-        if precision is not None:
-            cfg.run.precision = precision
-            cfg.validate()
-        stages = list(cfg.run.stages) if stage is None else [stage]
-        if init_from is not None:
-            if stages != [2]:
-                raise RunError("--init-from starts stage 2 from another run's stage 1: use it with --stage 2 "
-                               "(a two-stage run starts stage 2 from its own stage 1)")
-            init_from = _check_init_from(init_from)
-        elif stages == [2] and cfg.stage2.teacher.enabled:
-            raise RunError("--stage 2 needs --init-from RUN (a run whose stage1/checkpoints hold the stage-1 actor), "
-                           "or stage2.teacher.enabled=false for PPO from scratch")
-        if out is not None and Path(out).exists() and not Path(out).is_dir():
-            raise RunError(f"--out {str(out)!r} is a file, not a folder")
-        if out is not None and is_run_folder(out) and not overwrite:
-            raise RunError(_EXISTING.format(root=str(out)))
+        cfg, stages, init_from = _new_run(preset, yaml_path, overrides, precision, stage, init_from, out, overwrite)
     ctx = DistContext.from_env(cfg.run.device)
     lock = None
     try:
@@ -298,24 +282,7 @@ def train_run(*, preset: str | None = None, yaml_path=None, overrides=(), precis
             logger.info("run folder: %s", root)
             for s in stages:
                 logger.info("  %s", describe_stage(cfg, s))
-        committed = plan is None
-        for s in stages:
-            stage_dir = root / f"stage{s}"
-            if _stage_done(stage_dir, cfg.stage(s).iterations):
-                continue
-            has_ckpt = CheckpointManager(stage_dir / "checkpoints").latest() is not None
-            src = None
-            if s == 2:
-                src = root / "stage1" if 1 in stages else init_from
-            trainer = StageTrainer(cfg, s, stage_dir, ctx=ctx, init_from=src, resume=plan is not None and has_ckpt)
-            try:
-                if not committed and ctx.is_rank0:
-                    plan.commit(root)
-                committed = True
-                trainer.train()
-            finally:
-                trainer.close()
-            ctx.barrier()
+        committed = _train_stages(root, cfg, stages, ctx, plan, init_from)
         if not ctx.is_rank0:
             return None
         if not committed:
@@ -325,6 +292,53 @@ def train_run(*, preset: str | None = None, yaml_path=None, overrides=(), precis
         if lock is not None:
             lock.release()
         ctx.close()
+
+
+def _new_run(preset, yaml_path, overrides: list[str], precision, stage, init_from, out, overwrite: bool):
+    """``(cfg, stages, init_from)`` of a new run, every argument checked before anything is written."""
+    cfg = make_config(preset or "quickstart", yaml_path=yaml_path, overrides=overrides)
+    if precision is not None:
+        cfg.run.precision = precision
+        cfg.validate()
+    stages = list(cfg.run.stages) if stage is None else [stage]
+    if init_from is not None:
+        if stages != [2]:
+            raise RunError("--init-from starts stage 2 from another run's stage 1: use it with --stage 2 "
+                           "(a two-stage run starts stage 2 from its own stage 1)")
+        init_from = _check_init_from(init_from)
+    elif stages == [2] and cfg.stage2.teacher.enabled:
+        raise RunError("--stage 2 needs --init-from RUN (a run whose stage1/checkpoints hold the stage-1 actor), "
+                       "or stage2.teacher.enabled=false for PPO from scratch")
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise RunError(f"--out {str(out)!r} is a file, not a folder")
+    if out is not None and is_run_folder(out) and not overwrite:
+        raise RunError(_EXISTING.format(root=str(out)))
+    return cfg, stages, init_from
+
+
+def _train_stages(root: Path, cfg: TrainConfig, stages: list[int], ctx: DistContext, plan, init_from) -> bool:
+    """Train every stage not done yet (a resumed one from its checkpoint). A resume ``plan`` is
+    committed to ``run.json`` once its first trainer is built (every change was accepted); returns
+    whether it was (always true for a new run)."""
+    committed = plan is None
+    for s in stages:
+        stage_dir = root / f"stage{s}"
+        if _stage_done(stage_dir, cfg.stage(s).iterations):
+            continue
+        has_ckpt = CheckpointManager(stage_dir / "checkpoints").latest() is not None
+        src = None
+        if s == 2:
+            src = root / "stage1" if 1 in stages else init_from
+        trainer = StageTrainer(cfg, s, stage_dir, ctx=ctx, init_from=src, resume=plan is not None and has_ckpt)
+        try:
+            if not committed and ctx.is_rank0:
+                plan.commit(root)
+            committed = True
+            trainer.train()
+        finally:
+            trainer.close()
+        ctx.barrier()
+    return committed
 
 
 def _stage_label(cfg: TrainConfig, s: int) -> str:
@@ -364,69 +378,18 @@ def _write_json_atomic(path: Path, data: Any) -> None:
 
 def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
     """Evaluate each stage's final policy (and the zero-residual control), render it, plot and write ``report.md``."""
-    from torchrl_mmppo.training.evaluate import evaluate_checkpoint, render_checkpoint
-    from torchrl_mmppo.training.report import StageReport, stage_facts
-
     notes: list[str] = [
         f"A checkpoint every {cfg.run.checkpoint_interval} iterations (run.checkpoint_interval) holds the "
         "episodes in flight as well, so a resumed run continues exactly where it stopped.",
         "Training reward and tracking error are averages over the collected steps with the exploration noise; "
         "eval numbers use deterministic actions from the first frame of every clip.",
     ]
-    reports: list[StageReport] = []
-    wall = 0.0
-    for s in stages:
-        stage_dir = root / f"stage{s}"
-        scfg = cfg.stage(s)
-        ckpt = CheckpointManager(stage_dir / "checkpoints").latest()
-        state = CheckpointManager.load(ckpt)
-        wall += float(state["wall_time"])
-        p = scfg.ppo
-        facts = stage_facts(read_metrics(stage_dir / "metrics.csv"), iterations=int(state["iteration"]),
-                            frames=int(state["frames"]), wall_time=float(state["wall_time"]), min_lr=p.min_lr,
-                            max_lr=p.max_lr, desired_kl=p.desired_kl, schedule=p.schedule)
-        ev = None
-        if cfg.run.eval_episodes > 0:
-            cap = "to its end" if cfg.run.eval_max_steps is None else f"for at most {cfg.run.eval_max_steps} steps"
-            logger.info("evaluating the %s policy and the zero-residual control (deterministic, every clip "
-                        "from its first frame %s)...", _stage_label(cfg, s), cap)
-            ev = evaluate_checkpoint(ckpt, episodes=cfg.run.eval_episodes, max_steps=cfg.run.eval_max_steps)
-            _write_json_atomic(stage_dir / "eval.json", ev)
-            logger.info("  success %.2f, %.2f s of %.2f s per episode (control: %.2f, %.2f s); per clip in %s",
-                        ev["overall"]["success_rate"], ev["overall"]["episode_s"], ev["overall"]["full_episode_s"],
-                        ev["baseline"]["overall"]["success_rate"], ev["baseline"]["overall"]["episode_s"],
-                        stage_dir / "eval.json")
-        reports.append(StageReport(_stage_label(cfg, s), facts, ev))
+    evaluated = [_evaluate_stage(root, cfg, s) for s in stages]
+    reports = [report for report, _ in evaluated]
     bounds = {f"stage {s}": {"min_lr": cfg.stage(s).ppo.min_lr, "max_lr": cfg.stage(s).ppo.max_lr,
                              "desired_kl": cfg.stage(s).ppo.desired_kl} for s in stages}
     plots = make_plots({f"stage {s}": root / f"stage{s}" for s in stages}, root / "plots", bounds=bounds)
-    media: dict[str, Path | None] = {}
-    if cfg.run.render:
-        for s in stages:
-            from torchrl_mmppo.training.components import split_clips
-
-            clip = split_clips(cfg.stage(s).env)[0][0]
-            logger.info("rendering the %s policy on %s (%d steps at most)...", _stage_label(cfg, s), clip,
-                        cfg.run.render_steps)
-            ckpt = CheckpointManager(root / f"stage{s}" / "checkpoints").latest()
-            files, note = render_checkpoint(ckpt, root / "media", steps=cfg.run.render_steps, clip=clip,
-                                            name=f"stage{s}")
-            ev = next((r.evaluation for r in reports if r.label == _stage_label(cfg, s)), None)
-            m = None if ev is None else ev["per_clip"].get(clip)
-            lasted = ""
-            if m is not None:  # the rendered episode is the evaluated one: same start, deterministic actions
-                how = ("reached the clip's end" if m["success_rate"] == 1 else
-                       "was cut by run.eval_max_steps" if m["cut_rate"] == 1 else "ended")
-                lasted = f" (this episode {how} at {m['episode_s']:.2f} s of a possible {m['full_episode_s']:.2f} s)"
-            for f in files:
-                if f.suffix == ".png":
-                    media[f"{_stage_label(cfg, s)}, clip {clip}, deterministic actions from its first frame, the "
-                          f"first {cfg.run.render_steps} steps at most{lasted}"] = f
-            if note:
-                notes.append(note)
-                break
-            notes += [f"{_stage_label(cfg, s)} video: [{f.name}]({os.path.relpath(f, root)})"
-                      for f in files if f.suffix != ".png"]
+    media = _render_stages(root, cfg, stages, reports, notes) if cfg.run.render else {}
     asked = read_run_json(root)
     e = cfg.stage(stages[-1]).env
     summary = {"preset": cfg.preset, "stages": ", ".join(str(s) for s in stages), "seed": cfg.run.seed,
@@ -435,9 +398,69 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
                "clips trained on": "every bundled clip" + (" but the held-out ones" if e.eval_clips else "")
                if e.clips is None else ", ".join(c for c in e.clips if c not in (e.eval_clips or [])),
                "held-out clips (env.eval_clips)": ", ".join(e.eval_clips) if e.eval_clips else "none",
-               "training wall time (s)": round(wall, 1)}
+               "training wall time (s)": round(sum((wall for _, wall in evaluated), 0.0), 1)}
     return write_report(root / "report.md", title="DAgger-MMPPO run report", summary=summary,
                         stages=reports, plots=plots, media=media, notes=notes)
+
+
+def _evaluate_stage(root: Path, cfg: TrainConfig, s: int):
+    """``(StageReport, wall time)`` of stage ``s``: its facts from the metrics and the final checkpoint,
+    and (``run.eval_episodes > 0``) the evaluation of its final policy, written to ``eval.json``."""
+    from torchrl_mmppo.training.evaluate import evaluate_checkpoint
+    from torchrl_mmppo.training.report import StageReport, stage_facts
+
+    stage_dir = root / f"stage{s}"
+    ckpt = CheckpointManager(stage_dir / "checkpoints").latest()
+    state = CheckpointManager.load(ckpt)
+    p = cfg.stage(s).ppo
+    facts = stage_facts(read_metrics(stage_dir / "metrics.csv"), iterations=int(state["iteration"]),
+                        frames=int(state["frames"]), wall_time=float(state["wall_time"]), min_lr=p.min_lr,
+                        max_lr=p.max_lr, desired_kl=p.desired_kl, schedule=p.schedule)
+    ev = None
+    if cfg.run.eval_episodes > 0:
+        cap = "to its end" if cfg.run.eval_max_steps is None else f"for at most {cfg.run.eval_max_steps} steps"
+        logger.info("evaluating the %s policy and the zero-residual control (deterministic, every clip "
+                    "from its first frame %s)...", _stage_label(cfg, s), cap)
+        ev = evaluate_checkpoint(ckpt, episodes=cfg.run.eval_episodes, max_steps=cfg.run.eval_max_steps)
+        _write_json_atomic(stage_dir / "eval.json", ev)
+        logger.info("  success %.2f, %.2f s of %.2f s per episode (control: %.2f, %.2f s); per clip in %s",
+                    ev["overall"]["success_rate"], ev["overall"]["episode_s"], ev["overall"]["full_episode_s"],
+                    ev["baseline"]["overall"]["success_rate"], ev["baseline"]["overall"]["episode_s"],
+                    stage_dir / "eval.json")
+    return StageReport(_stage_label(cfg, s), facts, ev), float(state["wall_time"])
+
+
+def _render_stages(root: Path, cfg: TrainConfig, stages: list[int], reports: list, notes: list[str]) -> dict:
+    """Film strip (and video) of each stage's final policy on its first training clip: ``{caption: png}``;
+    a stage that cannot render adds its note to ``notes`` and stops the rendering."""
+    from torchrl_mmppo.training.components import split_clips
+    from torchrl_mmppo.training.evaluate import render_checkpoint
+
+    media: dict[str, Path | None] = {}
+    for s in stages:
+        clip = split_clips(cfg.stage(s).env)[0][0]
+        logger.info("rendering the %s policy on %s (%d steps at most)...", _stage_label(cfg, s), clip,
+                    cfg.run.render_steps)
+        ckpt = CheckpointManager(root / f"stage{s}" / "checkpoints").latest()
+        files, note = render_checkpoint(ckpt, root / "media", steps=cfg.run.render_steps, clip=clip,
+                                        name=f"stage{s}")
+        ev = next((r.evaluation for r in reports if r.label == _stage_label(cfg, s)), None)
+        m = None if ev is None else ev["per_clip"].get(clip)
+        lasted = ""
+        if m is not None:  # the rendered episode is the evaluated one: same start, deterministic actions
+            how = ("reached the clip's end" if m["success_rate"] == 1 else
+                   "was cut by run.eval_max_steps" if m["cut_rate"] == 1 else "ended")
+            lasted = f" (this episode {how} at {m['episode_s']:.2f} s of a possible {m['full_episode_s']:.2f} s)"
+        for f in files:
+            if f.suffix == ".png":
+                media[f"{_stage_label(cfg, s)}, clip {clip}, deterministic actions from its first frame, the "
+                      f"first {cfg.run.render_steps} steps at most{lasted}"] = f
+        if note:
+            notes.append(note)
+            break
+        notes += [f"{_stage_label(cfg, s)} video: [{f.name}]({os.path.relpath(f, root)})"
+                  for f in files if f.suffix != ".png"]
+    return media
 
 
 def _last_stage(run: Path, stage: int | None) -> int:
