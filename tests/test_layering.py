@@ -4,9 +4,11 @@ no file over 600 lines, no function over 60 lines, no block of code written twic
 Layers, top to bottom: the CLI (``__main__``) -> ``training`` -> ``schedules`` -> ``transforms`` ->
 ``objectives`` -> ``envs`` / ``modules`` (one level; neither imports the other's internals upwards)
 -> the private helpers (``_gl``, ``_lazy``, ``_quiet``). Every import counts, also the deferred ones
-inside functions. The suite enforces the layering and the absence of cycles on the real tree. The
-size and duplicate rules are checked by the same functions (tested here on planted violations) and
-reported for the real tree by running this file as a script, which exits 1 on any violation::
+inside functions. The suite enforces the layering, the absence of cycles and the function size on
+the real tree. The file-size and duplicate rules are checked by the same functions (tested here on
+planted violations) and reported for the real tree by running this file as a script, which exits 1
+on any violation (they become part of the suite once the env package, edited on another branch, is
+split)::
 
     .venv/bin/python tests/test_layering.py
 """
@@ -153,6 +155,12 @@ def repeated_blocks(n: int = 6, min_chars: int = 150) -> list[str]:
             elif seen[block][0] != name or line - seen[block][1] >= n:  # not an overlap of one block
                 repeats.append(f"{seen[block][0]}:{seen[block][1]} == {name}:{line}")
     return repeats
+
+
+def test_no_function_over_the_limit():
+    long = long_functions()
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (docstring excluded): split them\n" + "\n".join(
+        f"{name}: {n}" for name, n in sorted(long.items()))
 
 
 def test_the_checks_find_planted_violations(tmp_path, monkeypatch):
