@@ -78,7 +78,6 @@ plus ``alive`` per step, minus ``energy`` times the mean squared actuator force 
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import numbers
@@ -87,9 +86,21 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from torchrl_mmppo.envs import rewards
+from torchrl_mmppo.envs.mimic_episodes import TaskEpisodes
+from torchrl_mmppo.envs.mimic_features import TaskFeatures
+from torchrl_mmppo.envs.mimic_terms import (
+    BASE_TERMS,
+    CONTROL_TIMESTEP,
+    DIAGNOSTICS,
+    EXTRA_PRIVILEGED_TERMS,
+    OBSERVATION_KINDS,
+    OBSERVATION_TERMS,
+    REFERENCE_KINDS,
+    REFERENCE_TERMS,
+    RewardWeights,
+    _ReferenceTable,
+)
 from torchrl_mmppo.envs.physics import PhysicsBackend, make_physics
-from torchrl_mmppo.envs.quaternion import nlerp, quat_conj, quat_mul, quat_normalize, quat_rotate, quat_rotate_inv
 from torchrl_mmppo.envs.walker import PHYSICS_TIMESTEP, WalkerModel, build_walker_model
 
 __all__ = [
@@ -99,62 +110,6 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-CONTROL_TIMESTEP = 0.03
-# term -> size, for one time step
-OBSERVATION_TERMS = {
-    "joint_pos": 56,
-    "joint_vel": 56,
-    "root_height": 1,
-    "gravity": 3,
-    "root_lin_vel": 3,
-    "root_ang_vel": 3,
-    "end_effectors": 12,
-    "prev_action": 56,
-}
-# observation terms replaced by the reference's values in fixed-base mode (state substitution)
-BASE_TERMS = ("root_height", "gravity", "root_lin_vel", "root_ang_vel")
-REFERENCE_TERMS = {"joints": 56, "root_pos": 3, "root_quat": 4, "appendages": 15}
-EXTRA_PRIVILEGED_TERMS = {"actuator_activation": 56, "body_heights": 31, "tracking_error": 1, "clip_phase": 1}
-# term -> kind of torchrl_mmppo.envs.cmu_mirror.TERM_KINDS (how the term changes under a left/right mirror)
-OBSERVATION_KINDS = {
-    "joint_pos": "joints",
-    "joint_vel": "joint_vel",
-    "root_height": "scalar",
-    "gravity": "vector3",
-    "root_lin_vel": "vector3",
-    "root_ang_vel": "angular3",
-    "end_effectors": "end_effectors",
-    "prev_action": "action",
-}
-REFERENCE_KINDS = {"joints": "joints", "root_pos": "vector3", "root_quat": "quaternion_relative",
-                   "appendages": "appendages"}
-DIAGNOSTICS = ("tracking_error", "joint_error", "mpjpe", "mpjpe_local")
-_REFERENCE_FIELDS = (
-    "position", "quaternion", "joints", "joints_velocity", "velocity", "angular_velocity",
-    "center_of_mass", "appendages", "body_positions", "body_quaternions",
-)
-
-
-@dataclasses.dataclass
-class RewardWeights:
-    """Weights of the reward terms (the reward is their weighted sum).
-
-    Attributes:
-        comic: dm_control's CoMic tracking reward (in [0, 1.45] before termination).
-        alive: constant bonus per step.
-        energy: penalty on ``mean(actuator_force ** 2)`` (N^2; dm_control's ``actuator_force`` uses 0.015).
-        action_rate: penalty on ``mean((a_t - a_{t-1}) ** 2)``.
-
-    Example:
-        >>> RewardWeights(alive=0.1).alive
-        0.1
-    """
-
-    comic: float = 1.0
-    alive: float = 0.0
-    energy: float = 0.0
-    action_rate: float = 0.0
-
 
 def _positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or int(value) < 1:
@@ -162,39 +117,13 @@ def _positive_int(name: str, value) -> int:
     return int(value)
 
 
-_FUTURE_FIELDS = ("position", "quaternion", "joints", "appendages")  # read for frames t+1 .. t+K
 
-
-def _columns(widths: dict) -> dict:
-    """name -> column slice of fields of these widths laid side by side."""
-    out, start = {}, 0
-    for name, width in widths.items():
-        out[name] = slice(start, start + int(width))
-        start += int(width)
-    return out
-
-
-class _ReferenceTable:
-    """The library's clips as concatenated tensors (frame-major) of the task's dtype and device, for gathers."""
-
-    def __init__(self, library, dtype: torch.dtype, device: torch.device):
-        if abs(float(library.dt) - CONTROL_TIMESTEP) > 1e-6:
-            raise ValueError(
-                f"clips must be sampled every {CONTROL_TIMESTEP} s (the control timestep), got dt {library.dt}"
-            )
-        self.clip_ids = tuple(library.clip_ids)
-        self.length = library.lengths.to(device=device, dtype=torch.long)
-        self.start = library.starts.to(device=device, dtype=torch.long)
-        # one row per frame holding every field, so that a lookup is one gather; fields are column views
-        self.table = torch.cat([library.fields[name] for name in _REFERENCE_FIELDS], 1).to(device=device, dtype=dtype)
-        self.columns = _columns({name: library.fields[name].shape[1] for name in _REFERENCE_FIELDS})
-        self.fields = {name: self.table[:, cols] for name, cols in self.columns.items()}
-        self.future_table = torch.cat([self.fields[name] for name in _FUTURE_FIELDS], 1)
-        self.future_columns = _columns({name: self.fields[name].shape[1] for name in _FUTURE_FIELDS})
-
-
-class MimicTask:
+class MimicTask(TaskEpisodes, TaskFeatures):
     """``num_envs`` CMU humanoids tracking mocap clips on a physics backend; torch tensors in and out.
+
+    Its episode starts live in :class:`~torchrl_mmppo.envs.mimic_episodes.TaskEpisodes`, its features
+    and observation terms in :class:`~torchrl_mmppo.envs.mimic_features.TaskFeatures`, the term tables
+    in :mod:`torchrl_mmppo.envs.mimic_terms`.
 
     ``reset`` and ``step`` return an observation dict keyed like the TensorDict of the TorchRL env
     (tuples for the groups: ``("observation", "joint_pos")``, ...), tensors on :attr:`device` with batch
@@ -644,379 +573,8 @@ class MimicTask:
         return ("num_envs", "started", "physics", "clip", "frame", "ref_mask", "prev_action", "last_action", "ctrl",
                 "history", "last_observation", "start_weights", "termination_error_threshold", "generator")
 
-    def mirror_operator(self):
-        """The CMU humanoid's left/right :class:`~torchrl_mmppo.envs.mirror.MirrorOperator` for these terms.
-
-        Observation and privileged terms mirror by kind (:data:`OBSERVATION_KINDS`; the actuators'
-        filter states like actions, per-body heights by the body permutation, errors and phase are
-        invariant), reference terms per future frame (:data:`REFERENCE_KINDS`), and the AMP features.
-        """
-        from torchrl_mmppo.envs.cmu_mirror import CMUMirror
-        from torchrl_mmppo.envs.mirror import TermMirror
-
-        cmu = CMUMirror(self.walker)
-        privileged = {
-            **OBSERVATION_KINDS,
-            "actuator_activation": "action",
-            "body_heights": TermMirror(cmu.body_perm),
-            "tracking_error": "scalar",
-            "clip_phase": "scalar",
-        }
-        return cmu.operator(OBSERVATION_KINDS, REFERENCE_KINDS, privileged, ref_steps=self.ref_steps)
-
     def close(self) -> None:
         self.physics.close()
-
-    # ------------------------------------------------------------------ episodes
-    def _last_frame(self, clip: torch.Tensor) -> torch.Tensor:
-        return self.reference.length[clip] - 1 - self.ref_steps
-
-    def _check_starts(self, n: int, clip_index, frame_index, ref_mask):
-        """Validated ``(clip, frame, ref_mask)`` tensors of ``n`` entries (``None`` where not given)."""
-
-        def entries(name, value, boolean: bool):
-            arr = torch.as_tensor(np.asarray(value.cpu() if isinstance(value, torch.Tensor) else value))
-            if arr.ndim == 0:
-                arr = arr.expand(n)
-            if arr.ndim != 1 or len(arr) != n:
-                raise ValueError(f"{name} must have one entry per reset env ({n}), got shape {tuple(arr.shape)}")
-            if boolean:
-                if arr.dtype != torch.bool:
-                    raise ValueError(f"{name} must be boolean, got dtype {arr.dtype}")
-            elif arr.dtype == torch.bool or arr.is_floating_point() or arr.is_complex():
-                raise ValueError(f"{name} must hold integers, got {arr.tolist()} (dtype {arr.dtype})")
-            return arr.to(device=self.device, dtype=torch.bool if boolean else torch.long)
-
-        if frame_index is not None and clip_index is None:
-            raise ValueError("frame_index needs clip_index (the clips the frames belong to)")
-        clip = frame = None
-        if clip_index is not None:
-            clip = entries("clip_index", clip_index, False)
-            n_clips = len(self.reference.clip_ids)
-            bad = (clip < 0) | (clip >= n_clips)
-            if bool(bad.any()):
-                raise ValueError(
-                    f"clip_index {clip[bad].tolist()} out of range: valid clip indices are 0..{n_clips - 1}"
-                )
-            frame = torch.zeros(n, dtype=torch.long, device=self.device)
-            if frame_index is not None:
-                frame = entries("frame_index", frame_index, False)
-            starts = self._num_starts[clip]
-            bad = (frame < 0) | (frame >= starts)
-            if bool(bad.any()):
-                i = int(torch.nonzero(bad)[0, 0])
-                c, s = int(clip[i]), int(starts[i])
-                valid = f"0..{s - 1}" if s > 0 else "none (the clip is too short)"
-                raise ValueError(
-                    f"frame_index {int(frame[i])} of clip {c} ({self.clip_ids[c]!r}, {int(self.reference.length[c])} "
-                    f"frames) is not a valid start: valid start frames are {valid}, leaving ref_steps="
-                    f"{self.ref_steps} + min_steps={self.min_steps} frames ahead"
-                )
-        coin = None if ref_mask is None else entries("ref_mask", ref_mask, True)
-        return clip, frame, coin
-
-    def _start_episodes(self, ids: torch.Tensor, clip=None, frame=None, ref_mask=None) -> None:
-        """Reference state initialisation of envs ``ids``: a drawn (clip, frame) and coin unless given."""
-        n = len(ids)
-        if clip is None:
-            u = torch.multinomial(self._start_weights, n, replacement=True, generator=self.generator)
-            clip = torch.searchsorted(self._start_cdf, u, right=True)
-            frame = u - (self._start_cdf[clip] - self._num_starts[clip])
-        if ref_mask is None:
-            ref_mask = torch.rand(n, generator=self.generator, device=self.device) >= self.no_ref_fraction
-        self.clip[ids], self.frame[ids], self.ref_mask[ids] = clip, frame, ref_mask
-        qpos, qvel, act, ctrl, hold = self._start_state(clip, frame)
-        self.physics.reset_envs(ids, qpos, qvel, act, ctrl)
-        self._ctrl[ids] = ctrl
-        self.prev_action[ids] = hold
-        self._last_action[ids] = hold
-
-    def _start_state(self, clip: torch.Tensor, frame: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """``(qpos, qvel, act, ctrl, hold)`` of reference starts at ``(clip, frame)`` ``[M]`` (``hold``: the action holding the pose)."""
-        n = len(clip)
-        g = self.reference.start[clip] + frame
-        f = self.reference.fields
-        qvel = torch.zeros(n, self.physics.qvel.shape[1], dtype=self.dtype, device=self.device)
-        if not self.fixed_base:
-            qvel[:, self._root_qvel] = torch.cat([f["velocity"][g], f["angular_velocity"][g]], 1)
-        qvel[:, self._joint_qvel] = f["joints_velocity"][g]
-        hold = self._pose_to_action(f["joints"][g])
-        act = torch.zeros(n, self.physics.act.shape[1], dtype=self.dtype, device=self.device)
-        act[:, self._actuated_act] = hold
-        ctrl = torch.zeros(n, self.physics.ctrl.shape[1], dtype=self.dtype, device=self.device)
-        ctrl[:, self._actuator_ids] = hold
-        return self._pose_qpos(g), qvel, act, ctrl, hold
-
-    def _reset_masked(self, mask: torch.Tensor) -> dict:
-        """:meth:`reset` of the envs where ``mask`` is True at random starts, with no host synchronisation.
-
-        The device path of a partial reset (:attr:`sync_free`): a start (by inverse CDF of
-        :attr:`start_weights`, so a zero weight is never drawn) and a reference coin are drawn for every env and applied where ``mask`` is True (``torch.where``), the backend resets those
-        worlds from full rows (:meth:`~torchrl_mmppo.envs.physics.base.PhysicsBackend.reset_masked`),
-        and the observation of every env is computed, the others keeping their previous one. Nothing
-        depends on how many envs reset, so no count or index is read back from the device. It draws
-        ``num_envs`` starts where the host path draws one per reset env, so the two paths consume the
-        generator differently (the CPU default, ``sync_free=False``, keeps the host path).
-        """
-        n = self.num_envs
-        # inverse-CDF draw of the weighted starts (torch.multinomial may check its input on the host)
-        cdf = torch.cumsum(self._start_weights, 0)
-        x = torch.rand(n, generator=self.generator, device=self.device, dtype=cdf.dtype) * cdf[-1]
-        u = torch.searchsorted(cdf, x, right=True).clamp_max(len(cdf) - 1)
-        clip = torch.searchsorted(self._start_cdf, u, right=True)
-        frame = u - (self._start_cdf[clip] - self._num_starts[clip])
-        coin = torch.rand(n, generator=self.generator, device=self.device) >= self.no_ref_fraction
-        self.clip = torch.where(mask, clip, self.clip)
-        self.frame = torch.where(mask, frame, self.frame)
-        self.ref_mask = torch.where(mask, coin, self.ref_mask)
-        qpos, qvel, act, ctrl, hold = self._start_state(clip, frame)
-        self.physics.reset_masked(mask, qpos, qvel, act, ctrl)
-        rows = mask[:, None]
-        self._ctrl = torch.where(rows, ctrl, self._ctrl)
-        self.prev_action = torch.where(rows, hold, self.prev_action)
-        self._last_action = torch.where(rows, hold, self._last_action)
-        obs, _ = self._observe(reset_mask=mask)
-        return obs
-
-    def _pose_qpos(self, g: torch.Tensor) -> torch.Tensor:
-        """Walker qpos ``[M, nq]`` of the reference poses at global frames ``g`` (raised in fixed-base mode)."""
-        f = self.reference.fields
-        qpos = self._qpos0.expand(len(g), -1).clone()
-        qpos[:, self._root_qpos] = torch.cat([f["position"][g] + self._ref_offset, quat_normalize(f["quaternion"][g])], 1)
-        qpos[:, self._joint_qpos] = f["joints"][g]
-        return qpos
-
-    def _pose_to_action(self, joints: torch.Tensor) -> torch.Tensor:
-        """dm_control's ``cmu_pose_to_actuation`` (joints in mocap order -> actuator order), clipped to [-1, 1]."""
-        action = (2.0 * joints.index_select(-1, self._actuator_to_mocap) - self._action_mid) / self._action_span
-        return action.clamp(-1.0, 1.0)
-
-    def _root_targets(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Fixed base: the raised reference root pose at each substep boundary, ``([S+1, N, 3], [S+1, N, 4])``."""
-        ref, f = self.reference, self.reference.fields
-        g = ref.start[self.clip] + self.frame
-        g1 = torch.minimum(g + 1, ref.start[self.clip] + ref.length[self.clip] - 1)
-        alpha = (torch.arange(self.n_substeps + 1, dtype=self.dtype, device=self.device) / self.n_substeps)[:, None, None]
-        p0, p1 = f["position"][g] + self._ref_offset, f["position"][g1] + self._ref_offset
-        return (1 - alpha) * p0 + alpha * p1, nlerp(f["quaternion"][g], f["quaternion"][g1], alpha)
-
-    # ------------------------------------------------------------------ features
-    # ``ids``: the envs to compute for (a LongTensor), or ``None`` for all of them.
-    def _walker_features(self, ids=None) -> dict:
-        """The walker's dm_control features (``utils.get_features``) plus root frame quantities, batched."""
-        p, n = self.physics, self.num_envs
-        sel = slice(None) if ids is None else ids
-        xpos = p.xpos[sel]
-        rmat = p.xmat.reshape(n, -1, 3, 3)[sel, self._root_body]
-        root_xpos = xpos[:, self._root_body]
-        rel = xpos.index_select(1, self._appendage_ids) - root_xpos[:, None]
-        qpos, qvel = p.qpos[sel], p.qvel[sel]
-        qvel_root = qvel[:, self._root_qvel]
-        qpos_root = qpos[:, self._root_qpos]
-        return {
-            "position": qpos_root[:, :3],
-            "quaternion": qpos_root[:, 3:],
-            "joints": qpos[:, self._joint_qpos],
-            "joints_velocity": qvel[:, self._joint_qvel],
-            "center_of_mass": p.subtree_com[sel, self._frame_body],
-            "appendages": (rel @ rmat).reshape(len(rel), -1),
-            "body_positions": xpos[:, self._tracking_ids],
-            "body_quaternions": p.xquat[sel][:, self._tracking_ids],
-            "root_xpos": root_xpos,
-            "root_xmat": rmat,
-            "velocity": qvel_root[:, :3],
-            "angular_velocity": qvel_root[:, 3:],
-            "end_effectors_world": xpos.index_select(1, self._end_effector_ids),
-        }
-
-    def _ref_at(self, g: torch.Tensor) -> dict:
-        """Every reference field at global frames ``g`` ``[M]`` (one gather), positions raised in fixed-base mode."""
-        rows = self.reference.table.index_select(0, g)
-        out = {k: rows[:, cols] for k, cols in self.reference.columns.items()}
-        for k in ("position", "center_of_mass"):
-            out[k] = out[k] + self._ref_offset
-        out["body_positions"] = out["body_positions"].reshape(len(g), -1, 3) + self._ref_offset
-        out["body_quaternions"] = out["body_quaternions"].reshape(len(g), -1, 4)
-        return out
-
-    def _evaluate(self, ids=None) -> dict:
-        sel = slice(None) if ids is None else ids
-        wf = self._walker_features(ids)
-        g = self.reference.start[self.clip[sel]] + self.frame[sel]
-        rf = self._ref_at(g)
-        err = rewards.tracking_error(wf["joints"], rf["joints"], wf["body_positions"], rf["body_positions"])
-        body_err = torch.linalg.vector_norm(wf["body_positions"] - rf["body_positions"], dim=-1)
-        local = (wf["body_positions"] - wf["position"][:, None]) - (rf["body_positions"] - rf["position"][:, None])
-        return {
-            "walker": wf,
-            "reference": rf,
-            "global_frame": g,
-            "tracking_error": err,
-            "joint_error": (wf["joints"] - rf["joints"]).abs().mean(1),
-            "mpjpe": 1000.0 * body_err.mean(1),
-            "mpjpe_local": 1000.0 * torch.linalg.vector_norm(local, dim=-1).mean(1),
-        }
-
-    def _reward(self, ev: dict) -> tuple[torch.Tensor, dict]:
-        rw = self.reward_weights
-        comic, _ = rewards.comic_reward(ev["walker"], ev["reference"], ev["tracking_error"],
-                                        self.termination_error_threshold)
-        terms = {"comic": rw.comic * comic}
-        if rw.alive:
-            terms["alive"] = torch.full((self.num_envs,), float(rw.alive), dtype=self.dtype, device=self.device)
-        if rw.energy:
-            force = self.physics.actuator_force[:, self._actuator_ids]
-            terms["energy"] = -rw.energy * force.square().mean(1)
-        if rw.action_rate:
-            terms["action_rate"] = -rw.action_rate * (self.prev_action - self._last_action).square().mean(1)
-        return sum(terms.values()), terms
-
-    def _base_terms(self, wf: dict, rf: dict) -> dict:
-        """Root height, gravity, root velocities in the root frame: the walker's, or the reference's in fixed-base mode."""
-        if self.fixed_base:
-            quat, pos = quat_normalize(rf["quaternion"]), rf["position"] - self._ref_offset
-            lin = quat_rotate_inv(quat, rf["velocity"])
-            ang = rf["angular_velocity"]
-            down = torch.tensor([0.0, 0.0, -1.0], dtype=self.dtype, device=self.device)
-            gravity = quat_rotate_inv(quat, down.expand_as(lin))
-        else:
-            rmat = wf["root_xmat"]
-            pos = wf["position"]
-            lin = (wf["velocity"].unsqueeze(1) @ rmat).squeeze(1)  # R^T v
-            ang = wf["angular_velocity"]
-            gravity = -rmat[:, 2, :]
-        return {"root_height": pos[:, 2:3], "gravity": gravity, "root_lin_vel": lin, "root_ang_vel": ang}
-
-    @staticmethod
-    def _as_float32(terms: dict) -> dict:
-        """``[M, ...]`` tensors as float32 ``[M, d]`` views of one converted block (one conversion, not one per term)."""
-        flat = [v.reshape(v.shape[0], -1) for v in terms.values()]
-        block = torch.cat(flat, 1).float()
-        return dict(zip(terms, block.split([f.shape[1] for f in flat], 1)))
-
-    def _observe(self, reset_ids: torch.Tensor | None = None, reset_mask: torch.Tensor | None = None) -> tuple[dict, dict]:
-        """Every env's observation after a step (no argument) or after a reset of envs ``reset_ids``.
-
-        After a step the history buffers shift by one. After a partial reset only the reset envs are
-        computed and their buffers filled with their first observation; the other envs' observations
-        are the previous ones (their state did not change). ``ev`` covers the computed envs. With
-        ``reset_mask`` ([N] bool, the device path of :meth:`_reset_masked`) every env is computed
-        and the rows outside the mask are taken from the previous observation with ``torch.where``.
-        """
-        if reset_mask is not None:
-            return self._observe_masked(reset_mask)
-        subset = reset_ids is not None and self._last_obs is not None and len(reset_ids) < self.num_envs
-        ids = reset_ids if subset else None
-        new, ev = self._terms(ids)
-        if subset:  # the previous observation, with the reset envs' rows replaced
-            obs = {}
-            for key, value in new.items():
-                obs[key] = self._last_obs[key].clone()
-                obs[key][ids] = value
-        else:
-            obs = new
-        for term in OBSERVATION_TERMS:
-            # a new buffer every time: tensors handed out earlier are never written again
-            value, buf = new["privileged", term], self._history[term]
-            if reset_ids is None:
-                buf = torch.cat([buf[:, 1:], value.unsqueeze(1)], dim=1)
-            else:
-                buf = buf.clone()
-                buf[reset_ids] = (value if subset else value[reset_ids]).unsqueeze(1)
-            self._history[term] = buf
-            obs["observation", term] = buf[:, 0] if self.history == 1 else buf
-        obs["ref_mask"] = self.ref_mask.clone()
-        obs["clip_index"] = self.clip.clone()
-        obs["frame_index"] = self.frame.clone()
-        self._last_obs = obs
-        if self._recording is not None:
-            self._record()
-        return obs, ev
-
-    def _terms(self, ids=None) -> tuple[dict, dict]:
-        """The reference, privileged, AMP and diagnostic terms of envs ``ids`` (all: ``None``), and their evaluation."""
-        sel = slice(None) if ids is None else ids
-        ev = self._evaluate(ids)
-        wf, rf = ev["walker"], ev["reference"]
-        clip, frame = self.clip[sel], self.frame[sel]
-        phase = frame / (self.reference.length[clip] - 1).clamp_min(1)
-        privileged = self._as_float32({
-            "joint_pos": wf["joints"],
-            "joint_vel": wf["joints_velocity"],
-            **self._base_terms(wf, rf),
-            "end_effectors": wf["appendages"][:, :12],
-            "prev_action": self.prev_action[sel],
-            "actuator_activation": self.physics.act[sel][:, self._actuated_act],
-            "body_heights": wf["body_positions"][..., 2],
-            "tracking_error": ev["tracking_error"][:, None],
-            "clip_phase": phase[:, None],
-        })
-        new = {("ref_observation", term): value for term, value in self._reference_terms(ev, sel).items()}
-        new.update({("privileged", term): value for term, value in privileged.items()})
-        new["amp_observation"] = self._amp_features(wf, rf)
-        new.update(self._as_float32({key: ev[key] for key in DIAGNOSTICS}))
-        return new, ev
-
-    def _observe_masked(self, mask: torch.Tensor) -> tuple[dict, dict]:
-        new, ev = self._terms()
-        obs = {}
-        for key, value in new.items():
-            keep = mask.reshape(-1, *([1] * (value.ndim - 1)))
-            obs[key] = torch.where(keep, value, self._last_obs[key])
-        rows = mask[:, None, None]
-        for term in OBSERVATION_TERMS:
-            value = obs["privileged", term]  # the reset envs' first observation, the others' last one
-            buf = torch.where(rows, value.unsqueeze(1), self._history[term])  # a new buffer, as after a step
-            self._history[term] = buf
-            obs["observation", term] = buf[:, 0] if self.history == 1 else buf
-        obs["ref_mask"] = self.ref_mask.clone()
-        obs["clip_index"] = self.clip.clone()
-        obs["frame_index"] = self.frame.clone()
-        self._last_obs = obs
-        if self._recording is not None:
-            self._record()
-        return obs, ev
-
-    def _amp_features(self, wf: dict, rf: dict) -> torch.Tensor:
-        """:func:`~torchrl_mmppo.envs.motions.amp_features` of the state (base velocities substituted in fixed-base mode)."""
-        from torchrl_mmppo.envs.motions import amp_features
-
-        ee_world = wf["end_effectors_world"] - self._ref_offset
-        if self.fixed_base:
-            lin_world = rf["velocity"]
-            ang_world = quat_rotate(quat_normalize(rf["quaternion"]), rf["angular_velocity"])
-        else:
-            lin_world = wf["velocity"]
-            ang_world = (wf["root_xmat"] @ wf["angular_velocity"].unsqueeze(-1)).squeeze(-1)
-        return amp_features(wf["position"] - self._ref_offset, wf["quaternion"], wf["joints"],
-                            wf["joints_velocity"], lin_world, ang_world, ee_world)
-
-    def _reference_terms(self, ev: dict, sel) -> dict:
-        wf, k = ev["walker"], self.ref_steps
-        ref = self.reference
-        clip = self.clip[sel]
-        last = ref.start[clip] + ref.length[clip] - 1
-        steps = torch.arange(1, k + 1, device=self.device)
-        g = torch.minimum(ev["global_frame"][:, None] + steps, last[:, None])
-        rows = ref.future_table.index_select(0, g.reshape(-1)).reshape(*g.shape, -1)  # [M, K, 78]: frames t+1 .. t+K
-        rf = {name: rows[..., cols] for name, cols in ref.future_columns.items()}
-        root_pos = (rf["position"] + self._ref_offset - wf["position"][:, None]) @ wf["root_xmat"]  # R^T (p_ref - p)
-        quat = quat_normalize(wf["quaternion"])
-        rel_quat = quat_mul(quat_conj(quat)[:, None], rf["quaternion"])
-        rel_quat = torch.where(rel_quat[..., :1] < 0, -rel_quat, rel_quat)
-        terms = self._as_float32({
-            "joints": rf["joints"],
-            "root_pos": root_pos,
-            "root_quat": rel_quat,
-            "appendages": rf["appendages"] - wf["appendages"][:, None],
-        })
-        keep = self.ref_mask[sel][:, None].float()
-        return {t: v * keep for t, v in terms.items()}
-
-    def _record(self) -> None:
-        i, agent, ref = self._recording
-        agent.append(self.physics.qpos[i].cpu().numpy().copy())
-        ref.append(self.reference_qpos(i).cpu().numpy())
 
 
 def _device(device) -> torch.device:
