@@ -55,12 +55,21 @@ def is_config(obj: Any) -> bool:
 _MAPPING_FIELDS = ("kwargs", "reward_weights")
 
 
-def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+def flatten(d: dict, prefix: str = "", *, leaves: tuple[str, ...] = _MAPPING_FIELDS) -> dict[str, Any]:
+    """``{dotted key: value}`` of a nested dict; a non-empty dict is walked into unless its key ends
+    with one of ``leaves`` (by default the mapping-valued fields, set as a whole by an override).
+
+    Example:
+        >>> flatten({"env": {"num_envs": 8, "reward_weights": {"alive": 0.1}}})
+        {'env.num_envs': 8, 'env.reward_weights': {'alive': 0.1}}
+        >>> flatten({"env": {"reward_weights": {"alive": 0.1}}}, leaves=())
+        {'env.reward_weights.alive': 0.1}
+    """
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        if isinstance(v, dict) and v and not key.endswith(_MAPPING_FIELDS):
-            out.update(flatten(v, key + "."))
+        if isinstance(v, dict) and v and not key.endswith(leaves):
+            out.update(flatten(v, key + ".", leaves=leaves))
         else:
             out[key] = v
     return out

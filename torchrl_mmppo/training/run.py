@@ -45,6 +45,7 @@ from torchrl_mmppo.training.config import (
     save_config,
 )
 from torchrl_mmppo.training.distributed import DistContext
+from torchrl_mmppo.training.overrides import flatten
 from torchrl_mmppo.training.report import make_plots, read_metrics, write_report
 from torchrl_mmppo.training.run_folder import (
     RunLock,
@@ -91,19 +92,9 @@ def _on_rank0(ctx: DistContext, fn):
     return result
 
 
-def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict) and v:
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def _config_diff(old: dict, new: dict) -> dict[str, list]:
     """``{dotted key: [old, new]}`` of every leaf that differs between two ``config_to_dict`` trees."""
-    a, b = _flat(old), _flat(new)
+    a, b = flatten(old, leaves=()), flatten(new, leaves=())  # every leaf, inside mappings too
     return {k: [a.get(k), b.get(k)] for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
 
 
