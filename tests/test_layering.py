@@ -1,14 +1,13 @@
 """The package's house rules, checked on its source: layers import only downwards, no import cycle,
 no file over 600 lines, no function over 60 lines, no block of code written twice.
 
-Layers, top to bottom: the CLI (``__main__``) -> ``training`` -> ``schedules`` -> ``transforms`` ->
-``objectives`` -> ``envs`` / ``modules`` (one level; neither imports the other's internals upwards)
--> the private helpers (``_gl``, ``_lazy``, ``_quiet``). Every import counts, also the deferred ones
-inside functions. The suite enforces the layering, the absence of cycles and the function size on
-the real tree. The file-size and duplicate rules are checked by the same functions (tested here on
-planted violations) and reported for the real tree by running this file as a script, which exits 1
-on any violation (they become part of the suite once the env package, edited on another branch, is
-split)::
+Layers, top to bottom: the CLI (``__main__``) -> ``deploy`` (reads training's checkpoints) ->
+``training`` -> ``schedules`` / ``rollout`` (one level) -> ``transforms`` -> ``objectives`` ->
+``envs`` / ``modules`` (one level; neither imports the other's internals upwards) -> the private
+helpers (``_gl``, ``_lazy``, ``_quiet``). Every import counts, also the deferred ones inside
+functions. The suite enforces every rule on the real tree, strictly (no file or function is allowed
+over its limit); each check is also run on planted violations, so none is vacuous. Running this
+file as a script lists what breaks the size and duplicate rules (exit 1 on any)::
 
     .venv/bin/python tests/test_layering.py
 """
@@ -19,10 +18,9 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "torchrl_mmppo"
-LAYERS = {"__main__": 5, "training": 4, "schedules": 3, "transforms": 2, "objectives": 1, "envs": 0, "modules": 0}
+LAYERS = {"__main__": 6, "deploy": 5, "training": 4, "schedules": 3, "rollout": 3, "transforms": 2, "objectives": 1,
+          "envs": 0, "modules": 0}
 HELPERS = {"_gl", "_lazy", "_quiet", "__init__"}
-# not yet placed in a layer: deploy imports training while training (evaluate) imports rollout -> deploy
-UNPLACED = {"deploy", "rollout"}
 MAX_FILE_LINES, MAX_FUNCTION_LINES = 600, 60
 
 
@@ -68,12 +66,12 @@ def _graph() -> dict[str, set[str]]:
 
 def _rank(module: str):
     part = _part(module)
-    return None if part in HELPERS | UNPLACED else LAYERS[part]
+    return None if part in HELPERS else LAYERS[part]
 
 
 def test_every_package_part_has_a_layer():
     parts = {_part(_name(p)) for p in _modules()}
-    assert parts <= set(LAYERS) | HELPERS | UNPLACED, parts - set(LAYERS) - HELPERS - UNPLACED
+    assert parts <= set(LAYERS) | HELPERS, parts - set(LAYERS) - HELPERS
 
 
 def test_no_import_goes_up_a_layer():
@@ -89,9 +87,9 @@ def test_no_import_goes_up_a_layer():
 
 def test_no_import_cycle():
     graph = _graph()
-    # package __init__ files only re-export their children lazily: not edges of a cycle
-    graph = {m: {i for i in deps if i in graph and not i.endswith(tuple(f".{p}" for p in LAYERS))
-                 and i != "torchrl_mmppo"} for m, deps in graph.items()}
+    # package __init__ files only re-export their children lazily: not edges of a cycle (modules are)
+    packages = {_name(p) for p in _modules() if p.name == "__init__.py"}
+    graph = {m: {i for i in deps if i in graph and i not in packages} for m, deps in graph.items()}
     state, stack, cycles = {}, [], []
 
     def visit(node):
@@ -155,6 +153,17 @@ def repeated_blocks(n: int = 6, min_chars: int = 150) -> list[str]:
             elif seen[block][0] != name or line - seen[block][1] >= n:  # not an overlap of one block
                 repeats.append(f"{seen[block][0]}:{seen[block][1]} == {name}:{line}")
     return repeats
+
+
+def test_no_file_over_the_limit():
+    long = long_files()
+    assert not long, f"files over {MAX_FILE_LINES} lines: split them\n" + "\n".join(
+        f"{name}: {n}" for name, n in sorted(long.items()))
+
+
+def test_no_block_written_twice():
+    repeats = repeated_blocks()
+    assert not repeats, "blocks of code written twice (write them once):\n" + "\n".join(repeats)
 
 
 def test_no_function_over_the_limit():
