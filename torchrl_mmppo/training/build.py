@@ -17,12 +17,12 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 
 from torchrl_mmppo.objectives.value import ReuseValueGAE
 from torchrl_mmppo.training.checkpoint import CheckpointError
+from torchrl_mmppo.training.collector import make_collector
 from torchrl_mmppo.training.components import make_env, make_networks
 from torchrl_mmppo.training.config import config_to_dict
 from torchrl_mmppo.training.precision import autocast_forward
@@ -218,15 +218,13 @@ class StageParts:
         p = self.scfg.ppo
         self.frames_per_batch = self.scfg.env.num_envs * p.steps_per_env
         # the critic's values are stored at collection (as rsl_rl does) and read by GAE
-        self.collector = Collector(
+        # no per-step host read on a device (training/collector.py): masked auto-reset, no trajectory ids
+        self.collector = make_collector(
             self.env,
             TensorDictSequential(*[m for m in (self.actor, self.critic, self.dagger) if m is not None]),
             frames_per_batch=self.frames_per_batch,
-            total_frames=-1,
             policy_device=self.device,
-            storing_device=self.device,
             env_device=self.env_device,
-            auto_register_policy_transforms=False,
         )
         self._batches = iter(self.collector)
         self.replay_buffer = TensorDictReplayBuffer(
@@ -276,6 +274,7 @@ class StageParts:
     def _load_collection_state(self, state: dict[str, Any]) -> None:
         self.base_env.load_state_dict(state["env"])
         carrier = TensorDict.from_dict(state["carrier"], batch_size=state["carrier_batch_size"])
+        carrier = carrier.exclude("collector")  # trajectory ids of checkpoints saved before track_traj_ids=False
         self.collector._carrier = carrier.to(self.collector._carrier.device) if self.collector._carrier.device else carrier
         if self.curriculum is not None:
             self.curriculum.load_state_dict(state["curriculum"])

@@ -62,6 +62,34 @@ class ObservationNormalizer(VecNormV2):
     def _norm(self, data, loc, var, count):
         return super()._norm(data, loc, var.apply(lambda v, m: torch.maximum(v, m * m), loc), count)
 
+    # --- no host read per step (docs/gpu.md, "Host synchronisations")
+    def _maybe_stateful_init(self, data) -> None:
+        """VecNormV2 tests ``if not self.initialized`` (a device bool) on every step and reset; once it
+        has been seen True it stays True (until ``load_state_dict``), so it is read once, not per step."""
+        if self.__dict__.get("_seen_initialized", False):
+            return
+        super()._maybe_stateful_init(data)
+        self._seen_initialized = bool(self.initialized)
+
+    def load_state_dict(self, *args, **kwargs):
+        self._seen_initialized = False  # the loaded state may be uninitialised: read the flag again
+        return super().load_state_dict(*args, **kwargs)
+
+    def _reset(self, tensordict, tensordict_reset):
+        """VecNormV2 updates its statistics with the reset data; a partial reset whose ``_reset`` mask
+        is all False (the collector's masked auto-reset on a device resets every step) leaves them
+        as they were. ``torch.where`` on the device instead of a branch on the host; where some env
+        is reset the result is VecNormV2's update exactly."""
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        if reset is None or self.frozen or not self.__dict__.get("_seen_initialized", False):
+            return super()._reset(tensordict, tensordict_reset)
+        live = normalizer_moments(self)  # the statistics' own tensors
+        before = live.clone()
+        out = super()._reset(tensordict, tensordict_reset)
+        any_reset = reset.any()
+        live.apply_(lambda new, old: torch.where(any_reset, new, old), before)
+        return out
+
 
 def normalized_keys(observation_spec) -> list[tuple[str, str]]:
     """The ``(group, term)`` keys the normaliser covers, read from the spec.
