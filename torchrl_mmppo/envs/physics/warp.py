@@ -50,6 +50,9 @@ from torchrl_mmppo.envs.walker import WalkerModel
 __all__ = ["WarpPhysics", "BUFFER_OVERFLOWS", "warp_device"]
 
 logger = logging.getLogger(__name__)
+# warp prints a start-up banner and one line per kernel module it loads to stdout (INFO), which would
+# cut into the trainer's progress and a user's output; set wp.config.log_level = wp.LOG_INFO to see them
+wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
 
 # Overflows of fixed-size buffers: the physics of that world is wrong. Solver iteration limits are not.
 BUFFER_OVERFLOWS = int(mjw.OverflowType.ALL) & ~int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
