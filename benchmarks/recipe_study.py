@@ -41,16 +41,27 @@ ARMS = {
     "gamma0.98": ("ppo.gamma=0.98",),
     "epochs2": ("ppo.num_epochs=2",),
 }
+# arms that start from a preset instead of BASE: arm -> (preset, overrides)
+PRESET_ARMS = {
+    "walk": ("walk", ()),
+    "walk_no_curriculum": ("walk", ("curriculum.enabled=false",)),
+}
+# run-time settings of every arm: two arms share the 2 cores, one thread each
+RUNTIME = ("run.progress=false", "run.render=false", "env.nthread=1", "run.update_threads=1")
 CURVE = "curve.json"
 
 
 def arm_config(arm: str, seed: int, iterations: int, eval_every: int, extra=()):
     from torchrl_mmppo.training import make_config
 
+    tail = [f"stage2.iterations={iterations}", f"run.seed={seed}", f"run.checkpoint_interval={eval_every}", *extra]
+    if arm in PRESET_ARMS:
+        preset, over = PRESET_ARMS[arm]
+        overrides = [*RUNTIME, *over, *tail]
+        return make_config(preset, overrides=overrides), overrides
     if arm not in ARMS:
-        raise SystemExit(f"unknown arm {arm!r}; known: {sorted(ARMS)}")
-    overrides = [*BASE, *ARMS[arm], f"stage2.iterations={iterations}", f"run.seed={seed}",
-                 f"run.checkpoint_interval={eval_every}", *extra]
+        raise SystemExit(f"unknown arm {arm!r}; known: {sorted([*ARMS, *PRESET_ARMS])}")
+    overrides = [*BASE, *ARMS[arm], *tail]
     return make_config("quickstart", overrides=overrides), overrides
 
 
@@ -147,11 +158,14 @@ def main(argv=None) -> dict:
     if args.list:
         for arm, over in ARMS.items():
             print(f"{arm}: {' '.join(over) or '(base)'}")
+        for arm, (preset, over) in PRESET_ARMS.items():
+            print(f"{arm}: --preset {preset} {' '.join(over)}")
         return {}
     records = [run_arm(arm, seed, args) for arm in args.arms for seed in args.seeds]
     all_records = [json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))]
     summary = summarize(all_records)
     write_json(args.out / "summary.json", {"base": list(BASE), "arms": {a: list(ARMS[a]) for a in ARMS},
+                                           "preset_arms": {a: [p, *o] for a, (p, o) in PRESET_ARMS.items()},
                                            "final": summary})
     plot(all_records, args.out / "study.png")
     return summary

@@ -241,10 +241,9 @@ BENCHMARK_CLIPS = ("CMU_016_22", "CMU_016_31", "CMU_069_01", "CMU_069_20")
 def _walk() -> TrainConfig:
     """PPO from scratch on full physics tracking the four benchmark walks, ~2 h on 2 CPU cores (resumable).
 
-    256 humanoids x 32 steps per iteration (the env's most efficient size) and a fixed learning rate
-    of 3e-4: the settings of the recipe study's base arm (``benchmarks/recipe_study.py``), which in a
-    first probe tracked 2 of the 4 clips to their end after 3.3M frames. Its 2-hour result is not
-    measured yet (``benchmarks/README.md``).
+    256 humanoids x 32 steps per iteration (the env's most efficient size), a fixed learning rate
+    of 3e-4 and the failure curriculum (half of the episodes start where the policy recently fell):
+    the recipe study's ``walk`` arm (``benchmarks/recipe_study.py``; results in ``benchmarks/README.md``).
     """
     cfg = TrainConfig(preset="walk")
     cfg.run.stages = [2]
@@ -258,6 +257,7 @@ def _walk() -> TrainConfig:
     s.ppo.steps_per_env = 32
     s.ppo.schedule = "fixed"
     s.ppo.lr = 3e-4
+    s.curriculum.enabled = True  # half the starts where the policy recently fell
     return cfg
 
 
