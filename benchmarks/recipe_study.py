@@ -65,6 +65,11 @@ def arm_config(arm: str, seed: int, iterations: int, eval_every: int, extra=()):
     return make_config("quickstart", overrides=overrides), overrides
 
 
+def _settings(overrides) -> list:
+    """The overrides that define an arm's training; its length (``stage2.iterations``) may grow on a rerun."""
+    return [o for o in overrides if not o.startswith("stage2.iterations=")]
+
+
 def run_arm(arm: str, seed: int, args) -> dict:
     """Train (or continue) one (arm, seed), evaluating after every chunk; return its curve record."""
     from torchrl_mmppo.training import CheckpointManager, StageTrainer, evaluate_checkpoint
@@ -74,11 +79,12 @@ def run_arm(arm: str, seed: int, args) -> dict:
     run_dir = args.runs / f"{arm}_seed{seed}" / "stage2"
     path = out / CURVE
     record = json.loads(path.read_text()) if path.exists() else None
-    if record is None or record.get("overrides") != overrides:
+    if record is None or _settings(record.get("overrides", [])) != _settings(overrides):
         record = {"arm": arm, "seed": seed, "overrides": overrides, "machine": machine_info(),
                   "points": [], "wall_time_s": 0.0}
     resume = CheckpointManager(run_dir / "checkpoints").latest() is not None
     trainer = StageTrainer(cfg, 2, run_dir, resume=resume)
+    record["overrides"] = overrides
     done = {p["iteration"] for p in record["points"]}
     try:
         while trainer.iteration < args.iterations:
@@ -143,6 +149,27 @@ def plot(records: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def table(records: list[dict], every: int = 4) -> str:
+    """A markdown table of every arm's curve, one row per ``every``-th evaluation point, seeds side by side."""
+    rows = ["| arm | frames (M) | training wall time (min) | eval success | eval episode steps | MPJPE root-relative (mm) |",
+            "|---|---|---|---|---|---|"]
+    by_arm: dict = {}
+    for r in records:
+        by_arm.setdefault(r["arm"], []).append(r)
+    for arm, recs in by_arm.items():
+        recs.sort(key=lambda r: r["seed"])
+        n = min(len(r["points"]) for r in recs)
+        for i in sorted({*range(every - 1, n, every), n - 1}) if n else []:
+            pts = [r["points"][i] for r in recs]
+
+            def col(key, fmt, scale=1.0):
+                return " / ".join(format(p[key] * scale, fmt) for p in pts)
+
+            rows.append(f"| {arm} | {pts[0]['frames'] / 1e6:.2f} | {col('train_wall_s', '.0f', 1 / 60)} | "
+                        f"{col('success_rate', '.2f')} | {col('episode_steps', '.0f')} | {col('mpjpe_local_mm', '.0f')} |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--arms", nargs="+", default=["base256"])
@@ -154,12 +181,16 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/recipe"))
     parser.add_argument("--runs", type=Path, default=Path("runs/recipe"))
     parser.add_argument("--list", action="store_true")
+    parser.add_argument("--table", action="store_true", help="print the curves so far as a markdown table and stop")
     args = parser.parse_args(argv)
     if args.list:
         for arm, over in ARMS.items():
             print(f"{arm}: {' '.join(over) or '(base)'}")
         for arm, (preset, over) in PRESET_ARMS.items():
             print(f"{arm}: --preset {preset} {' '.join(over)}")
+        return {}
+    if args.table:
+        print(table([json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))]))
         return {}
     records = [run_arm(arm, seed, args) for arm in args.arms for seed in args.seeds]
     all_records = [json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))]

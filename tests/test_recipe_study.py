@@ -1,0 +1,72 @@
+"""benchmarks/recipe_study.py: a preset arm trains what the preset trains, the curve resumes, the table is right."""
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks import recipe_study  # noqa: E402
+from torchrl_mmppo.training import make_config  # noqa: E402
+from torchrl_mmppo.training.config import config_to_dict  # noqa: E402
+from torchrl_mmppo.training.overrides import flatten  # noqa: E402
+
+# what an arm may change on top of its preset: how fast and how long it runs, its seed, its chunk size
+RUNTIME_KEYS = {"run.progress", "run.render", "stage1.env.nthread", "stage2.env.nthread", "run.update_threads",
+                "run.seed", "run.checkpoint_interval", "stage2.iterations"}
+
+
+def _flat(cfg) -> dict:
+    return dict(flatten(config_to_dict(cfg)))
+
+
+def test_walk_arm_trains_the_walk_preset():
+    cfg, overrides = recipe_study.arm_config("walk", seed=3, iterations=40, eval_every=5)
+    preset = _flat(make_config("walk"))
+    arm = _flat(cfg)
+    differ = {k for k in preset if preset[k] != arm[k]}
+    assert differ <= RUNTIME_KEYS, differ - RUNTIME_KEYS
+    assert arm["run.seed"] == 3 and arm["stage2.iterations"] == 40 and arm["run.checkpoint_interval"] == 5
+    assert arm["stage2.curriculum.enabled"] is True
+    no_cur, _ = recipe_study.arm_config("walk_no_curriculum", seed=0, iterations=40, eval_every=5)
+    assert _flat(no_cur)["stage2.curriculum.enabled"] is False
+
+
+def test_unknown_arm_names_the_known_ones():
+    with pytest.raises(SystemExit, match="walk_no_curriculum"):
+        recipe_study.arm_config("no_such_arm", seed=0, iterations=1, eval_every=1)
+
+
+def _point(frames, wall, success, steps, mpjpe):
+    return {"frames": frames, "train_wall_s": wall, "success_rate": success, "episode_steps": steps,
+            "mpjpe_local_mm": mpjpe}
+
+
+def test_table_rows_put_seeds_side_by_side():
+    recs = [{"arm": "a", "seed": 1, "points": [_point(1e5, 60, 0.0, 50, 170), _point(2e5, 120, 0.25, 80.4, 120)]},
+            {"arm": "a", "seed": 0, "points": [_point(1e5, 90, 0.5, 60, 160), _point(2e5, 180, 0.75, 99.6, 100)]}]
+    lines = recipe_study.table(recs, every=2).splitlines()
+    assert len(lines) == 3  # header, rule, the one row of point index 1 (the 2nd point, also the last)
+    assert lines[2] == "| a | 0.20 | 3 / 2 | 0.75 / 0.25 | 100 / 80 | 100 / 120 |"
+
+
+def test_study_resumes_and_keeps_its_points(tmp_path):
+    tiny = ["env.num_envs=4", "ppo.steps_per_env=8", "ppo.num_epochs=1", "ppo.num_minibatches=1",
+            "env.clips=[CMU_016_22]"]
+    argv = ["--arms", "walk", "--seeds", "0", "--eval-every", "1", "--out", str(tmp_path / "out"),
+            "--runs", str(tmp_path / "runs"), *[a for s in tiny for a in ("--set", s)]]
+    recipe_study.main([*argv, "--iterations", "1"])
+    curve = tmp_path / "out" / "walk_seed0" / "curve.json"
+    first = json.loads(curve.read_text())
+    assert [p["iteration"] for p in first["points"]] == [1]
+    assert first["points"][0]["frames"] == 32
+    recipe_study.main([*argv, "--iterations", "2"])  # continues from the checkpoint of iteration 1
+    second = json.loads(curve.read_text())
+    assert [p["iteration"] for p in second["points"]] == [1, 2]
+    assert second["points"][0] == first["points"][0]
+    assert second["points"][1]["frames"] == 64
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["final"]["walk"]["0"]["iteration"] == 2
+    assert "walk" in summary["preset_arms"]
