@@ -30,6 +30,7 @@ def test_walk_preset_is_ppo_from_scratch_on_the_benchmark_walks():
     assert walk.run.stages == [2] and not walk.stage2.teacher.enabled and not walk.stage2.fixed_base
     assert walk.stage2.env.clips == list(BENCHMARK_CLIPS)
     assert (walk.stage2.env.num_envs, walk.stage2.ppo.steps_per_env, walk.stage2.ppo.schedule) == (256, 32, "fixed")
+    assert walk.stage2.curriculum.enabled and not make_config("quickstart").stage2.curriculum.enabled
 
 
 def test_dotted_overrides_typed_and_stage_shorthand():
