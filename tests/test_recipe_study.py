@@ -70,3 +70,22 @@ def test_study_resumes_and_keeps_its_points(tmp_path):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["final"]["walk"]["0"]["iteration"] == 2
     assert "walk" in summary["preset_arms"]
+
+
+WALK = ROOT / "benchmarks" / "results" / "recipe" / "walk"
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_committed_walk_checkpoint_reproduces_its_eval(seed):
+    """The committed final checkpoint of the study's walk arm tracks the shortest walk to its end, as its eval.json says."""
+    from torchrl_mmppo.deploy.export import find_checkpoint
+    from torchrl_mmppo.training import evaluate_checkpoint
+
+    folder = WALK / f"seed{seed}"
+    recorded = json.loads((folder / "eval.json").read_text())["per_clip"]["CMU_016_22"]
+    assert recorded["success_rate"] == 1.0
+    got = evaluate_checkpoint(find_checkpoint(folder), clips=["CMU_016_22"], episodes=1, baseline=False)
+    clip = got["per_clip"]["CMU_016_22"]
+    assert clip["success_rate"] == 1.0
+    assert clip["episode_steps"] == recorded["episode_steps"]
+    assert clip["mpjpe_local_mm"] == pytest.approx(recorded["mpjpe_local_mm"], abs=1.0)

@@ -239,18 +239,20 @@ BENCHMARK_CLIPS = ("CMU_016_22", "CMU_016_31", "CMU_069_01", "CMU_069_20")
 
 
 def _walk() -> TrainConfig:
-    """PPO from scratch on full physics tracking the four benchmark walks, ~2 h on 2 CPU cores (resumable).
+    """PPO from scratch on full physics tracking the four benchmark walks, <= 2 h on 2 CPU cores (resumable).
 
     256 humanoids x 32 steps per iteration (the env's most efficient size), a fixed learning rate
     of 3e-4 and the failure curriculum (half of the episodes start where the policy recently fell):
-    the recipe study's ``walk`` arm (``benchmarks/recipe_study.py``; results in ``benchmarks/README.md``).
+    the recipe study's ``walk`` arm (``benchmarks/recipe_study.py``). Its two seeds, each on one core,
+    ended with eval success 1.00 / 0.50 (mean 0.75) and root-relative MPJPE 41 / 64 mm after these
+    675 iterations (``benchmarks/README.md``).
     """
     cfg = TrainConfig(preset="walk")
     cfg.run.stages = [2]
     cfg.run.checkpoint_interval = 25
     cfg.run.eval_episodes = 2
     s = cfg.stage2
-    s.iterations = 1100  # 9.0M frames
+    s.iterations = 675  # 5.53M frames
     s.teacher.enabled = False
     s.env.clips = list(BENCHMARK_CLIPS)
     s.env.num_envs = 256
