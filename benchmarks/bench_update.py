@@ -320,15 +320,16 @@ def _collect(actor, rollout, *extras: Callable | None):
     return rollout
 
 
-def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: bool = False):
+def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: bool = False, order=()):
     """GAE once, then ``epochs x mini_batches`` calls of ``step(mini_batch)``.
 
     The mini-batch buffer receives the rollout without its "next" entries (GAE consumed them), so
     every TorchRL variant gathers only what its losses read. ``pack``: the buffer lays the batch
     out as one matrix (:class:`~torchrl_mmppo.transforms.PackTensors`, as the trainer does), so a
-    mini-batch is one gather.
+    mini-batch is one gather; ``order``: the keys it packs first (the actor's ``in_keys``: the
+    actor's and the DAgger network's input is then a view of the mini-batch, not a concatenation).
     """
-    buffer = _buffer(cfg, pack)
+    buffer = _buffer(cfg, pack, order)
 
     def update():
         with torch.no_grad():
@@ -342,7 +343,7 @@ def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: 
     return update
 
 
-def _buffer(cfg: BenchConfig, pack: bool):
+def _buffer(cfg: BenchConfig, pack: bool, order=()):
     from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 
     from torchrl_mmppo.transforms import PackTensors
@@ -351,7 +352,7 @@ def _buffer(cfg: BenchConfig, pack: bool):
         storage=LazyTensorStorage(cfg.frames, device=cfg.device),
         sampler=SamplerWithoutReplacement(),
         batch_size=cfg.frames // cfg.mini_batches,
-        transform=PackTensors() if pack else None,
+        transform=PackTensors(blocks=[order] if order else ()) if pack else None,
     )
 
 
@@ -491,7 +492,7 @@ def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
 def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False):
     parts = _mmppo_parts(cfg, rollout, backbone=backbone, imitation=imitation, bf16=bf16)
     step = parts["full_step"] if imitation else parts["ppo_step"]
-    return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], step, pack=True)
+    return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], step, pack=True, order=parts["actor"].in_keys)
 
 
 def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
@@ -510,7 +511,7 @@ def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
     dagger = parts["dagger"]
     with torch.no_grad():
         data = parts["gae"](parts["rollout"]).exclude("next").reshape(-1)
-    buffer = _buffer(cfg, pack=True)
+    buffer = _buffer(cfg, pack=True, order=parts["actor"].in_keys)
     buffer.extend(data)
     mini_batch = buffer.sample()
 

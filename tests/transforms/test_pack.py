@@ -23,9 +23,38 @@ def make_batch(seed=0):
     }, [N])
 
 
-def buffer(pack: bool, batch_size=8):
+def buffer(pack: bool, batch_size=8, blocks=()):
     return TensorDictReplayBuffer(storage=LazyTensorStorage(N), sampler=SamplerWithoutReplacement(),
-                                  batch_size=batch_size, transform=PackTensors() if pack else None)
+                                  batch_size=batch_size, transform=PackTensors(blocks=blocks) if pack else None)
+
+
+BLOCK = [("ref_observation", "joints"), "ref_mask", ("observation", "q"), "missing", "step"]
+
+
+def test_blocks_are_matrices_of_their_own_and_samples_are_the_stored_rows():
+    data = make_batch()
+    rb = buffer(pack=True, blocks=[BLOCK, [("observation", "q"), "done"]])
+    rb.extend(data)
+    stored = rb.storage[:]
+    # the block's float/bool keys in its order (absent and int keys skipped); a key is in one block only
+    assert stored["packed", "0"].shape == (N, 7 + 1 + 5)
+    assert torch.equal(stored["packed", "0"], torch.cat([data["ref_observation", "joints"],
+                                                         data["ref_mask"].float()[:, None], data["observation", "q"]], -1))
+    assert torch.equal(stored["packed", "1"], data["done"].float())
+    assert stored["packed", "rest"].shape == (N, 12 + 1) and set(stored.keys()) == {"packed", "step", "value64", "index"}
+    for mb in rb:
+        rows = mb["step"]
+        for key in data.keys(True, True):
+            assert mb[key].dtype == data[key].dtype, key
+            assert torch.equal(mb[key], data[key][rows]), key
+        assert "packed" not in mb.keys()
+        joints, q = mb["ref_observation", "joints"], mb["observation", "q"]
+        assert joints.is_contiguous() is False and q.data_ptr() == joints.data_ptr() + 8 * 4  # one row-major block
+    rb.empty()
+    with pytest.raises(ValueError, match="layout differs"):
+        rb.extend(make_batch().exclude("done"))
+    with pytest.raises(TypeError, match="sequence of key sequences"):
+        PackTensors(blocks=("a", "b"))
 
 
 def test_storage_holds_one_matrix_and_samples_are_the_stored_rows():
@@ -89,8 +118,8 @@ def test_mmppo_loss_and_gradients_are_bit_identical_with_packed_mini_batches(tmp
     data["dagger", "action"] = torch.randn(N, 3, generator=g)
     loss = MMPPOLoss(actor, critic, teacher_loss_coef=0.5, return_student_loc=True)
 
-    def losses_and_grads(pack):
-        rb = buffer(pack)
+    def losses_and_grads(pack, blocks=()):
+        rb = buffer(pack, blocks=blocks)
         rb.extend(data)
         torch.manual_seed(3)
         out = []
@@ -105,3 +134,9 @@ def test_mmppo_loss_and_gradients_are_bit_identical_with_packed_mini_batches(tmp
         for key in a.keys():
             assert torch.equal(a[key], b[key]), key
         assert all(torch.equal(x, y) for x, y in zip(ga, gb))
+    # the actor's terms as one block (its input is then a view of the mini-batch): the same again
+    data["ref_observation"].apply_(lambda v: v * data["ref_mask"].unsqueeze(-1))  # masked rows zero, as the env
+    for (a, ga), (b, gb) in zip(losses_and_grads(False), losses_and_grads(True, [actor.in_keys]), strict=True):
+        for key in a.keys():
+            assert torch.equal(a[key], b[key]), key
+        assert all(torch.equal(x, y) for x, y in zip(ga, gb, strict=True))

@@ -104,6 +104,65 @@ class _TermInputs(nn.Module):
         return obs, ref, mask
 
 
+def _int_bits(x: torch.Tensor) -> torch.Tensor:
+    """``x``'s bit pattern as integers (so +0.0 and -0.0 differ, and NaN equals itself)."""
+    return x.view({2: torch.int16, 4: torch.int32, 8: torch.int64}[x.element_size()])
+
+
+def _adjacent_block(tensors: Sequence[torch.Tensor], extra: int) -> torch.Tensor | None:
+    """The ``[N, sum(widths) + extra]`` view that 2-D ``tensors`` form when they are adjacent column
+    slices, in order, of one row-major matrix (``extra`` more columns of it after the last); else None."""
+    first = tensors[0]
+    if first.ndim != 2 or first.stride(-1) != 1 or first.device.type != "cpu":
+        return None
+    n, row, start = first.shape[0], first.stride(0), first.storage_offset()
+    base, width = first.untyped_storage().data_ptr(), 0
+    for t in tensors:
+        if (t.ndim != 2 or t.shape[0] != n or t.dtype != first.dtype or t.stride(-1) != 1
+                or (n > 1 and t.stride(0) != row) or t.storage_offset() != start + width
+                or t.untyped_storage().data_ptr() != base):
+            return None
+        width += t.shape[1]
+    width += extra
+    if n == 0 or (n > 1 and width > row):
+        return None
+    if start + (n - 1) * row + width > first.untyped_storage().nbytes() // first.element_size():
+        return None
+    return first.as_strided((n, width), (row, 1), start)
+
+
+def _packed_view(obs: Sequence[torch.Tensor], ref: Sequence[torch.Tensor],
+                 keep: torch.Tensor | None) -> torch.Tensor | None:
+    """``cat([*obs, *where(keep, ref, 0), keep])`` (no ``keep``: ``cat([*obs, *ref])``) as a view of the
+    matrix the terms are adjacent columns of, when that matrix holds exactly those values; else None.
+
+    Only eager CPU inputs without gradient (a view of one tensor would carry no gradient to the
+    others): under ``torch.compile``, tracing or ``vmap`` the general path runs.
+    """
+    terms = list(obs) + list(ref)
+    if not terms or torch.compiler.is_compiling() or torch.jit.is_tracing():
+        return None
+    if any(t.requires_grad or _is_batched(t) for t in terms):
+        return None
+    block = _adjacent_block(terms, 0 if keep is None else 1)
+    if block is None or keep is None:
+        return block
+    if keep.shape != (block.shape[0], 1):
+        return None
+    if not torch.equal(_int_bits(block[:, -1]), _int_bits(keep.to(block.dtype).squeeze(-1))):
+        return None
+    if ref:  # the masked rows' reference must already be zero (what the env stores there)
+        n_obs = sum(t.shape[1] for t in obs)
+        dropped = (~keep.squeeze(-1)).nonzero().squeeze(-1)
+        if dropped.numel() and bool((block[:, n_obs:-1].index_select(0, dropped) != 0).any()):
+            return None
+    return block
+
+
+def _is_batched(t: torch.Tensor) -> bool:
+    return torch._C._functorch.is_batchedtensor(t) or torch._C._functorch.is_functionaltensor(t)
+
+
 class TermMLP(_TermInputs):
     """MLP over concatenated terms: ``MLP([obs..., where(mask, ref, 0)..., mask])`` (ELU by default).
 
@@ -140,15 +199,35 @@ class TermMLP(_TermInputs):
         )
 
     def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.flat_input(*tensors))
+
+    def flat_input(self, *tensors: torch.Tensor) -> torch.Tensor:
+        """The MLP's input ``[obs..., where(mask, ref, 0)..., mask]``, built with at most one copy.
+
+        When the terms are adjacent column views of one matrix (a mini-batch of
+        :class:`~torchrl_mmppo.transforms.PackTensors` packed in this network's ``in_keys`` order)
+        and that matrix already holds these values (the mask's 0/1 column, bit for bit, right after
+        the reference; the masked rows' reference zero, as the env stores it; both checked), the
+        input is a view of it and nothing is copied. Otherwise one concatenation, then the masked
+        rows' reference zeroed in place. Either way the values are those of the formula above;
+        the one difference the view can make is a masked zero stored as -0.0 (``x * 0.0`` of a
+        negative ``x``) where ``where`` writes +0.0, which changes no sum, product or activation
+        by more than the sign of an exact zero.
+        """
         obs, ref, mask = self.split(tensors)
         parts = [x.flatten(x.ndim - nd) if nd > 1 else x for x, nd in zip(obs, self._obs_ndim)]
         ref = [x.flatten(x.ndim - nd) if nd > 1 else x for x, nd in zip(ref, self._ref_ndim)]
-        if mask is not None:
-            keep = mask.unsqueeze(-1)
-            parts += [torch.where(keep, x, 0.0) for x in ref] + [keep.to(parts[0].dtype)]
-        else:
-            parts += ref
-        return self.mlp(torch.cat(parts, dim=-1))
+        keep = None if mask is None else mask.unsqueeze(-1)
+        view = _packed_view(parts, ref, keep)
+        if view is not None:
+            return view
+        n_obs = sum(x.shape[-1] for x in parts)
+        if keep is None:
+            return torch.cat(parts + ref, dim=-1)
+        x = torch.cat(parts + ref + [keep.to(parts[0].dtype)], dim=-1)
+        if ref:
+            x[..., n_obs:x.shape[-1] - 1].masked_fill_(~keep, 0.0)
+        return x
 
 
 class TermTransformer(_TermInputs):

@@ -1,6 +1,8 @@
 """PackTensors: a replay-buffer transform that stores a batch as one matrix, so a mini-batch is one gather."""
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
@@ -24,9 +26,18 @@ class PackTensors(Transform):
     The layout (keys, dtypes, shapes) is fixed by the first ``extend``; a later batch with another
     layout raises (use a new buffer). Only for replay buffers: as an env transform it raises.
 
+    ``blocks``: key lists each packed as a matrix of its own, in the list's order (keys the batch
+    lacks, or an earlier block took, are skipped; the other leaves form one more matrix), so a
+    sample is one gather per matrix. With a network's ``in_keys`` (``blocks=[actor.in_keys]``) its
+    mini-batch input is one contiguous matrix, which a
+    :class:`~torchrl_mmppo.modules.builders.TermMLP` (the actor, and the DAgger network that
+    copies it) takes as it is instead of concatenating the terms on every forward (see its
+    ``flat_input``; the values are the same).
+
     Args:
         dtype: the floating dtype packed (default ``torch.float32``).
         packed_key: the key of the matrix in the storage (default ``"packed"``).
+        blocks: key lists packed as matrices of their own (default: none, one matrix).
 
     Example:
         >>> import torch
@@ -44,51 +55,74 @@ class PackTensors(Transform):
         (True, torch.bool)
     """
 
-    def __init__(self, dtype: torch.dtype = torch.float32, packed_key: NestedKey = "packed"):
+    def __init__(self, dtype: torch.dtype = torch.float32, packed_key: NestedKey = "packed",
+                 blocks: Sequence[Sequence[NestedKey]] = ()):
         if not dtype.is_floating_point:
             raise ValueError(f"PackTensors packs a floating dtype, got {dtype}")
+        if isinstance(blocks, (str, tuple)) and blocks and not isinstance(blocks[0], (list, tuple)):
+            raise TypeError("PackTensors: blocks is a sequence of key sequences, e.g. [actor.in_keys]")
         super().__init__(in_keys=[], out_keys=[])
         self.dtype = dtype
         self.packed_key = packed_key
+        self.blocks = tuple(tuple(_norm(k) for k in block) for block in blocks)
         self._layout: tuple | None = None
+
+    def _groups(self, tensordict: TensorDictBase) -> list[tuple[NestedKey, list]]:
+        """(storage key, [(key, value), ...]) of each matrix: one per block (its keys in its order, those
+        the batch has and no earlier block took), then the rest; no blocks: the packed key alone."""
+        leaves = {_norm(k): (k, v) for k, v in tensordict.items(include_nested=True, leaves_only=True)}
+        if not self.blocks:
+            return [(self.packed_key, list(leaves.values()))]
+        groups = []
+        for i, block in enumerate(self.blocks):
+            taken = [leaves.pop(k) for k in dict.fromkeys(block) if k in leaves and _packable(leaves[k][1], self.dtype)]
+            groups.append(((*_norm(self.packed_key), str(i)), taken))
+        return groups + [((*_norm(self.packed_key), "rest"), list(leaves.values()))]
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         nd = tensordict.batch_dims
-        entries, parts, others = [], [], []
-        for key, value in tensordict.items(include_nested=True, leaves_only=True):
-            if isinstance(value, torch.Tensor) and value.dtype in (self.dtype, torch.bool):
-                entries.append((key, value.dtype, tuple(value.shape[nd:])))
-                parts.append(value.reshape(*tensordict.batch_size, -1).to(self.dtype))
-            else:
-                others.append(key)
-        if _key_in(self.packed_key, [e[0] for e in entries] + others):
+        if _key_in(self.packed_key, [k for k, _ in tensordict.items()]) or _key_in(
+                self.packed_key, tensordict.keys(include_nested=True, leaves_only=True)):
             raise KeyError(f"PackTensors: the batch already has the key {self.packed_key!r}; choose another packed_key")
-        layout = tuple(entries)
+        layout, matrices, others = [], [], []
+        for storage_key, leaves in self._groups(tensordict):
+            entries, parts = [], []
+            for key, value in leaves:
+                if _packable(value, self.dtype):
+                    entries.append((key, value.dtype, tuple(value.shape[nd:])))
+                    parts.append(value.reshape(*tensordict.batch_size, -1).to(self.dtype))
+                else:
+                    others.append(key)
+            layout.append((storage_key, tuple(entries)))
+            matrices.append(torch.cat(parts, -1) if parts else None)
+        layout = tuple(layout)
         if self._layout is not None and layout != self._layout:
             raise ValueError(
                 "PackTensors: this batch's (key, dtype, shape) layout differs from the one the buffer was filled "
-                f"with ({len(layout)} vs {len(self._layout)} packed leaves); use a new replay buffer for a new layout"
+                f"with ({_count(layout)} vs {_count(self._layout)} packed leaves); use a new replay buffer for a new layout"
             )
         self._layout = layout
         out = tensordict.select(*others) if others else TensorDict(batch_size=tensordict.batch_size,
                                                                    device=tensordict.device)
-        if parts:
-            out.set(self.packed_key, torch.cat(parts, -1))
+        for (storage_key, _), matrix in zip(layout, matrices):
+            if matrix is not None:
+                out.set(storage_key, matrix)
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        packed = tensordict.get(self.packed_key, None)
-        if packed is None or self._layout is None:
+        if self._layout is None or tensordict.get(self.packed_key, None) is None:
             return tensordict
-        start = 0
-        for key, dtype, shape in self._layout:
-            width = 1
-            for s in shape:
-                width *= s
-            value = packed.narrow(-1, start, width)
-            value = value.unflatten(-1, shape) if shape else value.squeeze(-1)
-            tensordict.set(key, value != 0 if dtype is torch.bool else value)
-            start += width
+        for storage_key, entries in self._layout:
+            packed = tensordict.get(storage_key, None)
+            start = 0
+            for key, dtype, shape in entries if packed is not None else ():
+                width = 1
+                for s in shape:
+                    width *= s
+                value = packed.narrow(-1, start, width)
+                value = value.unflatten(-1, shape) if shape else value.squeeze(-1)
+                tensordict.set(key, value != 0 if dtype is torch.bool else value)
+                start += width
         del tensordict[self.packed_key]
         return tensordict
 
@@ -99,9 +133,18 @@ class PackTensors(Transform):
         raise RuntimeError("PackTensors is a replay-buffer transform (transform=...), not an env transform")
 
 
+def _packable(value, dtype: torch.dtype) -> bool:
+    return isinstance(value, torch.Tensor) and value.dtype in (dtype, torch.bool)
+
+
+def _count(layout) -> int:
+    return sum(len(entries) for _, entries in layout)
+
+
+def _norm(key: NestedKey) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
+
+
 def _key_in(key: NestedKey, keys) -> bool:
     """Whether ``key`` (str or tuple) is among ``keys``, with ``"a"`` and ``("a",)`` equal."""
-    def norm(k):
-        return k if isinstance(k, tuple) else (k,)
-
-    return norm(key) in {norm(k) for k in keys}
+    return _norm(key) in {_norm(k) for k in keys}
