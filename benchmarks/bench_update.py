@@ -27,8 +27,10 @@ Variants:
 * ``mmppo_full`` (c): ``MMPPOLoss`` with imitation on every mini-batch plus a ``DAggerLoRALoss`` step
   (own AdamW) on every mini-batch, DAgger network = ``make_dagger_network`` of the MLP actor;
 * ``mmppo_full_transformer`` (d): (c) with the MMTransformer CPU preset for actor, critic and DAgger;
-* ``mmppo_full_transformer_paper`` (opt-in): (c) with the ``"paper"`` preset (d_model 256, 2 layers,
+* ``mmppo_full_transformer_paper`` (opt-in; ``_bf16`` too): (c) with the ``"paper"`` preset (d_model 256, 2 layers,
   8 heads, one token per term), compared with the reference implementation's cost at that size;
+* ``mmppo_full_transformer_paper_group`` (opt-in; ``_bf16`` too): the same sizes with one token per
+  observation group (``"paper_group"``: ``[CLS] obs [SEP] ref [SEP]``), the reference's token layout;
 * ``rsl_rl`` (e): rsl_rl 5.5.1 ``PPO.compute_returns`` + ``PPO.update`` with ``MLPModel`` actor and
   critic and a ``RolloutStorage``;
 * ``mmppo_full_bf16`` / ``rsl_rl_bf16``: (c) and (e) with bf16 autocast (the trainer's
@@ -88,10 +90,12 @@ RATIOS = {
 TARGETS = {"mmppo_full_vs_rsl_rl": 1.35, "mmppo_full_vs_clip_ppo": 1.35, "mmppo_no_imitation_vs_clip_ppo": 1.02,
            "mmppo_full_bf16_vs_rsl_rl_bf16": 1.5}
 #: Ratios whose target is a lower bound (how many times faster than the reference).
-TARGETS_MIN = {"reference_paper_vs_mmppo_full_transformer_paper": 3.0,
-               "reference_paper_vs_mmppo_full_transformer_paper_bf16": 3.0}
+TARGETS_MIN = {f"reference_paper_vs_{name}": 3.0 for name in (
+    "mmppo_full_transformer_paper", "mmppo_full_transformer_paper_bf16",
+    "mmppo_full_transformer_paper_group", "mmppo_full_transformer_paper_group_bf16")}
 #: Opt-in (``--variants ...``): minutes per update on 2 cores, so not in the default run.
-EXTRA_VARIANTS = ("mmppo_full_transformer_paper", "mmppo_full_transformer_paper_bf16")
+EXTRA_VARIANTS = ("mmppo_full_transformer_paper", "mmppo_full_transformer_paper_bf16",
+                  "mmppo_full_transformer_paper_group", "mmppo_full_transformer_paper_group_bf16")
 #: The published reference implementation's full DAgger-MMPPO update with its published transformer
 #: (d_model 256, 2 layers, 8 heads), measured on this 2-core machine: seconds per 1k frames.
 REFERENCE_PAPER_S_PER_1K = 19.0
@@ -566,15 +570,26 @@ def build_mmppo_full_transformer(cfg, layout, rollout):
     return _build_mmppo(cfg, rollout, backbone="transformer", imitation=True)
 
 
-def build_mmppo_full_transformer_paper(cfg, layout, rollout, bf16: bool = False):
-    """(c) with the published transformer (``"paper"`` preset, d_model 256)."""
-    return _build_mmppo(dataclasses.replace(cfg, transformer="paper"), rollout, backbone="transformer",
+def build_mmppo_full_transformer_paper(cfg, layout, rollout, bf16: bool = False, preset: str = "paper"):
+    """(c) with the published transformer (``"paper"`` preset, d_model 256, one token per term)."""
+    return _build_mmppo(dataclasses.replace(cfg, transformer=preset), rollout, backbone="transformer",
                         imitation=True, bf16=bf16)
 
 
 def build_mmppo_full_transformer_paper_bf16(cfg, layout, rollout):
     """The paper-preset update with bf16 autocast (``run.precision=bf16``)."""
     return build_mmppo_full_transformer_paper(cfg, layout, rollout, bf16=True)
+
+
+def build_mmppo_full_transformer_paper_group(cfg, layout, rollout, bf16: bool = False):
+    """The paper's sizes with one token per observation group (``"paper_group"``: ``[CLS] obs [SEP] ref
+    [SEP]``), the token layout whose cost the reference implementation's recorded update matches."""
+    return build_mmppo_full_transformer_paper(cfg, layout, rollout, bf16=bf16, preset="paper_group")
+
+
+def build_mmppo_full_transformer_paper_group_bf16(cfg, layout, rollout):
+    """``"paper_group"`` with bf16 autocast."""
+    return build_mmppo_full_transformer_paper_group(cfg, layout, rollout, bf16=True)
 
 
 def build_mmppo_full_bf16(cfg, layout, rollout):
@@ -642,6 +657,8 @@ BUILDERS = {
     "mmppo_full_transformer": build_mmppo_full_transformer,
     "mmppo_full_transformer_paper": build_mmppo_full_transformer_paper,
     "mmppo_full_transformer_paper_bf16": build_mmppo_full_transformer_paper_bf16,
+    "mmppo_full_transformer_paper_group": build_mmppo_full_transformer_paper_group,
+    "mmppo_full_transformer_paper_group_bf16": build_mmppo_full_transformer_paper_group_bf16,
     "rsl_rl": build_rsl_rl,
     "mmppo_full_bf16": build_mmppo_full_bf16,
     "rsl_rl_bf16": build_rsl_rl_bf16,

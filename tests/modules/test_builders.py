@@ -160,6 +160,11 @@ def test_transformer_presets_and_token_modes(synth, spec, action_spec):
     paper = _mm(make_actor(spec, action_spec, backbone="transformer"))
     assert paper.d_model == 256 and len(paper.layers) == 2 and paper.layers[0].attn.num_heads == 8
     assert len(paper.obs_tokenizers) == 5 and len(paper.ref_tokenizers) == 3  # one token per term
+    # "paper_group": the paper's sizes, [CLS] obs [SEP] ref [SEP] with one obs and one ref token
+    assert TRANSFORMER_PRESETS["paper_group"] == dict(TRANSFORMER_PRESETS["paper"], tokens="group")
+    grouped = _mm(make_actor(spec, action_spec, backbone="transformer", transformer="paper_group"))
+    assert grouped.d_model == 256 and len(grouped.layers) == 2 and grouped.layers[0].attn.num_heads == 8
+    assert len(grouped.obs_tokenizers) == 1 and len(grouped.ref_tokenizers) == 1
     # "cpu": d_model 64, one token per observation group and history length
     hist_spec = synth.spec(history=4)
     mm = _mm(make_actor(hist_spec, action_spec, backbone="transformer", transformer="cpu"))

@@ -38,9 +38,14 @@ TOKEN_MODES = ("term", "group")
 
 #: Named transformer configurations: MMTransformer sizes plus the tokenisation mode.
 #: ``"paper"`` is the published model (MMTransformer's defaults, one token per term);
-#: the ``"cpu"`` ones fit the CPU budget of ARCHITECTURE.md ("Networks on a CPU budget").
+#: ``"paper_group"`` the same sizes with one token per observation group, ``[CLS] obs [SEP] ref [SEP]``,
+#: the token layout whose cost the reference implementation's measured update matches (5 tokens
+#: per network against 15-19 per term on the humanoid: a third of the arithmetic; see
+#: benchmarks/README.md); the ``"cpu"`` ones fit the CPU budget of ARCHITECTURE.md ("Networks on a
+#: CPU budget").
 TRANSFORMER_PRESETS: dict[str, dict] = {
     "paper": {"d_model": 256, "num_heads": 8, "num_layers": 2, "tokens": "term"},
+    "paper_group": {"d_model": 256, "num_heads": 8, "num_layers": 2, "tokens": "group"},
     "cpu": {"d_model": 64, "num_heads": 4, "num_layers": 1, "tokens": "group"},
     "cpu_2layer": {"d_model": 64, "num_heads": 4, "num_layers": 2, "tokens": "group"},
     "cpu_term": {"d_model": 64, "num_heads": 4, "num_layers": 1, "tokens": "term"},
@@ -385,8 +390,8 @@ def make_actor(
         action_spec: the action spec (or a Composite holding ``"action"``); its last dim is A.
         backbone: ``"mlp"`` or ``"transformer"``.
         hidden_sizes, activation_class: the MLP backbone (default (256, 256), ELU).
-        transformer: a preset name of :data:`TRANSFORMER_PRESETS` (``"paper"``, ``"cpu"``,
-            ``"cpu_2layer"``, ``"cpu_term"``) or a dict of :class:`MMTransformer` kwargs, optionally
+        transformer: a preset name of :data:`TRANSFORMER_PRESETS` (``"paper"``, ``"paper_group"``,
+            ``"cpu"``, ``"cpu_2layer"``, ``"cpu_term"``) or a dict of :class:`MMTransformer` kwargs, optionally
             with ``"tokens"``: ``"term"`` (default) or ``"group"``.
         obs_token_groups, ref_token_groups: explicit transformer tokens (token name -> terms);
             they override the preset's ``tokens`` mode.
