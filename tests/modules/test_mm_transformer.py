@@ -216,3 +216,33 @@ def test_transformer_critic_runs_under_torchrl_vmapped_gae():
         vmapped = GAE(gamma=0.9, lmbda=0.9, value_network=critic, vectorized=True)(td.clone())
         looped = GAE(gamma=0.9, lmbda=0.9, value_network=critic, vectorized=True, deactivate_vmap=True)(td.clone())
     torch.testing.assert_close(vmapped["advantage"], looped["advantage"], atol=1e-5, rtol=1e-5)
+
+
+def test_attention_under_cpu_autocast_runs_in_fp32(monkeypatch):
+    """bf16 autocast on CPU: the projections in bf16, the attention itself in fp32 (the CPU bf16 flash
+    kernel is the slow part of a bf16 update at 5-19 tokens); fp32 inputs take the plain call."""
+    torch.manual_seed(0)
+    attn = SelfAttention(16, 4)
+    x = torch.randn(3, 5, 16)
+    mask = torch.tensor([True, True, True, False, False]).expand(3, 1, 1, 5)
+    seen = []
+    real = F.scaled_dot_product_attention
+
+    def spy(q, *args, **kwargs):
+        seen.append((q.dtype, torch.is_autocast_enabled("cpu")))
+        return real(q, *args, **kwargs)
+
+    monkeypatch.setattr(F, "scaled_dot_product_attention", spy)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = attn(x, mask)
+        q, k, v = (attn._heads(p(x)) for p in (attn.q_proj, attn.k_proj, attn.v_proj))
+    assert seen[0] == (torch.float32, False)
+    expected = real(q.float(), k.float(), v.float(), attn_mask=mask).to(torch.bfloat16)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        expected = attn.out_proj(expected.transpose(1, 2).reshape(3, 5, 16))
+    assert y.dtype == torch.bfloat16 and torch.equal(y, expected)
+    seen.clear()
+    y32 = attn(x, mask)  # no autocast: one call on the fp32 projections, as before
+    assert seen == [(torch.float32, False)]
+    q, k, v = (attn._heads(p(x)) for p in (attn.q_proj, attn.k_proj, attn.v_proj))
+    assert torch.equal(y32, attn.out_proj(real(q, k, v, attn_mask=mask).transpose(1, 2).reshape(3, 5, 16)))
