@@ -183,3 +183,33 @@ def test_lora_alpha_must_be_positive_and_finite(alpha):
         LoRALinear(nn.Linear(2, 2), r=2, alpha=alpha)
     with pytest.raises(ValueError, match="LoRA alpha"):
         inject_lora(nn.Sequential(nn.Linear(2, 2)), r=2, alpha=alpha, target_modules=("0",))
+
+
+@pytest.mark.parametrize("x_requires_grad", [False, True])
+def test_under_autocast_the_input_is_cast_once_with_the_same_outputs_and_gradients(x_requires_grad):
+    """bf16 autocast: x is cast once for the base layer and the adapter (autocast alone casts it twice);
+    outputs and gradients are those of the plain formula under autocast, bit for bit."""
+    torch.manual_seed(0)
+    layer = LoRALinear(nn.Linear(12, 6), r=3, alpha=6)
+    with torch.no_grad():
+        layer.lora_B.normal_()
+    x = torch.randn(5, 12, requires_grad=x_requires_grad)
+    casts = []
+
+    class Count(torch.overrides.TorchFunctionMode):
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            if func is torch.Tensor.to:
+                casts.append(func)
+            return func(*args, **(kwargs or {}))
+
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        with Count():
+            y = layer(x)
+        h = (x @ layer.lora_A.t()) * layer.scaling
+        expected = torch.addmm(layer.base(x), h, layer.lora_B.t())
+    assert y.dtype == expected.dtype == torch.bfloat16 and torch.equal(y, expected)
+    assert len(casts) == (0 if x_requires_grad else 1)
+    params = [layer.lora_A, layer.lora_B] + ([x] if x_requires_grad else [])
+    g = torch.randn_like(y)
+    for a, b in zip(torch.autograd.grad(y, params, g), torch.autograd.grad(expected, params, g), strict=True):
+        assert torch.equal(a, b)

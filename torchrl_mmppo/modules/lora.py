@@ -98,6 +98,10 @@ class LoRALinear(nn.Module):
         return (self.lora_B @ self.lora_A) * self.scaling
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype == torch.float32 and not x.requires_grad and torch.is_autocast_enabled(x.device.type):
+            # autocast would cast x for the base layer and again for the adapter: cast it once (the
+            # same values; with a gradient to x the two casts' gradients are summed in fp32, so not then)
+            x = x.to(torch.get_autocast_dtype(x.device.type))
         out = self.base(x)
         if self.merged:
             return out
