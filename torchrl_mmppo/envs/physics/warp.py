@@ -163,17 +163,16 @@ def _check_worlds(
             force[i, j] = force0[i, j]
 
 
-@wp.kernel
-def _reset_worlds(
-    ids: wp.array(dtype=wp.int64), qpos_in: wp.array2d(dtype=float), qvel_in: wp.array2d(dtype=float),
+@wp.func
+def _reset_world(
+    i: int, r: int, qpos_in: wp.array2d(dtype=float), qvel_in: wp.array2d(dtype=float),
     act_in: wp.array2d(dtype=float), ctrl_in: wp.array2d(dtype=float),
     qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float), act: wp.array2d(dtype=float),
     ctrl: wp.array2d(dtype=float), warmstart: wp.array2d(dtype=float), qacc: wp.array2d(dtype=float),
     act_dot: wp.array2d(dtype=float), qfrc_applied: wp.array2d(dtype=float), time: wp.array(dtype=float),
     overflow: wp.array(dtype=int), failed: wp.array(dtype=wp.bool),
 ):
-    r = wp.tid()
-    i = int(ids[r])
+    # world i takes row r of the new state; solver warm start, accelerations and applied forces cleared
     for j in range(qpos.shape[1]):
         qpos[i, j] = qpos_in[r, j]
     for j in range(qvel.shape[1]):
@@ -192,6 +191,19 @@ def _reset_worlds(
 
 
 @wp.kernel
+def _reset_worlds(
+    ids: wp.array(dtype=wp.int64), qpos_in: wp.array2d(dtype=float), qvel_in: wp.array2d(dtype=float),
+    act_in: wp.array2d(dtype=float), ctrl_in: wp.array2d(dtype=float),
+    qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float), act: wp.array2d(dtype=float),
+    ctrl: wp.array2d(dtype=float), warmstart: wp.array2d(dtype=float), qacc: wp.array2d(dtype=float),
+    act_dot: wp.array2d(dtype=float), qfrc_applied: wp.array2d(dtype=float), time: wp.array(dtype=float),
+    overflow: wp.array(dtype=int), failed: wp.array(dtype=wp.bool),
+):
+    r = wp.tid()
+    _reset_world(int(ids[r]), r, qpos_in, qvel_in, act_in, ctrl_in, qpos, qvel, act, ctrl, warmstart, qacc, act_dot, qfrc_applied, time, overflow, failed)
+
+
+@wp.kernel
 def _reset_masked_worlds(
     mask: wp.array(dtype=wp.bool), qpos_in: wp.array2d(dtype=float), qvel_in: wp.array2d(dtype=float),
     act_in: wp.array2d(dtype=float), ctrl_in: wp.array2d(dtype=float),
@@ -203,21 +215,7 @@ def _reset_masked_worlds(
     # _reset_worlds for the worlds where mask is True, rows indexed by world: no ids, no host round trip
     i = wp.tid()
     if mask[i]:
-        for j in range(qpos.shape[1]):
-            qpos[i, j] = qpos_in[i, j]
-        for j in range(qvel.shape[1]):
-            qvel[i, j] = qvel_in[i, j]
-            warmstart[i, j] = 0.0
-            qacc[i, j] = 0.0
-            qfrc_applied[i, j] = 0.0
-        for j in range(act.shape[1]):
-            act[i, j] = act_in[i, j]
-            act_dot[i, j] = 0.0
-        for j in range(ctrl.shape[1]):
-            ctrl[i, j] = ctrl_in[i, j]
-        time[i] = 0.0
-        overflow[i] = 0
-        failed[i] = False
+        _reset_world(i, i, qpos_in, qvel_in, act_in, ctrl_in, qpos, qvel, act, ctrl, warmstart, qacc, act_dot, qfrc_applied, time, overflow, failed)
 
 
 class WarpPhysics(PhysicsBackend):
