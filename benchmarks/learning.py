@@ -74,7 +74,8 @@ class Protocol:
     eval_every: int = 25
     eval_episodes: int = 2
     final_eval_episodes: int = 4
-    eval_max_steps: int = 300
+    eval_max_steps: int | None = 300
+    """Cap on an evaluation episode's steps (``None``: each clip's end)."""
     preset: str = "quickstart"
     overrides: tuple[str, ...] = ()
 
@@ -97,6 +98,15 @@ class Protocol:
 
 
 PROTOCOL = Protocol()
+# The walk recipe (preset ``walk``: 256 x 32, fixed lr 3e-4, failure curriculum) in both stages, each run
+# on one core so that two share the machine. Its ppo_scratch arm is exactly ``--preset walk`` (675
+# iterations), i.e. the recipe study's ``walk`` arm, which ``--reuse-scratch`` can take instead of retraining.
+WALK = Protocol(seeds=(0, 1), num_envs=256, steps_per_env=32, stage1_iterations=100, stage2_iterations=575,
+                eval_every=25, eval_episodes=1, final_eval_episodes=1, eval_max_steps=None, preset="walk",
+                overrides=("ppo.schedule=fixed", "ppo.lr=3e-4", "curriculum.enabled=true", "env.nthread=1",
+                           "run.update_threads=1"))
+PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK}
+PROGRESS_FILE = "progress.json"
 QUICK = Protocol(clips=CLIPS[:2], seeds=(0, 1), num_envs=8, steps_per_env=16, stage1_iterations=2,
                  stage2_iterations=2, eval_every=2, eval_episodes=1, final_eval_episodes=1, eval_max_steps=20,
                  overrides=("ppo.num_epochs=1", "ppo.num_minibatches=2"))
@@ -114,60 +124,148 @@ def _config(proto: Protocol, seed: int, *, scratch: bool, eval_every: int):
     ]
     if scratch:
         overrides += ["stage2.teacher.enabled=false", f"stage2.iterations={proto.total_iterations}"]
+    else:  # a preset may train stage 2 alone (walk): DAgger-MMPPO needs both stages and the teacher
+        overrides += ["run.stages=[1,2]", "stage2.teacher.enabled=true"]
     return make_config(proto.preset, overrides=overrides)
 
 
-def _train_stage(cfg, stage: int, directory: Path, proto: Protocol, *, init_from=None, frame_offset: int = 0):
-    """Train one stage in chunks of ``eval_every`` iterations, evaluating the checkpoint after each."""
+def _train_stage(cfg, stage: int, directory: Path, proto: Protocol, progress: dict, save, *, init_from=None,
+                 frame_offset: int = 0):
+    """Train one stage in chunks of ``eval_every`` iterations, evaluating the checkpoint after each.
+
+    Resumes from the stage's latest checkpoint; ``progress`` (its ``evals`` and ``wall_time_s``) is
+    updated after every chunk and handed to ``save``, so an interrupted run loses at most one chunk.
+    """
     from torchrl_mmppo.training import CheckpointManager, StageTrainer, evaluate_checkpoint
     from torchrl_mmppo.training.report import read_metrics
 
-    trainer = StageTrainer(cfg, stage, directory, init_from=init_from)
-    evals = []
+    resume = CheckpointManager(directory / "checkpoints").latest() is not None
+    trainer = StageTrainer(cfg, stage, directory, init_from=None if resume else init_from, resume=resume)
+    done = {(e["stage"], e["iteration"]) for e in progress["evals"]}
     try:
         while trainer.iteration < cfg.stage(stage).iterations:
+            t0 = time.perf_counter()
             trainer.train(stop_after=proto.eval_every)
+            progress["wall_time_s"] += time.perf_counter() - t0
+            if (stage, trainer.iteration) in done:
+                continue
             ckpt = CheckpointManager(directory / "checkpoints").latest()
             ev = evaluate_checkpoint(ckpt, episodes=proto.eval_episodes, max_steps=proto.eval_max_steps, baseline=False)
-            evals.append({"frames": frame_offset + trainer.frames, "iteration": trainer.iteration,
-                          "stage": stage, **ev["overall"]})
+            progress["evals"].append({"frames": frame_offset + trainer.frames, "iteration": trainer.iteration,
+                                      "stage": stage, "train_wall_s": round(progress["wall_time_s"], 1),
+                                      **ev["overall"]})
+            save(progress)
         frames = trainer.frames
     finally:
         trainer.close()
     train = [{"frames": frame_offset + r["frames"], "stage": stage,
               **{k: r[k] for k in ("train/reward", "train/tracking_error", "train/success_rate") if k in r}}
              for r in read_metrics(directory / "metrics.csv")]
-    return train, evals, frames
+    return train, frames
 
 
-def run_arm(arm: str, seed: int, proto: Protocol, root: Path) -> dict:
-    """Train one (arm, seed) and evaluate its final checkpoint; return its curves and metrics."""
+def run_arm(arm: str, seed: int, proto: Protocol, root: Path, *, resume: bool = False) -> dict:
+    """Train one (arm, seed) and evaluate its final checkpoint; return its curves and metrics.
+
+    With ``resume``, a run interrupted under the same protocol continues from its checkpoints and keeps
+    its evaluation points (``progress.json``); otherwise its folder starts empty.
+    """
     from torchrl_mmppo.training import CheckpointManager, evaluate_checkpoint
 
     out = root / f"{arm}_seed{seed}"
-    if out.exists():
-        shutil.rmtree(out)
-    start = time.perf_counter()
+    progress = read_progress(out, proto) if resume else None
+    if progress is None:
+        if out.exists():
+            shutil.rmtree(out)
+        progress = {"evals": [], "wall_time_s": 0.0}
+
+    def save(state):
+        write_json(out / PROGRESS_FILE, {"protocol": _protocol_dict(proto), **state})
+
     if arm == "dagger_mmppo":
         cfg = _config(proto, seed, scratch=False, eval_every=proto.eval_every)
-        train1, evals1, frames1 = _train_stage(cfg, 1, out / "stage1", proto)
-        train2, evals2, _ = _train_stage(cfg, 2, out / "stage2", proto, init_from=out / "stage1",
-                                         frame_offset=frames1)
-        train, evals, final_dir = train1 + train2, evals1 + evals2, out / "stage2"
+        train1, frames1 = _train_stage(cfg, 1, out / "stage1", proto, progress, save)
+        train2, _ = _train_stage(cfg, 2, out / "stage2", proto, progress, save, init_from=out / "stage1",
+                                 frame_offset=frames1)
+        train = train1 + train2
     elif arm == "ppo_scratch":
         cfg = _config(proto, seed, scratch=True, eval_every=proto.eval_every)
-        train, evals, _ = _train_stage(cfg, 2, out / "stage2", proto)
-        final_dir = out / "stage2"
+        train, _ = _train_stage(cfg, 2, out / "stage2", proto, progress, save)
     else:
         raise ValueError(f"unknown arm {arm!r}; expected one of {ARMS}")
-    wall = time.perf_counter() - start
-    ckpt = CheckpointManager(final_dir / "checkpoints").latest()
+    ckpt = CheckpointManager(out / "stage2" / "checkpoints").latest()
     final = evaluate_checkpoint(ckpt, episodes=proto.final_eval_episodes, max_steps=proto.eval_max_steps,
                                 baseline=False)
-    result = {"arm": arm, "seed": seed, "wall_time_s": wall, "train_curve": train, "eval_curve": evals,
-              "final": final["overall"], "final_per_clip": final["per_clip"], "run_folder": str(out)}
+    result = {"arm": arm, "seed": seed, "wall_time_s": progress["wall_time_s"], "train_curve": train,
+              "eval_curve": progress["evals"], "final": final["overall"], "final_per_clip": final["per_clip"],
+              "run_folder": str(out)}
     write_json(out / RESULT_FILE, {"protocol": _protocol_dict(proto), **result})
     return result
+
+
+def read_progress(out: Path, proto: Protocol) -> dict | None:
+    """The saved evaluation points and training time of an interrupted run of ``proto``, else ``None``."""
+    path = out / PROGRESS_FILE
+    try:
+        stored = json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+    if stored.pop("protocol", None) != _protocol_dict(proto):
+        return None
+    return stored
+
+
+def partial_result(arm: str, seed: int, proto: Protocol, root: Path) -> dict | None:
+    """What an unfinished (arm, seed) has so far: its curves, its latest stage-2 point as ``final``."""
+    from torchrl_mmppo.training.report import read_metrics
+
+    out = root / f"{arm}_seed{seed}"
+    progress = read_progress(out, proto)
+    if progress is None:
+        return None
+    stage2 = [e for e in progress["evals"] if e["stage"] == 2]
+    offset = proto.stage1_iterations * proto.frames_per_iteration if arm == "dagger_mmppo" else 0
+    train = []
+    for stage, shift in ((1, 0), (2, offset)):
+        metrics = out / f"stage{stage}" / "metrics.csv"
+        if metrics.exists():
+            train += [{"frames": shift + r["frames"], "stage": stage,
+                       **{k: r[k] for k in ("train/reward", "train/success_rate") if k in r}}
+                      for r in read_metrics(metrics)]
+    final = {k: v for k, v in stage2[-1].items() if k not in ("frames", "iteration", "stage")} if stage2 else {}
+    return {"arm": arm, "seed": seed, "wall_time_s": progress["wall_time_s"], "train_curve": train,
+            "eval_curve": progress["evals"], "final": final, "final_per_clip": {}, "run_folder": str(out),
+            "complete": False, "frames_done": progress["evals"][-1]["frames"] if progress["evals"] else 0}
+
+
+def study_scratch_result(seed: int, proto: Protocol, study: Path) -> dict:
+    """The recipe study's ``walk`` arm as this protocol's ppo_scratch run (same config, same evaluation).
+
+    Raises ``SystemExit`` naming the difference when the study's run is not this protocol's scratch run.
+    """
+    from benchmarks import recipe_study
+    from torchrl_mmppo.training.config import config_to_dict
+
+    path = study / f"walk_seed{seed}" / recipe_study.CURVE
+    if not path.exists():
+        raise SystemExit(f"--reuse-scratch: {path} is missing; run benchmarks/recipe_study.py --arms walk "
+                         f"--seeds {seed} first, or drop --reuse-scratch")
+    record = json.loads(path.read_text())
+    ours = config_to_dict(_config(proto, seed, scratch=True, eval_every=proto.eval_every))
+    theirs = config_to_dict(recipe_study.arm_config("walk", seed, proto.total_iterations, proto.eval_every)[0])
+    diff = sorted(k for k in ours["stage2"] if ours["stage2"][k] != theirs["stage2"][k])
+    if diff or ours["run"]["seed"] != theirs["run"]["seed"] or proto.eval_max_steps is not None:
+        raise SystemExit(f"--reuse-scratch: the study's walk arm is not this protocol's scratch run "
+                         f"(stage-2 sections that differ: {diff or 'none'}; the study evaluates to each clip's end)")
+    points = [p for p in record["points"] if p["iteration"] <= proto.total_iterations]
+    evals = [{"stage": 2, **{k: v for k, v in p.items() if k != "per_clip"}} for p in points]
+    last = points[-1] if points else {}
+    return {"arm": "ppo_scratch", "seed": seed, "wall_time_s": last.get("train_wall_s", 0.0), "train_curve": [],
+            "eval_curve": evals,
+            "final": {k: v for k, v in last.items() if k not in ("frames", "iteration", "train_wall_s", "per_clip")},
+            "final_per_clip": last.get("per_clip", {}), "run_folder": str(path.parent),
+            "complete": bool(points) and points[-1]["iteration"] == proto.total_iterations,
+            "reused_from": str(path)}
 
 
 def _protocol_dict(proto: Protocol) -> dict:
@@ -263,6 +361,24 @@ def plot(results: list[dict], proto: Protocol, path: Path) -> Path:
     return path
 
 
+def frames_to_reach(results: list[dict], arm: str, target: float) -> int | None:
+    """First frame count at which ``arm``'s stage-2 eval success, mean over its seeds, reaches ``target``."""
+    x, mean, _, _ = _series([r["eval_curve"] for r in results if r["arm"] == arm], "success_rate", 2)
+    return next((f for f, m in zip(x, mean) if m >= target - 1e-9), None)
+
+
+def speedup(results: list[dict]) -> dict:
+    """The issue's target: frames DAgger-MMPPO needs to reach PPO-from-scratch's final success."""
+    scratch = [r for r in results if r["arm"] == "ppo_scratch" and r["final"]]
+    if not scratch or not any(r["arm"] == "dagger_mmppo" for r in results):
+        return {}
+    target = statistics.fmean(r["final"]["success_rate"] for r in scratch)
+    s_frames = frames_to_reach(results, "ppo_scratch", target)
+    d_frames = frames_to_reach(results, "dagger_mmppo", target)
+    return {"scratch_final_success": target, "scratch_frames": s_frames, "dagger_frames": d_frames,
+            "dagger_over_scratch": None if d_frames is None or not s_frames else d_frames / s_frames}
+
+
 def format_summary(arms: dict) -> str:
     from benchmarks.common import format_table
 
@@ -273,23 +389,50 @@ def format_summary(arms: dict) -> str:
     return format_table(["arm", *FINAL_KEYS], rows)
 
 
-def main(argv=None) -> dict:
+def _collect(arm: str, seed: int, proto: Protocol, args) -> tuple[dict, str]:
+    """One (arm, seed)'s result and how it was obtained."""
+    if arm == "ppo_scratch" and args.reuse_scratch is not None:
+        return study_scratch_result(seed, proto, args.reuse_scratch), "reused from the recipe study"
+    done = finished_result(arm, seed, proto, args.runs) if args.resume or args.report_only else None
+    if done is not None:
+        return done, "reused"
+    if args.report_only:
+        partial = partial_result(arm, seed, proto, args.runs)
+        return partial, "partial" if partial else "not run"
+    return run_arm(arm, seed, proto, args.runs, resume=args.resume), "trained"
+
+
+def _parse(argv) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=None,
                         help="folder for learning.json and learning.png (default benchmarks/results/learning, "
-                             "runs/learning_quick with --quick)")
+                             "benchmarks/results/learning_walk with --protocol walk, runs/learning_quick with --quick)")
     parser.add_argument("--runs", type=Path, default=None,
-                        help="folder for the run folders (default runs/learning, runs/learning_quick with --quick)")
+                        help="folder for the run folders (default runs/learning[_walk|_quick])")
+    parser.add_argument("--protocol", choices=sorted(PROTOCOLS), default="quickstart",
+                        help="quickstart: the quick-start recipe, 64 x 32 (the original benchmark); walk: the "
+                             "walk recipe, 256 x 32, 675 iterations per run, evaluated to each clip's end")
     parser.add_argument("--quick", action="store_true", help="toy sizes, 2 seeds (checks the pipeline)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply both stages' iteration counts")
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
     parser.add_argument("--resume", action="store_true",
-                        help="reuse the (arm, seed) runs an interrupted invocation finished under the same protocol")
+                        help="reuse finished (arm, seed) runs of the same protocol and continue interrupted ones")
+    parser.add_argument("--reuse-scratch", type=Path, default=None, metavar="STUDY_DIR",
+                        help="take the ppo_scratch runs from the recipe study's walk arm (e.g. "
+                             "benchmarks/results/recipe), after checking that they are this protocol's")
+    parser.add_argument("--report-only", action="store_true",
+                        help="train nothing: write the JSON and plot from finished and interrupted runs")
     args = parser.parse_args(argv)
-    proto = QUICK if args.quick else PROTOCOL
-    runs = args.runs or Path("runs/learning_quick" if args.quick else "runs/learning")
-    out = args.out or (Path("runs/learning_quick") if args.quick else Path("benchmarks/results/learning"))
+    suffix = "_quick" if args.quick else ("_walk" if args.protocol == "walk" else "")
+    args.runs = args.runs or Path(f"runs/learning{suffix}")
+    args.out = args.out or (Path("runs/learning_quick") if args.quick else Path(f"benchmarks/results/learning{suffix}"))
+    return args
+
+
+def main(argv=None) -> dict:
+    args = _parse(argv)
+    proto = QUICK if args.quick else PROTOCOLS[args.protocol]
     if args.seeds is not None:
         proto = dataclasses.replace(proto, seeds=tuple(args.seeds))
     if args.scale != 1.0:
@@ -301,24 +444,31 @@ def main(argv=None) -> dict:
     results = []
     for seed in proto.seeds:
         for arm in args.arms:
-            done = finished_result(arm, seed, proto, runs) if args.resume else None
-            results.append(done if done is not None else run_arm(arm, seed, proto, runs))
-            print(f"{arm} seed {seed}: {results[-1]['wall_time_s']:.0f} s{' (reused)' if done else ''}, "
-                  f"final {results[-1]['final']}", flush=True)
+            result, how = _collect(arm, seed, proto, args)
+            if result is None:
+                print(f"{arm} seed {seed}: not run", flush=True)
+                continue
+            results.append(result)
+            print(f"{arm} seed {seed}: {result['wall_time_s']:.0f} s{'' if how == 'trained' else f' ({how})'}, "
+                  f"final {result['final']}", flush=True)
     arms = summarize(results)
     payload = {
-        "protocol": {**dataclasses.asdict(proto), "frames_per_iteration": proto.frames_per_iteration,
+        "protocol": {**dataclasses.asdict(proto), "name": "quick" if args.quick else args.protocol,
+                     "frames_per_iteration": proto.frames_per_iteration,
                      "frames_per_run": proto.total_iterations * proto.frames_per_iteration},
         "final_metrics": arms,
+        "target": speedup(results),
+        "incomplete": {f"{r['arm']}_seed{r['seed']}": r.get("frames_done") for r in results
+                       if r.get("complete") is False},
         "curves": {f"{r['arm']}_seed{r['seed']}": {"train": r["train_curve"], "eval": r["eval_curve"]}
                    for r in results},
         "final_per_clip": {f"{r['arm']}_seed{r['seed']}": r["final_per_clip"] for r in results},
         "wall_time_s": time.perf_counter() - start,
         "machine": machine_info(load_start),
     }
-    png = plot(results, proto, out / "learning.png")
-    print(f"wrote {png}; total {payload['wall_time_s'] / 60:.1f} min")
-    return report(payload, out / "learning.json", format_summary(arms))
+    png = plot(results, proto, args.out / "learning.png")
+    print(f"wrote {png}; total {payload['wall_time_s'] / 60:.1f} min; target {payload['target']}")
+    return report(payload, args.out / "learning.json", format_summary(arms))
 
 
 if __name__ == "__main__":

@@ -140,3 +140,61 @@ def test_learning_quick_writes_curves_and_metrics_and_resumes(tmp_path):
     assert resumed.stdout.count("(reused)") == 2
     again = json.loads((tmp_path / "out" / "learning.json").read_text())
     assert again["final_metrics"] == data["final_metrics"]
+
+
+def test_learning_walk_scratch_arm_is_the_walk_preset_and_the_recipe_study_walk_arm():
+    """The walk protocol's ppo_scratch run trains exactly ``--preset walk`` (675 iterations); its DAgger arm
+    runs the same PPO settings in both stages, so only the teacher and the stage-1 frames differ."""
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import learning, recipe_study
+    from torchrl_mmppo.training import make_config
+    from torchrl_mmppo.training.config import config_to_dict
+
+    proto = learning.WALK
+    scratch = config_to_dict(learning._config(proto, 0, scratch=True, eval_every=proto.eval_every))
+    preset = config_to_dict(make_config("walk", overrides=["env.nthread=1", "run.update_threads=1"]))
+    assert scratch["stage2"] == preset["stage2"] and scratch["stage2"]["iterations"] == 675
+    study = config_to_dict(recipe_study.arm_config("walk", 0, 675, 25)[0])
+    assert scratch["stage2"] == study["stage2"]
+    dagger = config_to_dict(learning._config(proto, 0, scratch=False, eval_every=proto.eval_every))
+    assert dagger["stage2"]["teacher"]["enabled"] and dagger["stage2"]["iterations"] == 575
+    assert dagger["stage1"]["iterations"] == 100
+    for key in ("ppo", "curriculum"):
+        assert dagger["stage1"][key] == dagger["stage2"][key] == scratch["stage2"][key]
+    assert dagger["stage1"]["env"]["clips"] == dagger["stage2"]["env"]["clips"] == list(learning.CLIPS)
+
+
+def test_learning_reuse_scratch_reads_the_study_curve_and_refuses_another_protocol(tmp_path):
+    sys.path.insert(0, str(ROOT))
+    import dataclasses
+
+    from benchmarks import learning, recipe_study
+
+    proto = dataclasses.replace(learning.WALK, stage1_iterations=1, stage2_iterations=1, eval_every=1)
+    pts = [{"iteration": i, "frames": 8192 * i, "train_wall_s": 10.0 * i, "success_rate": s,
+            "mpjpe_local_mm": 50.0, "per_clip": {}} for i, s in ((1, 0.25), (2, 0.5), (3, 1.0))]
+    learning.write_json(tmp_path / "walk_seed0" / recipe_study.CURVE, {"points": pts})
+    got = learning.study_scratch_result(0, proto, tmp_path)
+    assert [e["iteration"] for e in got["eval_curve"]] == [1, 2]  # the protocol's 2 iterations, not the 3rd
+    assert got["final"]["success_rate"] == 0.5 and got["wall_time_s"] == 20.0 and got["complete"]
+    with pytest.raises(SystemExit, match="missing"):
+        learning.study_scratch_result(1, proto, tmp_path)
+    with pytest.raises(SystemExit, match="not this protocol's scratch run"):
+        learning.study_scratch_result(0, dataclasses.replace(proto, overrides=("ppo.lr=1e-4",)), tmp_path)
+
+
+def test_learning_target_is_the_frames_dagger_needs_for_scratch_final_success():
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import learning
+
+    def run(arm, seed, successes):
+        return {"arm": arm, "seed": seed, "final": {"success_rate": successes[-1]},
+                "eval_curve": [{"stage": 2, "frames": 100 * (i + 1), "success_rate": v}
+                               for i, v in enumerate(successes)]}
+
+    results = [run("ppo_scratch", 0, [0.0, 0.5, 0.75, 1.0]), run("ppo_scratch", 1, [0.0, 0.25, 0.5, 0.5]),
+               run("dagger_mmppo", 0, [0.5, 0.75, 1.0, 1.0]), run("dagger_mmppo", 1, [0.25, 0.75, 0.5, 1.0])]
+    # scratch's final mean is 0.75, first reached (mean over seeds) by scratch at 400 frames, by DAgger at 200
+    assert learning.speedup(results) == {"scratch_final_success": 0.75, "scratch_frames": 400,
+                                         "dagger_frames": 200, "dagger_over_scratch": 0.5}
+    assert learning.speedup(results[:2]) == {}
