@@ -32,11 +32,26 @@ would not fit. Measured: the full protocol took 55 minutes (8.5-10 minutes per r
 included) while sharing the machine at low priority with other work, so a quiet machine needs
 less. ``--scale`` multiplies both stage lengths; ``--seeds`` and ``--arms`` run a subset.
 
+Protocol ``walk`` (``--protocol walk``, :data:`WALK`): the same comparison on the recipe the study
+found (preset ``walk``: 256 x 32 = 8192 frames per iteration, fixed lr 3e-4, the failure curriculum,
+in both stages), 2 seeds, 675 iterations (5.53M frames) per run: DAgger-MMPPO 100 stage-1 + 575
+stage-2 iterations, PPO from scratch 675, i.e. exactly ``--preset walk``. Evaluations run to each
+clip's end (no cap), 1 episode per clip (deterministic from the clip's first frame), every 25
+iterations. Each run uses one core (``env.nthread=1``, ``run.update_threads=1``), so two run side by
+side (~2 h 15 min each). The scratch arm is the recipe study's ``walk`` arm:
+``--reuse-scratch benchmarks/results/recipe`` takes its curves instead of training it again, after
+checking that its stage-2 configuration is this protocol's. ``learning.json`` then carries
+``target``: the frames DAgger-MMPPO needs (stage 1 included) to reach PPO-from-scratch's final
+success rate, mean over seeds, against scratch's own.
+
 Run ``python benchmarks/learning.py --out benchmarks/results/learning`` (writes
 ``learning.json`` and ``learning.png`` there, plus the run folders under ``runs/``);
 ``--quick`` is a couple-of-minutes check of the whole pipeline at toy sizes (numbers meaningless).
-Each finished (arm, seed) writes ``result.json`` in its run folder; after an interruption,
-``--resume`` reuses those finished under the same protocol and runs the rest.
+Each finished (arm, seed) writes ``result.json`` in its run folder, and every evaluation point is
+saved as it comes (``progress.json``); after an interruption, ``--resume`` reuses the runs finished
+under the same protocol and continues the others from their latest checkpoint, keeping their points.
+``--report-only`` writes the JSON and plot from what is there (an unfinished run's latest stage-2
+point stands as its final metrics, and ``incomplete`` lists its frames).
 It drives the trainer's public API only (``make_config``, ``StageTrainer``, ``evaluate_checkpoint``).
 """
 from __future__ import annotations
@@ -210,7 +225,7 @@ def read_progress(out: Path, proto: Protocol) -> dict | None:
         stored = json.loads(path.read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return None
-    if stored.pop("protocol", None) != _protocol_dict(proto):
+    if not _same_protocol(stored.pop("protocol", None), proto):
         return None
     return stored
 
@@ -232,7 +247,8 @@ def partial_result(arm: str, seed: int, proto: Protocol, root: Path) -> dict | N
             train += [{"frames": shift + r["frames"], "stage": stage,
                        **{k: r[k] for k in ("train/reward", "train/success_rate") if k in r}}
                       for r in read_metrics(metrics)]
-    final = {k: v for k, v in stage2[-1].items() if k not in ("frames", "iteration", "stage")} if stage2 else {}
+    final = {k: v for k, v in stage2[-1].items() if k not in ("frames", "iteration", "stage", "train_wall_s")} \
+        if stage2 else {}
     return {"arm": arm, "seed": seed, "wall_time_s": progress["wall_time_s"], "train_curve": train,
             "eval_curve": progress["evals"], "final": final, "final_per_clip": {}, "run_folder": str(out),
             "complete": False, "frames_done": progress["evals"][-1]["frames"] if progress["evals"] else 0}
@@ -272,6 +288,15 @@ def _protocol_dict(proto: Protocol) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(proto)))  # tuples as lists, as read back from JSON
 
 
+def _same_protocol(stored: dict | None, proto: Protocol) -> bool:
+    """Whether a run stored under ``stored`` is a run of ``proto``: the seed list is the invocation's, not
+    the run's (a run of seed 1 started with ``--seeds 1`` belongs to the ``--seeds 0 1`` study too)."""
+    if stored is None:
+        return False
+    ours = _protocol_dict(proto)
+    return {k: v for k, v in stored.items() if k != "seeds"} == {k: v for k, v in ours.items() if k != "seeds"}
+
+
 def finished_result(arm: str, seed: int, proto: Protocol, root: Path) -> dict | None:
     """The stored result of a completed (arm, seed) run under the same protocol, else ``None``."""
     path = root / f"{arm}_seed{seed}" / RESULT_FILE
@@ -281,7 +306,7 @@ def finished_result(arm: str, seed: int, proto: Protocol, root: Path) -> dict | 
         stored = json.loads(path.read_text())
     except json.JSONDecodeError:
         return None  # a torn file: run it again
-    if stored.pop("protocol", None) != _protocol_dict(proto):
+    if not _same_protocol(stored.pop("protocol", None), proto):
         return None
     return stored
 
@@ -309,50 +334,57 @@ def summarize(results: list[dict]) -> dict:
     return arms
 
 
-def _series(curves: list[list[dict]], key: str, stage: int | None):
-    """(frames, mean, min, max) of ``key`` over the seeds' curves, on the first seed's frame grid."""
+def _series(curves: list[list[dict]], key: str, stage: int | None, x_key: str = "frames", x_scale: float = 1.0):
+    """(x, mean, min, max) of ``key`` over the seeds' curves, on the first seed's grid (x: ``x_key``, mean over
+    seeds, times ``x_scale``)."""
     picked = [[p for p in c if key in p and (stage is None or p["stage"] == stage)] for c in curves]
     n = min((len(p) for p in picked), default=0)
     if n == 0:
         return [], [], [], []
-    frames = [picked[0][i]["frames"] for i in range(n)]
+    if any(x_key not in p[i] for p in picked for i in range(n)):
+        return [], [], [], []
+    xs = [picked[0][i]["frames"] if x_key == "frames" else statistics.fmean(p[i][x_key] for p in picked) * x_scale
+          for i in range(n)]
     vals = [[p[i][key] for p in picked] for i in range(n)]
-    return frames, [statistics.fmean(v) for v in vals], [min(v) for v in vals], [max(v) for v in vals]
+    return xs, [statistics.fmean(v) for v in vals], [min(v) for v in vals], [max(v) for v in vals]
 
 
 def plot(results: list[dict], proto: Protocol, path: Path) -> Path:
-    """Tracking reward, episode length and success vs frames, mean over seeds with a min-max band."""
+    """Tracking reward, episode length and success vs frames, success vs training time; mean over seeds,
+    min-max band."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [("train_curve", "train/reward", "tracking reward per step (train)"),
-              ("eval_curve", "episode_steps", "episode length (eval, steps)"),
-              ("eval_curve", "success_rate", "success rate (eval)")]
+    panels = [("train_curve", "train/reward", "tracking reward per step (train)", "frames"),
+              ("eval_curve", "episode_steps", "episode length (eval, steps)", "frames"),
+              ("eval_curve", "success_rate", "success rate (eval)", "frames"),
+              ("eval_curve", "success_rate", "success rate (eval) vs training time", "train_wall_s")]
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.8))
     colours = {"dagger_mmppo": "tab:blue", "ppo_scratch": "tab:orange"}
     labels = {"dagger_mmppo": "DAgger-MMPPO", "ppo_scratch": "PPO from scratch"}
     stage1_frames = proto.stage1_iterations * proto.frames_per_iteration
-    for ax, (curve, key, title) in zip(axes, panels):
+    for ax, (curve, key, title, x_key) in zip(axes, panels):
         for arm in ARMS:
             curves = [r[curve] for r in results if r["arm"] == arm]
             if not curves:
                 continue
             stages = (1, 2) if arm == "dagger_mmppo" else (2,)
             for stage in stages:
-                x, mean, lo, hi = _series(curves, key, stage)
+                x, mean, lo, hi = _series(curves, key, stage, x_key, 1 / 60 if x_key == "train_wall_s" else 1.0)
                 if not x:
                     continue
                 dotted = arm == "dagger_mmppo" and stage == 1
                 ax.plot(x, mean, color=colours[arm], linestyle=":" if dotted else "-",
                         label=labels[arm] + (" (stage 1, fixed base)" if dotted else ""))
                 ax.fill_between(x, lo, hi, color=colours[arm], alpha=0.15)
-        ax.axvline(stage1_frames, color="grey", linewidth=0.8, linestyle="--")
+        if x_key == "frames":
+            ax.axvline(stage1_frames, color="grey", linewidth=0.8, linestyle="--")
         ax.set_title(title)
-        ax.set_xlabel("frames")
+        ax.set_xlabel("frames" if x_key == "frames" else "training minutes (evaluations excluded)")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[2].legend(fontsize=8)
     fig.suptitle(f"{len(proto.seeds)} seeds, clips {', '.join(proto.clips)}; dashed line: end of stage 1", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

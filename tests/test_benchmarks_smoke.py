@@ -6,6 +6,7 @@ positive finite cost, and that the JSON carries the keys benchmarks/README.md do
 import importlib.util
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -113,6 +114,8 @@ def test_learning_resume_reuses_only_finished_runs_of_the_same_protocol(tmp_path
     assert learning.finished_result("dagger_mmppo", 1, proto, tmp_path) is None  # never ran
     other = dataclasses.replace(proto, stage2_iterations=proto.stage2_iterations + 1)
     assert learning.finished_result("dagger_mmppo", 0, other, tmp_path) is None  # another protocol
+    one_seed = dataclasses.replace(proto, seeds=(0,))  # the invocation's seed list is not the run's protocol
+    assert learning.finished_result("dagger_mmppo", 0, one_seed, tmp_path) == result
     (folder / learning.RESULT_FILE).write_text('{"protocol": ')  # torn write
     assert learning.finished_result("dagger_mmppo", 0, proto, tmp_path) is None
 
@@ -140,6 +143,29 @@ def test_learning_quick_writes_curves_and_metrics_and_resumes(tmp_path):
     assert resumed.stdout.count("(reused)") == 2
     again = json.loads((tmp_path / "out" / "learning.json").read_text())
     assert again["final_metrics"] == data["final_metrics"]
+
+
+    # interrupted after stage 1 (stage 2 and the result gone, the stage-1 point saved): --resume continues
+    # there, keeps stage 1's training and point, and ends where the uninterrupted run ended
+    folder = tmp_path / "runs" / "dagger_mmppo_seed0"
+    stage1_rows = (folder / "stage1" / "metrics.csv").read_text()
+    shutil.rmtree(folder / "stage2")
+    (folder / "result.json").unlink()
+    progress = json.loads((folder / "progress.json").read_text())
+    progress["evals"] = [e for e in progress["evals"] if e["stage"] == 1]
+    (folder / "progress.json").write_text(json.dumps(progress))
+    continued = subprocess.run(cmd + ["--resume", "--arms", "dagger_mmppo"], cwd=ROOT, capture_output=True,
+                               text=True, timeout=600)
+    assert continued.returncode == 0, continued.stderr[-4000:]
+    assert "(reused)" not in continued.stdout
+    assert (folder / "stage1" / "metrics.csv").read_text() == stage1_rows  # stage 1 not trained again
+    last = json.loads((tmp_path / "out" / "learning.json").read_text())
+    def points(d):  # the training time differs, the evaluations must not
+        return [{k: v for k, v in e.items() if k != "train_wall_s"} for e in d["curves"]["dagger_mmppo_seed0"]["eval"]]
+
+    assert points(last) == points(data)
+    for key in ("per_seed", "over_seeds"):
+        assert last["final_metrics"]["dagger_mmppo"][key] == data["final_metrics"]["dagger_mmppo"][key]
 
 
 def test_learning_walk_scratch_arm_is_the_walk_preset_and_the_recipe_study_walk_arm():

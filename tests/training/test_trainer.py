@@ -274,6 +274,28 @@ def test_gae_on_collection_values_equals_torchrl_gae_and_mini_batches_are_the_ro
         trainer.close()
 
 
+def test_actor_and_dagger_take_their_mini_batch_input_from_the_packed_block_without_a_copy(stage1_run, tmp_path):
+    """The trainer packs the actor's in_keys as one block: the actor's and the DAgger network's MLP input
+    is a view of the mini-batch's block (no per-forward concatenation), with the formula's values."""
+    from tests.modules.test_concat_once import old_input
+
+    root, _ = stage1_run
+    trainer = StageTrainer(tiny_config(), 2, tmp_path / "stage2", init_from=root)
+    try:
+        batch = trainer.gae(trainer._collect())
+        trainer.replay_buffer.empty()
+        trainer.replay_buffer.extend(batch.reshape(-1).exclude("next"))
+        mb = trainer.replay_buffer.sample()
+        for net in (trainer.actor, trainer.dagger):
+            mlp = next(m for m in net.modules() if hasattr(m, "flat_input"))
+            inputs = [mb[k] for k in net.in_keys]
+            x = mlp.flat_input(*inputs)
+            assert x.data_ptr() == inputs[0].data_ptr()  # a view of the block, not a copy
+            assert torch.equal(x, old_input(mlp, *inputs))
+    finally:
+        trainer.close()
+
+
 def _metrics_rows(folder):
     return (folder / "metrics.csv").read_text().splitlines()
 

@@ -231,7 +231,9 @@ class StageParts:
             storage=LazyTensorStorage(self.frames_per_batch, device=self.device),
             sampler=SamplerWithoutReplacement(drop_last=True),
             batch_size=self.frames_per_batch // p.num_minibatches,
-            transform=PackTensors(),  # the batch laid out once as one matrix: a mini-batch is one gather
+            # the batch laid out once: a mini-batch is one gather, and the actor's input (also the DAgger
+            # network's) one contiguous block, taken as it is (no per-forward concatenation)
+            transform=PackTensors(blocks=[list(self.actor.in_keys)]),
         )
 
     # ------------------------------------------------------------------ state
