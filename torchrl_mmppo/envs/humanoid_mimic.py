@@ -76,14 +76,15 @@ class HumanoidMimicEnv(GymLikeEnv):
         backend: physics backend (``"mujoco"``; ``"warp"`` with the ``gpu`` extra).
         device: where the physics, the task and the output TensorDicts live (``"cpu"`` for ``"mujoco"``).
         **task_kwargs: further :class:`MimicTask` arguments (``motion_library``, ``fixed_base_lift``,
-            ``min_steps``, ``nthread``).
+            ``min_steps``, ``nthread``, ``root_assist_gains``, ``root_assist_scale``).
 
     Also: ``env.mirror`` (the CMU left/right :class:`~torchrl_mmppo.envs.mirror.MirrorOperator` for
     this term layout), ``env.motion_library``, ``env.control_dt`` (0.03 s), ``env.reference_action()``,
     ``env.start_weights`` and ``env.termination_error_threshold`` (failure curricula; through a
     :class:`~torchrl.envs.TransformedEnv` set them with ``set_start_weights`` /
     ``set_termination_error_threshold``, since assigning on the wrapper does not reach the env),
-    ``env.state_dict()`` / ``env.load_state_dict()`` (exact collection state), and
+    ``env.root_assist_scale`` (the assisted floating base, :mod:`torchrl_mmppo.envs.root_assist`; through a
+    wrapper ``set_root_assist_scale``), ``env.state_dict()`` / ``env.load_state_dict()`` (exact collection state), and
     ``env.start_recording(i)`` / ``env.stop_recording()`` (agent and reference qpos, for rendering).
 
     Example:
@@ -304,6 +305,28 @@ class HumanoidMimicEnv(GymLikeEnv):
     @termination_error_threshold.setter
     def termination_error_threshold(self, value: float) -> None:
         self._env.termination_error_threshold = value
+
+    def set_root_assist_scale(self, value: float) -> None:
+        """Set :attr:`root_assist_scale`; use this through a :class:`~torchrl.envs.TransformedEnv`."""
+        self._env.root_assist_scale = value
+
+    @property
+    def root_assist_scale(self) -> float:
+        """The root assist's scale in [0, 1] (:attr:`MimicTask.root_assist_scale`; 0: off); settable between steps.
+
+        Example:
+            >>> env = HumanoidMimicEnv(num_envs=2, seed=0)
+            >>> env.root_assist_scale
+            0.0
+            >>> env.root_assist_scale = 0.5
+            >>> env.task.root_assist_scale
+            0.5
+        """
+        return self._env.root_assist_scale
+
+    @root_assist_scale.setter
+    def root_assist_scale(self, value: float) -> None:
+        self._env.root_assist_scale = value
 
     def state_dict(self, *args, destination=None, prefix="", keep_vars=False) -> dict:
         """The collection state (:meth:`MimicTask.state_dict`): restoring it makes the next steps bit-identical.

@@ -46,6 +46,11 @@ State substitution: the base-state terms (``root_height``, ``gravity``, ``root_l
 ``root_ang_vel``) of the observation, privileged and AMP features are the reference's values at the
 current frame.
 
+Assisted floating base (``root_assist_scale > 0``, full physics only): before every physics substep a
+PD wrench on the root toward the reference root pose interpolated at that substep (as above, without
+the lift), scaled by ``root_assist_scale`` (settable between steps; 0, the default, is the plain
+floating base bit for bit); see :mod:`torchrl_mmppo.envs.root_assist`.
+
 Reference-free episodes. A fraction ``no_ref_fraction`` of episodes (drawn at reset) has
 ``ref_mask=False``: their ``("ref_observation", *)`` terms are zero. They still track a clip for the
 reward, the diagnostics and the termination.
@@ -101,6 +106,7 @@ from torchrl_mmppo.envs.mimic_terms import (
     _ReferenceTable,
 )
 from torchrl_mmppo.envs.physics import PhysicsBackend, make_physics
+from torchrl_mmppo.envs.root_assist import TaskRootAssist
 from torchrl_mmppo.envs.walker import PHYSICS_TIMESTEP, WalkerModel, build_walker_model
 
 __all__ = [
@@ -117,8 +123,7 @@ def _positive_int(name: str, value) -> int:
     return int(value)
 
 
-
-class MimicTask(TaskEpisodes, TaskFeatures):
+class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
     """``num_envs`` CMU humanoids tracking mocap clips on a physics backend; torch tensors in and out.
 
     Its episode starts live in :class:`~torchrl_mmppo.envs.mimic_episodes.TaskEpisodes`, its features
@@ -146,6 +151,8 @@ class MimicTask(TaskEpisodes, TaskFeatures):
         device: device of the backend and of every tensor of the task.
         nthread: threads of a CPU backend's thread pool.
         seed: seed of the task's :class:`torch.Generator` (start states, reference masks).
+        root_assist_gains: ``(kp, kd, kp_rot, kd_rot)`` of the floating base's root assist (``None``: the
+            :mod:`~torchrl_mmppo.envs.root_assist` defaults); ``root_assist_scale``: its scale in [0, 1] (0: off).
 
     Attributes (read them; the task owns them):
         clip, frame: ``[N]`` int64, each env's clip index and current frame in it.
@@ -192,6 +199,8 @@ class MimicTask(TaskEpisodes, TaskFeatures):
         device="cpu",
         nthread: int = 2,
         seed: int | None = None,
+        root_assist_gains: Sequence[float] | None = None,
+        root_assist_scale: float = 0.0,
     ):
         self.num_envs = _positive_int("num_envs", num_envs)
         self.ref_steps = _positive_int("ref_steps", ref_steps)
@@ -227,6 +236,7 @@ class MimicTask(TaskEpisodes, TaskFeatures):
         self._start_weights = torch.ones(int(self._start_cdf[-1]), dtype=torch.float64, device=self.device)
 
         self._index_tables()
+        self._init_root_assist(root_assist_gains, root_assist_scale)
         n, d = self.num_envs, self.device
         self.clip = torch.zeros(n, dtype=torch.long, device=d)
         self.frame = torch.zeros(n, dtype=torch.long, device=d)
@@ -428,7 +438,8 @@ class MimicTask(TaskEpisodes, TaskFeatures):
             a = torch.where(bad[:, None], self.prev_action, a)
         a = a.clamp(-1.0, 1.0)
         self._ctrl[:, self._actuator_ids] = a
-        failed = self.physics.step(self._ctrl, self._root_targets() if self.fixed_base else None)
+        assist = {} if self._assist_now is None else {"root_assist": self._assist_now}  # scale 0: the plain step
+        failed = self.physics.step(self._ctrl, self._root_targets() if self.fixed_base or assist else None, **assist)
         self.frame = torch.minimum(self.frame + 1, self._last_frame(self.clip))
         self._last_action, self.prev_action = self.prev_action, a
         obs, ev = self._observe()
@@ -522,7 +533,7 @@ class MimicTask(TaskEpisodes, TaskFeatures):
     def state_dict(self) -> dict:
         """Everything the next steps depend on, copied: physics state (incl. the solver's warm start),
         clip and frame, ``ref_mask``, previous actions, history buffers, the last observation (a
-        partial reset reuses the other envs' rows), start weights, threshold and the generator's state. :meth:`load_state_dict` of it makes the following steps bit-identical.
+        partial reset reuses the other envs' rows), start weights, threshold, root assist scale and the generator's state. :meth:`load_state_dict` of it makes the following steps bit-identical.
         """
         return {
             "num_envs": self.num_envs,
@@ -538,6 +549,7 @@ class MimicTask(TaskEpisodes, TaskFeatures):
             "last_observation": None if self._last_obs is None else {k: v.clone() for k, v in self._last_obs.items()},
             "start_weights": self._start_weights.clone(),
             "termination_error_threshold": self.termination_error_threshold,
+            "root_assist_scale": self.root_assist_scale,
             "generator": self.generator.get_state(),
         }
 
@@ -554,6 +566,7 @@ class MimicTask(TaskEpisodes, TaskFeatures):
                                  f"expected {tuple(buf.shape)} (history={self.history})")
         self.start_weights = state["start_weights"]
         self.termination_error_threshold = state["termination_error_threshold"]
+        self.root_assist_scale = state.get("root_assist_scale", 0.0)  # a state from before the assist: off
         self.physics.load_state_dict(state["physics"])
         d = self.device
         self.clip = state["clip"].to(d).clone()

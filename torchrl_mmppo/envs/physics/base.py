@@ -7,6 +7,8 @@ and on its ``device``. The state tensors are views of the engine's memory (no co
 treat the derived ones (``xpos`` ... ``actuator_force``) as read-only.
 
 * ``qpos [N, nq]``, ``qvel [N, nv]``, ``act [N, na]``, ``ctrl [N, nu]``: MuJoCo's state vectors;
+* ``xfrc_applied [N, nbody, 6]``: MuJoCo's applied body wrenches (zero between steps: only the root
+  assist writes them, inside a step);
 * ``xpos [N, nbody, 3]``, ``xquat [N, nbody, 4]``, ``xmat [N, nbody, 9]`` (row-major ``R``),
   ``subtree_com [N, nbody, 3]``, ``actuator_force [N, nu]``: kinematics and actuator forces at the
   current state (MuJoCo's ``mjSTAGE_VEL`` quantities).
@@ -54,6 +56,7 @@ class PhysicsBackend(abc.ABC):
     qvel: torch.Tensor
     act: torch.Tensor
     ctrl: torch.Tensor
+    xfrc_applied: torch.Tensor
     xpos: torch.Tensor
     xquat: torch.Tensor
     xmat: torch.Tensor
@@ -87,14 +90,21 @@ class PhysicsBackend(abc.ABC):
         self.reset_envs(ids, qpos[ids], qvel[ids], act[ids], ctrl[ids])
 
     @abc.abstractmethod
-    def step(self, ctrl: torch.Tensor, root_targets: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def step(self, ctrl: torch.Tensor, root_targets: tuple[torch.Tensor, torch.Tensor] | None = None,
+             root_assist: torch.Tensor | None = None) -> torch.Tensor:
         """One control step: ``n_substeps`` physics steps with ``ctrl [N, nu]`` held; returns failed ``[N]`` bool.
 
         Free base (``root_targets=None``): plain substeps, then the kinematics at the new state. Fixed
         base (``root_targets=(pos [S+1, N, 3], quat [S+1, N, 4])``, unit quaternions): for ``k`` in
         ``0..S`` the root qpos is set to target ``k`` and the root qvel to zero, then, if ``k < S``, one
-        physics step; then the kinematics at the final state. Envs whose simulation failed (engine
-        error, non-finite state) are flagged; they keep a finite state and the task terminates them.
+        physics step; then the kinematics at the final state. Assisted free base (``root_targets`` and
+        ``root_assist``, the ``[4]`` scaled gains ``(kp, kd, kp_rot, kd_rot)`` on the backend's device):
+        for ``k`` in ``0..S-1`` the root body's ``xfrc_applied`` is set to
+        :func:`~torchrl_mmppo.envs.root_assist.root_assist_wrench` of the state toward target ``k`` (and the
+        :func:`~torchrl_mmppo.envs.root_assist.reference_velocity` from target ``k`` to ``k + 1``), then
+        one physics step; then ``xfrc_applied`` is zeroed and the kinematics computed at the final state.
+        Envs whose simulation failed (engine error, non-finite state) are flagged; they keep a finite
+        state and the task terminates them.
         """
 
     def state_dict(self) -> dict[str, torch.Tensor]:

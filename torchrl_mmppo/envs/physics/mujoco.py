@@ -27,6 +27,7 @@ import torch
 from mujoco import batch as mjbatch
 
 from torchrl_mmppo.envs.physics.base import STATE_FIELDS, PhysicsBackend
+from torchrl_mmppo.envs.root_assist import reference_velocity, root_assist_wrench
 
 __all__ = ["MujocoPhysics"]
 
@@ -75,6 +76,8 @@ class MujocoPhysics(PhysicsBackend):
             setattr(self, field, _view(b.bind(field)))
         self.qacc_warmstart: torch.Tensor
         self._time = torch.from_numpy(b.bind("time"))
+        self.xfrc_applied = torch.from_numpy(b.bind("xfrc_applied"))  # a state row: reset clears it
+        self._root_body, self._dt = int(walker.root_body_id), float(walker.model.opt.timestep)
         self._step_time = self.n_substeps * float(walker.model.opt.timestep)
         self._root_qpos = torch.as_tensor(walker.root_qposadr)
         self._root_qvel = torch.as_tensor(walker.root_dofadr)
@@ -86,7 +89,7 @@ class MujocoPhysics(PhysicsBackend):
         self._batch.forward(ids_np, stage=mujoco.mjtStage.mjSTAGE_VEL)
         self._time[ids] = _CLOCK_START
 
-    def step(self, ctrl, root_targets=None) -> torch.Tensor:
+    def step(self, ctrl, root_targets=None, root_assist=None) -> torch.Tensor:
         failed = torch.zeros(self.num_envs, dtype=torch.bool)
 
         def call(fn, **kwargs):
@@ -100,6 +103,15 @@ class MujocoPhysics(PhysicsBackend):
         stage_vel = mujoco.mjtStage.mjSTAGE_VEL
         if root_targets is None:
             call(self._batch.step, nstep=self.n_substeps, stage=stage_vel)
+        elif root_assist is not None:
+            pos, quat = root_targets
+            for k in range(self.n_substeps):
+                vel_ref = reference_velocity(pos[k], quat[k], pos[k + 1], quat[k + 1], self._dt)
+                self.xfrc_applied[:, self._root_body] = root_assist_wrench(
+                    self.qpos[:, self._root_qpos], self.qvel[:, self._root_qvel], pos[k], quat[k], root_assist, vel_ref)
+                call(self._batch.step, nstep=1)
+            self.xfrc_applied[:, self._root_body] = 0.0
+            call(self._batch.forward, stage=stage_vel)
         else:
             pos, quat = root_targets
             for k in range(self.n_substeps + 1):

@@ -8,8 +8,9 @@ writes the simulator's memory, nothing is copied, and on a GPU nothing leaves it
 
 One control step is a fixed sequence of kernels: save the state, ``n_substeps`` calls of
 ``mujoco_warp.step`` (in fixed-base mode the root is set to the target pose with zero velocity
-before each substep and after the last one), check every world, then kinematics and centre of mass
-at the new state. On a CUDA device the sequence is captured once as a CUDA graph (``wp.ScopedCapture``)
+before each substep and after the last one; with the root assist the root body's ``xfrc_applied`` is
+set to the assist's wrench before each substep, from the scaled gains in a device array, and zeroed
+after the last), check every world, then kinematics and centre of mass at the new state. On a CUDA device the sequence is captured once as a CUDA graph (``wp.ScopedCapture``)
 and replayed each step, so a step is one graph launch; on warp's CPU device the kernels are launched
 one by one (slow, for tests and CI). The step never waits for the host.
 
@@ -123,6 +124,50 @@ def _hold_root(
         qpos[i, qadr + 3 + j] = quat[k, i, j]
     for j in range(6):
         qvel[i, dadr + j] = 0.0
+
+
+@wp.func
+def _rotation_between(rw: float, rx: float, ry: float, rz: float, qw: float, qx: float, qy: float, qz: float):
+    # axis-angle vector of r * conj(q), the shortest way round (root_assist._axis_angle)
+    ew = rw * qw + rx * qx + ry * qy + rz * qz
+    e = wp.vec3(-rw * qx + rx * qw - ry * qz + rz * qy, -rw * qy + rx * qz + ry * qw - rz * qx,
+                -rw * qz - rx * qy + ry * qx + rz * qw)
+    if ew < 0.0:
+        ew = -ew
+        e = -e
+    s = wp.length(e)
+    return e * (2.0 * wp.atan2(s, ew) / wp.max(s, 1e-30))
+
+
+@wp.kernel
+def _assist_root(
+    k: int, qadr: int, dadr: int, body: int, dt: float, pos: wp.array3d(dtype=float), quat: wp.array3d(dtype=float),
+    gains: wp.array(dtype=float), qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float),
+    xfrc: wp.array2d(dtype=wp.spatial_vector),
+):
+    # root_assist_wrench (envs/root_assist.py) of world i toward target k, into the root body's xfrc_applied
+    i = wp.tid()
+    qw, qx, qy, qz = qpos[i, qadr + 3], qpos[i, qadr + 4], qpos[i, qadr + 5], qpos[i, qadr + 6]
+    rot_err = _rotation_between(quat[k, i, 0], quat[k, i, 1], quat[k, i, 2], quat[k, i, 3], qw, qx, qy, qz)
+    w_ref = _rotation_between(quat[k + 1, i, 0], quat[k + 1, i, 1], quat[k + 1, i, 2], quat[k + 1, i, 3],
+                              quat[k, i, 0], quat[k, i, 1], quat[k, i, 2], quat[k, i, 3]) / dt
+    p_ref = wp.vec3(pos[k, i, 0], pos[k, i, 1], pos[k, i, 2])
+    v_ref = (wp.vec3(pos[k + 1, i, 0], pos[k + 1, i, 1], pos[k + 1, i, 2]) - p_ref) / dt
+    u = wp.vec3(qx, qy, qz)
+    w_local = wp.vec3(qvel[i, dadr + 3], qvel[i, dadr + 4], qvel[i, dadr + 5])
+    t = 2.0 * wp.cross(u, w_local)
+    w = w_local + qw * t + wp.cross(u, t)  # R(q) w_local
+    p = wp.vec3(qpos[i, qadr], qpos[i, qadr + 1], qpos[i, qadr + 2])
+    v = wp.vec3(qvel[i, dadr], qvel[i, dadr + 1], qvel[i, dadr + 2])
+    f = gains[0] * (p_ref - p) + gains[1] * (v_ref - v)
+    tq = gains[2] * rot_err + gains[3] * (w_ref - w)
+    xfrc[i, body] = wp.spatial_vector(f[0], f[1], f[2], tq[0], tq[1], tq[2])
+
+
+@wp.kernel
+def _clear_root_wrench(body: int, xfrc: wp.array2d(dtype=wp.spatial_vector)):
+    i = wp.tid()
+    xfrc[i, body] = wp.spatial_vector(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @wp.kernel
@@ -280,6 +325,7 @@ class WarpPhysics(PhysicsBackend):
         self.nconmax, self.njmax = int(nconmax), int(njmax)
         mjm = walker.model
         self._root_qadr, self._root_dadr = int(walker.root_qposadr[0]), int(walker.root_dofadr[0])
+        self._root_body, self._dt = int(walker.root_body_id), float(mjm.opt.timestep)
         n = self.num_envs
         with wp.ScopedDevice(self._wp_device):
             self._m = mjw.put_model(mjm)
@@ -291,16 +337,18 @@ class WarpPhysics(PhysicsBackend):
             self._overflow_count = zeros(1, dtype=wp.int64)
             self._overflow_kinds = zeros(1, dtype=int)
             self._targets = (zeros(self.n_substeps + 1, n, 3), zeros(self.n_substeps + 1, n, 4))
+            self._gains = zeros(4)  # the root assist's scaled gains, read by the graph
         d = self._d
         view = wp.to_torch
         self.qpos, self.qvel, self.act, self.ctrl = view(d.qpos), view(d.qvel), view(d.act), view(d.ctrl)
-        self.qacc_warmstart = view(d.qacc_warmstart)
+        self.qacc_warmstart, self.xfrc_applied = view(d.qacc_warmstart), view(d.xfrc_applied)
         self.xpos, self.xquat = view(d.xpos), view(d.xquat)
         self.xmat = view(d.xmat).view(n, mjm.nbody, 9)  # row-major, as MuJoCo C stores it
         self.subtree_com, self.actuator_force = view(d.subtree_com), view(d.actuator_force)
         self.overflow_count = view(self._overflow_count)
         self._target_pos, self._target_quat = view(self._targets[0]), view(self._targets[1])
-        self._graphs: dict[bool, object] = {}
+        self._assist_gains = view(self._gains)
+        self._graphs: dict[str, object] = {}  # by mode: "free", "fixed", "assist"
         self._use_graph = wp.get_device(self._wp_device).is_cuda and wp.is_mempool_enabled(self._wp_device)
         if wp.get_device(self._wp_device).is_cuda and not self._use_graph:
             logger.warning("warp's memory pool is off on %s: the control step runs without a CUDA graph (slower)", self._wp_device)
@@ -363,17 +411,24 @@ class WarpPhysics(PhysicsBackend):
             mjw.fwd_position(self._m, d)
             mjw.fwd_velocity(self._m, d)
 
-    def step(self, ctrl: torch.Tensor, root_targets: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
-        """One control step with ``ctrl [N, nu]`` held; fixed base when ``root_targets=(pos [S+1, N, 3], quat [S+1, N, 4])``.
+    def step(self, ctrl: torch.Tensor, root_targets: tuple[torch.Tensor, torch.Tensor] | None = None,
+             root_assist: torch.Tensor | None = None) -> torch.Tensor:
+        """One control step with ``ctrl [N, nu]`` held; fixed base when ``root_targets=(pos [S+1, N, 3], quat [S+1, N, 4])``,
+        the assisted free base when ``root_assist`` (``[4]`` scaled gains on the device) comes with them.
 
         Returns the bool ``[N]`` mask of worlds that failed this step (their state is the one before it).
         """
         n, nu, s = self.num_envs, self.walker.model.nu, self.n_substeps
         if tuple(ctrl.shape) != (n, nu):
             raise ValueError(f"ctrl must have shape [{n}, {nu}], got {tuple(ctrl.shape)}")
+        if root_assist is not None and (root_targets is None or tuple(root_assist.shape) != (4,)):
+            raise ValueError("root_assist must be the [4] gains (kp, kd, kp_rot, kd_rot) and needs root_targets, "
+                             f"got {tuple(root_assist.shape)} with root_targets={'none' if root_targets is None else 'given'}")
         self.ctrl.copy_(ctrl)
-        fixed = root_targets is not None
-        if fixed:
+        mode = "free" if root_targets is None else "fixed" if root_assist is None else "assist"
+        if root_assist is not None:
+            self._assist_gains.copy_(root_assist)
+        if root_targets is not None:
             pos, quat = root_targets
             if tuple(pos.shape) != (s + 1, n, 3) or tuple(quat.shape) != (s + 1, n, 4):
                 raise ValueError(
@@ -382,13 +437,13 @@ class WarpPhysics(PhysicsBackend):
                 )
             self._target_pos.copy_(pos)
             self._target_quat.copy_(quat)
-        if self._use_graph and fixed not in self._graphs:
-            self._capture(fixed)
+        if self._use_graph and mode not in self._graphs:
+            self._capture(mode)
         with self._on_torch_stream():
             if self._use_graph:
-                wp.capture_launch(self._graphs[fixed])
+                wp.capture_launch(self._graphs[mode])
             else:
-                self._control_step(fixed)
+                self._control_step(mode)
         return wp.to_torch(self._failed).clone()
 
     def _forward_all(self) -> None:
@@ -416,17 +471,23 @@ class WarpPhysics(PhysicsBackend):
         )
 
     # ------------------------------------------------------------------ kernels
-    def _control_step(self, fixed: bool) -> None:
+    def _control_step(self, mode: str) -> None:
         m, d = self._m, self._d
         n = self.num_envs
         wp.launch(_save_state, dim=n, inputs=[d.qpos, d.qvel, d.act, d.actuator_force],
                   outputs=[d.overflow, *self._saved])
         for k in range(self.n_substeps + 1):
-            if fixed:
+            if mode == "fixed":
                 wp.launch(_hold_root, dim=n, inputs=[k, self._root_qadr, self._root_dadr, *self._targets],
                           outputs=[d.qpos, d.qvel])
+            if mode == "assist" and k < self.n_substeps:
+                wp.launch(_assist_root, dim=n, inputs=[k, self._root_qadr, self._root_dadr, self._root_body, self._dt,
+                                                       *self._targets, self._gains, d.qpos, d.qvel],
+                          outputs=[d.xfrc_applied])
             if k < self.n_substeps:
                 mjw.step(m, d)
+        if mode == "assist":
+            wp.launch(_clear_root_wrench, dim=n, inputs=[self._root_body], outputs=[d.xfrc_applied])
         wp.launch(
             _check_worlds, dim=n, inputs=[BUFFER_OVERFLOWS, d.overflow, *self._saved],
             outputs=[d.qpos, d.qvel, d.act, d.actuator_force, d.qacc_warmstart, self._failed,
@@ -442,13 +503,13 @@ class WarpPhysics(PhysicsBackend):
             return wp.ScopedDevice("cpu")
         return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.device)))
 
-    def _capture(self, fixed: bool) -> None:
+    def _capture(self, mode: str) -> None:
         # A CUDA graph cannot be captured on torch's legacy default stream: capture on warp's own
         # stream once, then launch it on torch's stream every step.
         torch.cuda.current_stream(self.device).synchronize()
         with wp.ScopedDevice(self._wp_device), wp.ScopedCapture(self._wp_device) as capture:
-            self._control_step(fixed)
-        self._graphs[fixed] = capture.graph
+            self._control_step(mode)
+        self._graphs[mode] = capture.graph
 
     def __repr__(self) -> str:
         return (f"WarpPhysics(num_envs={self.num_envs}, device={str(self.device)!r}, n_substeps={self.n_substeps}, "
