@@ -158,6 +158,22 @@ def test_warp_step_and_reset_are_sync_free(warp_env):
     assert env.read_flags() == {"physics/buffer_overflows": 0.0}
 
 
+@pytest.mark.parametrize("backend", ["mujoco", "warp"])
+def test_assisted_step_is_sync_free(library, backend):
+    """The root assist on: a step, and a new scale between steps, with sync_free record no host read."""
+    if backend == "warp":
+        pytest.importorskip("mujoco_warp", reason="MuJoCo Warp missing: pip install 'torchrl-mmppo[gpu]'")
+    env = _env(library, backend=backend, device="cpu", root_assist_scale=1.0)
+    env.task.sync_free = True
+    td = env.reset()
+    with HostSyncRecorder() as rec:
+        for scale in (1.0, 0.5):
+            env.root_assist_scale = scale
+            td = _step_td(env, td, torch.zeros(N, 56)).get("next").clone()
+    assert rec.calls == [], rec.calls
+    assert float(env.physics.xfrc_applied.abs().max()) == 0.0
+
+
 def test_warp_reset_masked_touches_only_the_mask(warp_env):
     p = warp_env.physics
     before = {k: getattr(p, k).clone() for k in ("qpos", "qvel", "act", "xpos")}

@@ -1,6 +1,7 @@
 """The task on backend "warp" (MuJoCo Warp, warp's CPU device, float32) against backend "mujoco" (float64).
 
-Same chosen starts, same actions, 10 control steps at 4 envs, in both base modes, with a partial
+Same chosen starts, same actions, 10 control steps at 4 envs, in both base modes and with the root
+assist (``root_assist_scale`` 1, then 0.5 from the fourth step), with a partial
 reset with chosen starts halfway: physics state, every observation term, reward and the termination
 flags agree. The tolerances are those of ``test_warp_physics.py`` (float32 against float64 physics:
 1e-4 on positions and orientations, 1e-2 on velocities; see there) carried through the task:
@@ -62,9 +63,10 @@ def _actions(task, k):
     return (task.reference_action().float() + 0.2 * torch.randn(N, 56, generator=g)).clamp(-1, 1)
 
 
-@pytest.mark.parametrize("fixed", [False, True], ids=["free_base", "fixed_base"])
-def test_task_matches_mujoco_backend(library, fixed):
-    ref, got = _tasks(library, fixed_base=fixed)
+@pytest.mark.parametrize("kwargs", [dict(fixed_base=False), dict(fixed_base=True), dict(root_assist_scale=1.0)],
+                         ids=["free_base", "fixed_base", "assisted_base"])
+def test_task_matches_mujoco_backend(library, kwargs):
+    ref, got = _tasks(library, **kwargs)
     assert got.physics.name == "warp" and got.dtype == torch.float32
     start = dict(clip_index=CLIPS, frame_index=FRAMES, ref_mask=REF_MASK)
     _compare_obs(ref.reset(**start), got.reset(**start), "reset")
@@ -74,6 +76,8 @@ def test_task_matches_mujoco_backend(library, fixed):
         obs_r, rew_r, term_r, trunc_r, _ = ref.step(a)
         obs_g, rew_g, term_g, trunc_g, _ = got.step(a)
         where = f"step {k}"
+        if "root_assist_scale" in kwargs and k == 2:  # a new scale between steps (the trainer's schedule)
+            ref.root_assist_scale = got.root_assist_scale = 0.5
         _compare_physics(ref, got, where)
         _compare_obs(obs_r, obs_g, where)
         err = float((rew_g.double() - rew_r.double()).abs().max())

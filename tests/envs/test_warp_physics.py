@@ -23,12 +23,15 @@ import torch
 pytest.importorskip("mujoco_warp", reason="MuJoCo Warp missing: pip install 'torchrl-mmppo[gpu]'")
 
 from torchrl_mmppo.envs.physics.warp import WarpPhysics, warp_device  # noqa: E402
+from torchrl_mmppo.envs.quaternion import quat_mul  # noqa: E402
+from torchrl_mmppo.envs.root_assist import reference_velocity, root_assist_wrench  # noqa: E402
 
 N, STEPS, S = 4, 10, 6
 QPOS_TOL, QVEL_TOL, BODY_TOL = 1e-4, 1e-2, 1e-4
 FORCE_TOL = 400 * QPOS_TOL
 CLIPS, FRAMES = [0, 5, 11, 20], [3, 40, 10, 25]
 LIFT = 0.3
+ASSIST_GAINS = (5000.0, 800.0, 1000.0, 30.0)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +75,23 @@ def _root_targets(qpos0, k_step):
     return pos.astype(np.float32).astype(np.float64), quat.astype(np.float32).astype(np.float64)
 
 
-def _mujoco_c(walker, state, controls, fixed_targets=None):
+def _assist_targets(qpos0, k_step):
+    """Root assist references: the start pose drifting and turning slowly (a small yaw applied to each start)."""
+    pos, yaw = _root_targets(qpos0, k_step)
+    quat = quat_mul(torch.from_numpy(np.ascontiguousarray(yaw)), torch.from_numpy(qpos0[None, :, 3:7]).expand(S + 1, N, 4))
+    return pos, quat.float().double().numpy()
+
+
+def _assist_wrench(walker, d, targets, s, i):
+    """The root assist's wrench on MjData ``d`` of env ``i`` before substep ``s`` (root_assist_wrench, float64)."""
+    f64 = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))[None]  # noqa: E731
+    (pos, quat), dt = targets, walker.model.opt.timestep
+    vel_ref = reference_velocity(f64(pos[s, i]), f64(quat[s, i]), f64(pos[s + 1, i]), f64(quat[s + 1, i]), dt)
+    return root_assist_wrench(f64(d.qpos[walker.root_qposadr]), f64(d.qvel[walker.root_dofadr]), f64(pos[s, i]),
+                              f64(quat[s, i]), torch.tensor(ASSIST_GAINS, dtype=torch.float64), vel_ref)[0].numpy()
+
+
+def _mujoco_c(walker, state, controls, fixed_targets=None, assist_targets=None):
     """Reference trajectory from MuJoCo C: per control step the backend contract, one MjData per env."""
     m = walker.model
     qpos, qvel, act, ctrl = state
@@ -84,11 +103,14 @@ def _mujoco_c(walker, state, controls, fixed_targets=None):
     qa, da = walker.root_qposadr, walker.root_dofadr
     for k, u in enumerate(controls):
         targets = None if fixed_targets is None else fixed_targets(k)
+        assist = None if assist_targets is None else assist_targets(k)
         for i, d in enumerate(datas):
             d.ctrl[:] = u[i]
             for s in range(S + 1):
                 if targets is not None:
                     d.qpos[qa[:3]], d.qpos[qa[3:]], d.qvel[da] = targets[0][s, i], targets[1][s, i], 0.0
+                if assist is not None:
+                    d.xfrc_applied[walker.root_body_id] = _assist_wrench(walker, d, assist, s, i) if s < S else 0.0
                 if s < S:
                     mujoco.mj_step(m, d)
             mujoco.mj_fwdPosition(m, d)
@@ -98,7 +120,7 @@ def _mujoco_c(walker, state, controls, fixed_targets=None):
     return traj
 
 
-def _run_warp(physics, state, controls, fixed_targets=None):
+def _run_warp(physics, state, controls, fixed_targets=None, gains=None):
     ids = torch.arange(N)
     physics.reset_envs(ids, *(torch.from_numpy(x) for x in state))
     traj = []
@@ -106,7 +128,7 @@ def _run_warp(physics, state, controls, fixed_targets=None):
         targets = None
         if fixed_targets is not None:
             targets = tuple(torch.from_numpy(np.ascontiguousarray(x)).float() for x in fixed_targets(k))
-        failed = physics.step(torch.from_numpy(u).float(), targets)
+        failed = physics.step(torch.from_numpy(u).float(), targets, gains)
         assert not failed.any(), f"step {k}: warp reported failed envs {failed.nonzero().flatten().tolist()}"
         traj.append({name: getattr(physics, name).double().numpy().copy()
                      for name in ("qpos", "qvel", "act", "xpos", "xquat", "xmat", "subtree_com", "actuator_force")})
@@ -143,6 +165,20 @@ def test_matches_mujoco_c(walker, library, physics, fixed):
         final = _root_targets(state[0], STEPS - 1)
         np.testing.assert_allclose(got[-1]["qpos"][:, walker.root_qposadr[:3]], final[0][-1], atol=1e-6)
         assert np.abs(got[-1]["qvel"][:, walker.root_dofadr]).max() == 0.0
+
+
+def test_assisted_base_matches_mujoco_c(walker, library, physics):
+    """The root assist's kernel against MuJoCo C stepping with the wrench of root_assist_wrench written before
+    every substep (the floor contacts and the wrench on: the tolerances of the free base)."""
+    state = _start(walker, library)
+    controls = _controls(state[3])
+    targets = lambda k: _assist_targets(state[0], k)  # noqa: E731
+    ref = _mujoco_c(walker, state, controls, assist_targets=targets)
+    got = _run_warp(physics, state, controls, targets, gains=torch.tensor(ASSIST_GAINS))
+    _assert_close(_compare(ref, got))
+    assert float(physics.xfrc_applied.abs().max()) == 0.0  # nothing of the assist outlives the step
+    free = _run_warp(physics, state, controls)  # the assist moved the root: the comparison is not vacuous
+    assert float(np.abs(free[-1]["qpos"][:, :3] - got[-1]["qpos"][:, :3]).max()) > 100 * QPOS_TOL
 
 
 def test_tolerance_catches(walker, library, physics):
