@@ -56,7 +56,8 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
     """``HumanoidMimicEnv`` for one stage, wrapped in ``VecNormV2`` (observations) and ``RewardSum``.
 
     Args:
-        stage: the stage config (its ``env`` section and ``fixed_base``).
+        stage: the stage config (its ``env`` section, ``fixed_base`` and the root assist's gains; the
+            assist's scale starts at 0, the trainer sets it per iteration, so evaluation runs without it).
         seed: seed of the env's start-state sampling.
         num_envs: overrides ``stage.env.num_envs`` (evaluation, rendering).
         normalizer_state: a ``VecNormV2`` state dict to start from (stage 2, evaluation).
@@ -65,7 +66,8 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
     from torchrl_mmppo.envs import HumanoidMimicEnv
     from torchrl_mmppo.envs.humanoid_mimic import RewardWeights
 
-    e = stage.env
+    e, a = stage.env, stage.assist
+    assist = {"root_assist_gains": tuple(a.gains)} if a.enabled and a.gains is not None else {}  # its scale starts at 0
     base = HumanoidMimicEnv(
         num_envs=num_envs or e.num_envs,
         clips=e.clips if not e.eval_clips else split_clips(e)[0],
@@ -80,6 +82,7 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
         seed=seed,
         device=device,
         **e.kwargs,
+        **assist,
     )
     vecnorm = ObservationNormalizer(in_keys=normalized_keys(base.observation_spec), decay=1.0, eps=1e-2,
                                     reduce_batch_dims=True)

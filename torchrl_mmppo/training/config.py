@@ -42,6 +42,7 @@ from torchrl_mmppo.training.sections import (
     NetworkConfig,
     PPOConfig,
     RNDConfig,
+    RootAssistConfig,
     SymmetryConfig,
     TeacherConfig,
 )
@@ -56,6 +57,7 @@ __all__ = [
     "RNDConfig",
     "SymmetryConfig",
     "CurriculumConfig",
+    "RootAssistConfig",
     "RunConfig",
     "StageConfig",
     "TrainConfig",
@@ -144,11 +146,15 @@ class StageConfig:
     rnd: RNDConfig = field(default_factory=RNDConfig)
     symmetry: SymmetryConfig = field(default_factory=SymmetryConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    assist: RootAssistConfig = field(default_factory=RootAssistConfig)
 
     def validate(self, path: str) -> None:
         _check(self.iterations >= 1, f"{path}.iterations", self.iterations, "must be >= 1")
-        for name in ("env", "ppo", "teacher", "amp", "rnd", "symmetry", "curriculum"):
+        for name in ("env", "ppo", "teacher", "amp", "rnd", "symmetry", "curriculum", "assist"):
             getattr(self, name).validate(f"{path}.{name}")
+        _check(not (self.assist.enabled and self.fixed_base), f"{path}.assist.enabled", self.assist.enabled,
+               f"the root assist acts on the floating base, but {path}.fixed_base=true holds the root on the reference: "
+               f"set {path}.assist.enabled=false (or {path}.fixed_base=false)")
         frames = self.env.num_envs * self.ppo.steps_per_env
         _check(frames >= self.ppo.num_minibatches, f"{path}.ppo.num_minibatches", self.ppo.num_minibatches,
                f"must be <= frames per batch ({frames} = env.num_envs * ppo.steps_per_env)")

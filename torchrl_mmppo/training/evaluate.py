@@ -20,6 +20,9 @@ residual 0 on :class:`~torchrl_mmppo.transforms.ReferenceResidualAction`) come u
 Clips of the run's held-out split (``env.eval_clips``) are marked ``"held_out"`` and summarised
 separately under ``"overall_by_split"``.
 
+A stage trained with the root assist (``assist.enabled``) is evaluated without it, and so is its
+zero-residual control: the env's ``root_assist_scale`` is 0 (what the policy can do on its own).
+
 Deterministic actions from a fixed first frame make the episodes of one clip identical up to
 thread-level physics nondeterminism; ``episodes > 1`` is a check of that, not more statistics.
 
@@ -113,6 +116,7 @@ def load_policy(ckpt: str | Path, *, num_envs: int, seed: int = 12345, clips: Se
         scfg.env.residual_actions = bool(residual_actions)
     scfg.env.backend = "mujoco"  # evaluation on the CPU with MuJoCo C, whatever engine trained the policy
     env = make_env(scfg, seed=seed, num_envs=num_envs, normalizer_state=state["normalizer"], freeze_normalizer=True)
+    env.base_env.root_assist_scale = 0.0  # a policy is judged without the training-time root assist
     actor, _ = make_networks(env, cfg.network)
     actor.load_state_dict(state["actor"])
     actor.eval()

@@ -1,5 +1,5 @@
 """The typed sections of a stage's configuration, one dataclass per component (env, network, PPO,
-DAgger teacher, AMP, RND, symmetry, curriculum). Every field is documented where it is declared;
+DAgger teacher, AMP, RND, symmetry, curriculum, root assist). Every field is documented where it is declared;
 each ``validate(path)`` raises :class:`~torchrl_mmppo.training.overrides.ConfigError` naming the
 dotted key, with the valid values the components themselves define. :mod:`torchrl_mmppo.training.config`
 assembles them into a :class:`~torchrl_mmppo.training.config.TrainConfig` (and re-exports them).
@@ -25,7 +25,7 @@ from torchrl_mmppo.training.overrides import check as _check
 from torchrl_mmppo.training.overrides import check_choice as _check_choice
 
 __all__ = ["EnvConfig", "NetworkConfig", "PPOConfig", "TeacherConfig", "AMPConfig", "RNDConfig", "SymmetryConfig",
-           "CurriculumConfig"]
+           "CurriculumConfig", "RootAssistConfig"]
 
 
 @dataclass
@@ -80,6 +80,9 @@ class EnvConfig:
             left = [c for c in (self.clips or []) if c not in self.eval_clips]
             _check(self.clips is None or bool(left), f"{path}.eval_clips", self.eval_clips,
                    f"holds out every training clip of {path}.clips={self.clips}: keep at least one to train on")
+        assist_keys = sorted(k for k in self.kwargs if k.startswith("root_assist"))
+        _check(not assist_keys, f"{path}.kwargs", self.kwargs,
+               f"sets {assist_keys}: configure the root assist in the stage's assist section (assist.enabled, assist.gains)")
         from torchrl_mmppo.envs.humanoid_mimic import RewardWeights
 
         known = tuple(f.name for f in dataclasses.fields(RewardWeights))
@@ -363,3 +366,46 @@ class CurriculumConfig:
                f"{path}.termination_start", self.termination_start, "must be a positive number or None")
         _check(self.termination_iterations >= 0, f"{path}.termination_iterations", self.termination_iterations,
                "must be >= 0")
+
+
+@dataclass
+class RootAssistConfig:
+    """The assisted floating base (:mod:`torchrl_mmppo.envs.root_assist`): a PD wrench on the root toward the
+    reference, its scale decaying linearly to 0 over the stage (full-physics stages only; evaluation runs without it).
+
+    Example:
+        >>> a = RootAssistConfig(enabled=True, start=1.0, decay_iterations=4)
+        >>> [a.scale(k) for k in range(6)]
+        [1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
+        >>> RootAssistConfig().scale(0)  # disabled
+        0.0
+    """
+
+    enabled: bool = False
+    """Apply the root assist on this stage (``env.root_assist_scale`` set before every iteration's collection)."""
+    gains: Optional[list[float]] = None
+    """``[kp, kd, kp_rot, kd_rot]`` at scale 1 (N/m, N s/m, N m/rad, N m s/rad); ``None``: the env's defaults
+    (``default_root_assist_gains``: 2 Hz for the walker's mass and inertia, dampings capped for stability)."""
+    start: float = 1.0
+    """Scale at the stage's first iteration, in [0, 1]."""
+    decay_iterations: int = 100
+    """Iterations over which the scale falls linearly from ``start`` to 0 (``start * max(0, 1 - k / decay_iterations)``
+    on iteration ``k``), then stays 0."""
+
+    def scale(self, iteration: int) -> float:
+        """The assist's scale on iteration ``iteration`` (0 when disabled): derived from the iteration, so a
+        resumed run applies the same scales as an uninterrupted one."""
+        if not self.enabled:
+            return 0.0
+        return float(self.start) * max(0.0, 1.0 - int(iteration) / self.decay_iterations)
+
+    def validate(self, path: str) -> None:
+        _check(0.0 <= self.start <= 1.0, f"{path}.start", self.start, "must be in [0, 1]")
+        _check(self.decay_iterations >= 1, f"{path}.decay_iterations", self.decay_iterations, "must be >= 1")
+        if self.gains is not None:
+            from torchrl_mmppo.envs.root_assist import check_root_assist_gains
+
+            try:
+                check_root_assist_gains(self.gains)
+            except ValueError:
+                _check(False, f"{path}.gains", self.gains, "must be None or 4 finite numbers >= 0 [kp, kd, kp_rot, kd_rot]")

@@ -29,6 +29,11 @@ updated from every collected batch sets the env's start weights (where the polic
 start more often), and the termination threshold can start looser and tighten linearly to
 ``env.termination_error_threshold`` over ``curriculum.termination_iterations`` iterations.
 
+Root assist (``assist.*`` of a full-physics stage, :class:`~torchrl_mmppo.training.sections.RootAssistConfig`):
+before each iteration's collection ``env.root_assist_scale`` is set to ``assist.start * max(0, 1 - k /
+assist.decay_iterations)`` (logged as ``schedule/root_assist_scale``), so the stage-1 teacher meets a
+floating base that is held toward the reference at first and released over the stage.
+
 Multi-process (``torchrun``): each rank collects with its own seed; parameters are broadcast from
 rank 0 at the start, every optimiser's gradients are averaged every mini-batch, the adaptive-LR KL is
 averaged, normaliser statistics are averaged after each collection, and only rank 0 writes. At the
@@ -407,6 +412,9 @@ class StageTrainer(StageParts):
             flags = self.teacher_schedule.apply(k, self.objective)
         threshold = self.termination_threshold(k)
         self.base_env.termination_error_threshold = threshold
+        assist = self.scfg.assist.scale(k)  # from the iteration: a resumed run applies the same scales
+        if self.scfg.assist.enabled:
+            self.base_env.root_assist_scale = assist
         batch = self._collect()
         env_flags = self.base_env.read_flags()  # the device's flags, read once per iteration (overflows, bad actions)
         if self.curriculum is not None:
@@ -427,6 +435,8 @@ class StageTrainer(StageParts):
             "curriculum/termination_threshold": threshold,
             **env_flags,
         })
+        if self.scfg.assist.enabled:
+            metrics["schedule/root_assist_scale"] = assist
         if self.curriculum is not None:
             w = self.curriculum.weights()
             metrics["curriculum/start_weight_max_over_uniform"] = float(w.max() * w.numel())
