@@ -111,3 +111,13 @@ def test_evaluation_runs_without_the_assist(assisted, tmp_path):
     for part in ("overall", "per_clip"):
         assert with_assist_cfg[part] == without[part]
         assert with_assist_cfg["baseline"][part] == without["baseline"][part]
+
+
+def test_report_states_the_assist_scale_from_first_to_last_iteration():
+    from torchrl_mmppo.training.report import stage_facts
+
+    kw = dict(wall_time=1.0, min_lr=5e-5, max_lr=1e-2, desired_kl=0.01, schedule="fixed")
+    rows = [{"iteration": i, "frames": 8 * (i + 1), "schedule/root_assist_scale": s} for i, s in enumerate((0.8, 0.4, 0.0))]
+    facts = stage_facts(rows, iterations=3, frames=24, **kw)
+    assert (facts["root_assist_first"], facts["root_assist_last"]) == (0.8, 0.0)
+    assert "root_assist_first" not in stage_facts([{"iteration": 0, "frames": 8}], iterations=1, frames=8, **kw)

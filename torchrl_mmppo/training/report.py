@@ -135,7 +135,8 @@ PLOT_PANELS: dict[str, tuple[str, str, Sequence[str]]] = {
     "lr": ("Learning rate (band: min..max within an update)",
            "learning rate (log)", ["schedule/lr"]),
     "kl": ("KL(behaviour || current) (dotted: desired_kl)", "KL (nats, log)", ["train/kl", "train/kl_last"]),
-    "teacher": ("Teacher coefficients", "coefficient (dimensionless)", ["schedule/rho", "schedule/lambda_I"]),
+    "teacher": ("Teacher coefficients and root assist scale", "coefficient (dimensionless)",
+                ["schedule/rho", "schedule/lambda_I", "schedule/root_assist_scale"]),
 }
 
 
@@ -324,7 +325,8 @@ def stage_facts(rows: Sequence[Mapping[str, float]], *, iterations: int, frames:
     if lasts:
         facts.update(kl_last_median=statistics.median(lasts),
                      kl_last_above_target=_frac(sum(k > desired_kl for k in lasts), len(lasts)))
-    for key, name in (("schedule/rho", "rho"), ("schedule/lambda_I", "lambda_I")):
+    for key, name in (("schedule/rho", "rho"), ("schedule/lambda_I", "lambda_I"),
+                      ("schedule/root_assist_scale", "root_assist")):
         vals = [r[key] for r in rows if key in r]
         if vals:
             facts[f"{name}_first"], facts[f"{name}_last"] = vals[0], vals[-1]
@@ -458,6 +460,7 @@ def _facts_table(stages: Sequence[StageReport]) -> list[str]:
         ("KL after the update's last mini-batch", kl_last),
         ("rho (DAgger target mix)", lambda f: coef(f, "rho")),
         ("lambda_I (imitation weight)", lambda f: coef(f, "lambda_I")),
+        ("root assist scale (assisted floating base)", lambda f: coef(f, "root_assist")),
         ("imitation term applied", lambda f: f.get("imitation_applied", "")),
         ("DAgger network updated", lambda f: f.get("dagger_updated", "")),
         ("physics buffer overflows (warp; world-steps terminated)",
