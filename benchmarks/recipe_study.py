@@ -45,6 +45,8 @@ ARMS = {
 PRESET_ARMS = {
     "walk": ("walk", ()),
     "walk_no_curriculum": ("walk", ("curriculum.enabled=false",)),
+    # the assisted floating base: a PD wrench on the root toward the reference, fading out over 300 iterations
+    "walk_assist": ("walk", ("stage2.assist.enabled=true", "stage2.assist.decay_iterations=300")),
 }
 # run-time settings of every arm: two arms share the 2 cores, one thread each
 RUNTIME = ("run.progress=false", "run.render=false", "env.nthread=1", "run.update_threads=1")

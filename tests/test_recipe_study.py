@@ -32,6 +32,11 @@ def test_walk_arm_trains_the_walk_preset():
     assert arm["stage2.curriculum.enabled"] is True
     no_cur, _ = recipe_study.arm_config("walk_no_curriculum", seed=0, iterations=40, eval_every=5)
     assert _flat(no_cur)["stage2.curriculum.enabled"] is False
+    assisted, _ = recipe_study.arm_config("walk_assist", seed=0, iterations=40, eval_every=5)
+    flat = _flat(assisted)
+    assert flat["stage2.assist.enabled"] is True and flat["stage2.assist.decay_iterations"] == 300
+    assert {k for k in preset if preset[k] != flat[k]} - RUNTIME_KEYS == {"stage2.assist.enabled",
+                                                                           "stage2.assist.decay_iterations"}
 
 
 def test_unknown_arm_names_the_known_ones():
