@@ -411,6 +411,21 @@ def speedup(results: list[dict]) -> dict:
             "dagger_over_scratch": None if d_frames is None or not s_frames else d_frames / s_frames}
 
 
+def at_equal_frames(results: list[dict]) -> dict:
+    """Each arm's stage-2 eval metrics (mean over seeds) at the largest frame count every run has reached:
+    the fair comparison when some run stopped early."""
+    lasts = [max((e["frames"] for e in r["eval_curve"] if e["stage"] == 2), default=0) for r in results]
+    if not results or min(lasts) == 0:
+        return {}
+    frames, out = min(lasts), {}
+    for arm in ARMS:
+        points = [e for r in results if r["arm"] == arm for e in r["eval_curve"] if e["stage"] == 2 and e["frames"] == frames]
+        if points:
+            out[arm] = {k: statistics.fmean(e[k] for e in points) for k in ("success_rate", "episode_s", "mpjpe_local_mm")}
+            out[arm]["runs"] = len(points)
+    return {"frames": frames, "arms": out}
+
+
 def format_summary(arms: dict) -> str:
     from benchmarks.common import format_table
 
@@ -490,6 +505,7 @@ def main(argv=None) -> dict:
                      "frames_per_run": proto.total_iterations * proto.frames_per_iteration},
         "final_metrics": arms,
         "target": speedup(results),
+        "at_equal_frames": at_equal_frames(results),
         "incomplete": {f"{r['arm']}_seed{r['seed']}": r.get("frames_done") for r in results
                        if r.get("complete") is False},
         "curves": {f"{r['arm']}_seed{r['seed']}": {"train": r["train_curve"], "eval": r["eval_curve"]}

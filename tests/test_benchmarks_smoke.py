@@ -224,3 +224,13 @@ def test_learning_target_is_the_frames_dagger_needs_for_scratch_final_success():
     assert learning.speedup(results) == {"scratch_final_success": 0.75, "scratch_frames": 400,
                                          "dagger_frames": 200, "dagger_over_scratch": 0.5}
     assert learning.speedup(results[:2]) == {}
+    # the last frame count every run reached: 400 here; a run stopped at 300 moves it there
+    for r in results:
+        for e in r["eval_curve"]:
+            e.update(episode_s=1.0, mpjpe_local_mm=50.0)
+    equal = learning.at_equal_frames(results)
+    assert equal["frames"] == 400 and equal["arms"]["ppo_scratch"]["success_rate"] == 0.75
+    results[2]["eval_curve"] = results[2]["eval_curve"][:3]
+    equal = learning.at_equal_frames(results)
+    assert equal["frames"] == 300 and equal["arms"]["dagger_mmppo"]["success_rate"] == 0.75
+    assert equal["arms"]["ppo_scratch"] == {"success_rate": 0.625, "episode_s": 1.0, "mpjpe_local_mm": 50.0, "runs": 2}
