@@ -152,7 +152,6 @@ def _train_stage(cfg, stage: int, directory: Path, proto: Protocol, progress: di
     updated after every chunk and handed to ``save``, so an interrupted run loses at most one chunk.
     """
     from torchrl_mmppo.training import CheckpointManager, StageTrainer, evaluate_checkpoint
-    from torchrl_mmppo.training.report import read_metrics
 
     resume = CheckpointManager(directory / "checkpoints").latest() is not None
     trainer = StageTrainer(cfg, stage, directory, init_from=None if resume else init_from, resume=resume)
@@ -173,10 +172,16 @@ def _train_stage(cfg, stage: int, directory: Path, proto: Protocol, progress: di
         frames = trainer.frames
     finally:
         trainer.close()
-    train = [{"frames": frame_offset + r["frames"], "stage": stage,
-              **{k: r[k] for k in ("train/reward", "train/tracking_error", "train/success_rate") if k in r}}
-             for r in read_metrics(directory / "metrics.csv")]
-    return train, frames
+    return train_curve(directory, stage, frame_offset), frames
+
+
+def train_curve(directory: Path, stage: int, frame_offset: int = 0) -> list[dict]:
+    """A stage's training metrics (reward, tracking error, success) per iteration, frames shifted by ``frame_offset``."""
+    from torchrl_mmppo.training.report import read_metrics
+
+    return [{"frames": frame_offset + r["frames"], "stage": stage,
+             **{k: r[k] for k in ("train/reward", "train/tracking_error", "train/success_rate") if k in r}}
+            for r in read_metrics(directory / "metrics.csv")]
 
 
 def run_arm(arm: str, seed: int, proto: Protocol, root: Path, *, resume: bool = False) -> dict:
@@ -232,21 +237,14 @@ def read_progress(out: Path, proto: Protocol) -> dict | None:
 
 def partial_result(arm: str, seed: int, proto: Protocol, root: Path) -> dict | None:
     """What an unfinished (arm, seed) has so far: its curves, its latest stage-2 point as ``final``."""
-    from torchrl_mmppo.training.report import read_metrics
-
     out = root / f"{arm}_seed{seed}"
     progress = read_progress(out, proto)
     if progress is None:
         return None
     stage2 = [e for e in progress["evals"] if e["stage"] == 2]
     offset = proto.stage1_iterations * proto.frames_per_iteration if arm == "dagger_mmppo" else 0
-    train = []
-    for stage, shift in ((1, 0), (2, offset)):
-        metrics = out / f"stage{stage}" / "metrics.csv"
-        if metrics.exists():
-            train += [{"frames": shift + r["frames"], "stage": stage,
-                       **{k: r[k] for k in ("train/reward", "train/success_rate") if k in r}}
-                      for r in read_metrics(metrics)]
+    train = [p for stage, shift in ((1, 0), (2, offset)) if (out / f"stage{stage}" / "metrics.csv").exists()
+             for p in train_curve(out / f"stage{stage}", stage, shift)]
     final = {k: v for k, v in stage2[-1].items() if k not in ("frames", "iteration", "stage", "train_wall_s")} \
         if stage2 else {}
     return {"arm": arm, "seed": seed, "wall_time_s": progress["wall_time_s"], "train_curve": train,
