@@ -93,6 +93,9 @@ class Protocol:
     """Cap on an evaluation episode's steps (``None``: each clip's end)."""
     preset: str = "quickstart"
     overrides: tuple[str, ...] = ()
+    dagger_overrides: tuple[str, ...] = ()
+    """Overrides of the DAgger-MMPPO arm alone (its stage-1 base, the assisted floating base): the
+    ppo_scratch arm stays the recipe it is measured against."""
 
     @property
     def frames_per_iteration(self) -> int:
@@ -120,7 +123,14 @@ WALK = Protocol(seeds=(0, 1), num_envs=256, steps_per_env=32, stage1_iterations=
                 eval_every=25, eval_episodes=1, final_eval_episodes=1, eval_max_steps=None, preset="walk",
                 overrides=("ppo.schedule=fixed", "ppo.lr=3e-4", "curriculum.enabled=true", "env.nthread=1",
                            "run.update_threads=1"))
-PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK}
+# The walk protocol with the two hand-off levers on the DAgger-MMPPO arm: stage 1 holds the root AT the
+# reference (feet on the floor, so the teacher learns with foot contacts) instead of 0.3 m above it, and
+# stage 2 starts on the assisted floating base (the root PD wrench's scale falls from 1 to 0 over 150
+# iterations, i.e. by 2.05M frames, before the 2.76M-frame mark of the "half the frames" target).
+WALK_GROUND_ASSIST = dataclasses.replace(
+    WALK, dagger_overrides=("stage1.env.kwargs={fixed_base_lift: 0.0}", "stage2.assist.enabled=true",
+                            "stage2.assist.decay_iterations=150"))
+PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK, "walk_ground_assist": WALK_GROUND_ASSIST}
 PROGRESS_FILE = "progress.json"
 QUICK = Protocol(clips=CLIPS[:2], seeds=(0, 1), num_envs=8, steps_per_env=16, stage1_iterations=2,
                  stage2_iterations=2, eval_every=2, eval_episodes=1, final_eval_episodes=1, eval_max_steps=20,
@@ -140,7 +150,7 @@ def _config(proto: Protocol, seed: int, *, scratch: bool, eval_every: int):
     if scratch:
         overrides += ["stage2.teacher.enabled=false", f"stage2.iterations={proto.total_iterations}"]
     else:  # a preset may train stage 2 alone (walk): DAgger-MMPPO needs both stages and the teacher
-        overrides += ["run.stages=[1,2]", "stage2.teacher.enabled=true"]
+        overrides += ["run.stages=[1,2]", "stage2.teacher.enabled=true", *proto.dagger_overrides]
     return make_config(proto.preset, overrides=overrides)
 
 
@@ -292,6 +302,8 @@ def _same_protocol(stored: dict | None, proto: Protocol) -> bool:
     if stored is None:
         return False
     ours = _protocol_dict(proto)
+    defaults = _protocol_dict(Protocol())
+    stored = {**{k: defaults[k] for k in ours if k not in stored}, **stored}  # fields added since it ran
     return {k: v for k, v in stored.items() if k != "seeds"} == {k: v for k, v in ours.items() if k != "seeds"}
 
 
@@ -451,12 +463,14 @@ def _parse(argv) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=None,
                         help="folder for learning.json and learning.png (default benchmarks/results/learning, "
-                             "benchmarks/results/learning_walk with --protocol walk, runs/learning_quick with --quick)")
+                             "benchmarks/results/learning_<protocol> with another --protocol, runs/learning_quick with --quick)")
     parser.add_argument("--runs", type=Path, default=None,
-                        help="folder for the run folders (default runs/learning[_walk|_quick])")
+                        help="folder for the run folders (default runs/learning[_<protocol>|_quick])")
     parser.add_argument("--protocol", choices=sorted(PROTOCOLS), default="quickstart",
                         help="quickstart: the quick-start recipe, 64 x 32 (the original benchmark); walk: the "
-                             "walk recipe, 256 x 32, 675 iterations per run, evaluated to each clip's end")
+                             "walk recipe, 256 x 32, 675 iterations per run, evaluated to each clip's end; "
+                             "walk_ground_assist: walk, with DAgger-MMPPO's stage 1 at the reference height "
+                             "and its stage 2 on the assisted floating base")
     parser.add_argument("--quick", action="store_true", help="toy sizes, 2 seeds (checks the pipeline)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply both stages' iteration counts")
@@ -469,7 +483,7 @@ def _parse(argv) -> argparse.Namespace:
     parser.add_argument("--report-only", action="store_true",
                         help="train nothing: write the JSON and plot from finished and interrupted runs")
     args = parser.parse_args(argv)
-    suffix = "_quick" if args.quick else ("_walk" if args.protocol == "walk" else "")
+    suffix = "_quick" if args.quick else ("" if args.protocol == "quickstart" else f"_{args.protocol}")
     args.runs = args.runs or Path(f"runs/learning{suffix}")
     args.out = args.out or (Path("runs/learning_quick") if args.quick else Path(f"benchmarks/results/learning{suffix}"))
     return args

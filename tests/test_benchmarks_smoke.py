@@ -190,6 +190,31 @@ def test_learning_walk_scratch_arm_is_the_walk_preset_and_the_recipe_study_walk_
     assert dagger["stage1"]["env"]["clips"] == dagger["stage2"]["env"]["clips"] == list(learning.CLIPS)
 
 
+def test_learning_walk_ground_assist_changes_only_the_dagger_arm(tmp_path):
+    """walk_ground_assist: DAgger-MMPPO's stage 1 at the reference height and its stage 2 on the assisted
+    base; its scratch arm is still the walk preset, so the study's walk arm stands for it; runs stored
+    before the protocol had ``dagger_overrides`` still belong to the walk protocol."""
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import learning
+    from torchrl_mmppo.training.config import config_to_dict
+
+    proto, walk = learning.WALK_GROUND_ASSIST, learning.WALK
+    assert learning.PROTOCOLS["walk_ground_assist"] is proto
+    ours = config_to_dict(learning._config(proto, 0, scratch=False, eval_every=25))
+    base = config_to_dict(learning._config(walk, 0, scratch=False, eval_every=25))
+    assert ours["stage1"]["env"]["kwargs"] == {"fixed_base_lift": 0.0} and base["stage1"]["env"]["kwargs"] == {}
+    assert ours["stage2"]["assist"]["enabled"] and ours["stage2"]["assist"]["decay_iterations"] == 150
+    assert not base["stage2"]["assist"]["enabled"] and not ours["stage1"]["assist"]["enabled"]
+    ours["stage1"]["env"]["kwargs"], ours["stage2"]["assist"] = base["stage1"]["env"]["kwargs"], base["stage2"]["assist"]
+    assert ours == base  # nothing else differs
+    assert config_to_dict(learning._config(proto, 0, scratch=True, eval_every=25)) == config_to_dict(
+        learning._config(walk, 0, scratch=True, eval_every=25))
+    old = {k: v for k, v in learning._protocol_dict(walk).items() if k != "dagger_overrides"}
+    assert learning._same_protocol(old, walk) and not learning._same_protocol(old, proto)
+    assert learning._parse(["--protocol", "walk_ground_assist"]).out == Path(
+        "benchmarks/results/learning_walk_ground_assist")
+
+
 def test_learning_reuse_scratch_reads_the_study_curve_and_refuses_another_protocol(tmp_path):
     sys.path.insert(0, str(ROOT))
     import dataclasses
