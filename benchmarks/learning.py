@@ -44,6 +44,15 @@ checking that its stage-2 configuration is this protocol's. ``learning.json`` th
 ``target``: the frames DAgger-MMPPO needs (stage 1 included) to reach PPO-from-scratch's final
 success rate, mean over seeds, against scratch's own.
 
+Protocols ``walk_ground``, ``walk_assist`` and ``walk_ground_assist``: the walk protocol with the
+stage-1 -> stage-2 hand-off changed on the DAgger-MMPPO arm alone (``Protocol.dagger_overrides``), so
+the study's ``walk`` arm is still their scratch run. ``walk_ground`` holds stage 1's root at the
+reference height (``fixed_base_lift: 0``: the feet touch the floor, the teacher learns with contacts)
+instead of 0.3 m above it; ``walk_assist`` trains stage 2 on the assisted floating base
+(``stage2.assist``: the root PD wrench's scale falls from 1 to 0 over stage 2's first 150 iterations,
+gone by 2.05M frames, before the 2.76M frames at which the "half the frames" target is read);
+``walk_ground_assist`` does both.
+
 Run ``python benchmarks/learning.py --out benchmarks/results/learning`` (writes
 ``learning.json`` and ``learning.png`` there, plus the run folders under ``runs/``);
 ``--quick`` is a couple-of-minutes check of the whole pipeline at toy sizes (numbers meaningless).
@@ -127,10 +136,13 @@ WALK = Protocol(seeds=(0, 1), num_envs=256, steps_per_env=32, stage1_iterations=
 # reference (feet on the floor, so the teacher learns with foot contacts) instead of 0.3 m above it, and
 # stage 2 starts on the assisted floating base (the root PD wrench's scale falls from 1 to 0 over 150
 # iterations, i.e. by 2.05M frames, before the 2.76M-frame mark of the "half the frames" target).
-WALK_GROUND_ASSIST = dataclasses.replace(
-    WALK, dagger_overrides=("stage1.env.kwargs={fixed_base_lift: 0.0}", "stage2.assist.enabled=true",
-                            "stage2.assist.decay_iterations=150"))
-PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK, "walk_ground_assist": WALK_GROUND_ASSIST}
+# walk_ground and walk_assist take one lever each.
+GROUND = ("stage1.env.kwargs={fixed_base_lift: 0.0}",)
+ASSIST = ("stage2.assist.enabled=true", "stage2.assist.decay_iterations=150")
+WALK_GROUND_ASSIST = dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST)
+PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK, "walk_ground_assist": WALK_GROUND_ASSIST,
+             "walk_ground": dataclasses.replace(WALK, dagger_overrides=GROUND),
+             "walk_assist": dataclasses.replace(WALK, dagger_overrides=ASSIST)}
 PROGRESS_FILE = "progress.json"
 QUICK = Protocol(clips=CLIPS[:2], seeds=(0, 1), num_envs=8, steps_per_env=16, stage1_iterations=2,
                  stage2_iterations=2, eval_every=2, eval_episodes=1, final_eval_episodes=1, eval_max_steps=20,
@@ -470,7 +482,8 @@ def _parse(argv) -> argparse.Namespace:
                         help="quickstart: the quick-start recipe, 64 x 32 (the original benchmark); walk: the "
                              "walk recipe, 256 x 32, 675 iterations per run, evaluated to each clip's end; "
                              "walk_ground_assist: walk, with DAgger-MMPPO's stage 1 at the reference height "
-                             "and its stage 2 on the assisted floating base")
+                             "and its stage 2 on the assisted floating base; walk_ground, walk_assist: one of "
+                             "the two")
     parser.add_argument("--quick", action="store_true", help="toy sizes, 2 seeds (checks the pipeline)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply both stages' iteration counts")

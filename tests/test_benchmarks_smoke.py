@@ -213,6 +213,13 @@ def test_learning_walk_ground_assist_changes_only_the_dagger_arm(tmp_path):
     assert learning._same_protocol(old, walk) and not learning._same_protocol(old, proto)
     assert learning._parse(["--protocol", "walk_ground_assist"]).out == Path(
         "benchmarks/results/learning_walk_ground_assist")
+    one_lever = {name: config_to_dict(learning._config(learning.PROTOCOLS[name], 0, scratch=False, eval_every=25))
+                 for name in ("walk_ground", "walk_assist")}
+    assert one_lever["walk_ground"]["stage1"] == config_to_dict(
+        learning._config(proto, 0, scratch=False, eval_every=25))["stage1"]
+    assert not one_lever["walk_ground"]["stage2"]["assist"]["enabled"]
+    assert one_lever["walk_assist"]["stage1"]["env"]["kwargs"] == {}
+    assert one_lever["walk_assist"]["stage2"]["assist"]["enabled"]
 
 
 def test_learning_reuse_scratch_reads_the_study_curve_and_refuses_another_protocol(tmp_path):
