@@ -176,21 +176,27 @@ def _train_stage(cfg, stage: int, directory: Path, proto: Protocol, progress: di
     from torchrl_mmppo.training import CheckpointManager, StageTrainer, evaluate_checkpoint
 
     resume = CheckpointManager(directory / "checkpoints").latest() is not None
-    trainer = StageTrainer(cfg, stage, directory, init_from=None if resume else init_from, resume=resume)
+    # init_from on a resume too: a stage-2 trainer builds its DAgger network from the stage-1 actor before
+    # the checkpoint's parameters are loaded over it (it refuses to start without one)
+    trainer = StageTrainer(cfg, stage, directory, init_from=init_from, resume=resume)
     done = {(e["stage"], e["iteration"]) for e in progress["evals"]}
     try:
-        while trainer.iteration < cfg.stage(stage).iterations:
+        while True:
+            # also right after a resume: a kill between a checkpoint and its evaluation left the point missing
+            if trainer.iteration > 0 and (stage, trainer.iteration) not in done:
+                ckpt = CheckpointManager(directory / "checkpoints").latest()
+                ev = evaluate_checkpoint(ckpt, episodes=proto.eval_episodes, max_steps=proto.eval_max_steps,
+                                         baseline=False)
+                progress["evals"].append({"frames": frame_offset + trainer.frames, "iteration": trainer.iteration,
+                                          "stage": stage, "train_wall_s": round(progress["wall_time_s"], 1),
+                                          **ev["overall"]})
+                done.add((stage, trainer.iteration))
+                save(progress)
+            if trainer.iteration >= cfg.stage(stage).iterations:
+                break
             t0 = time.perf_counter()
             trainer.train(stop_after=proto.eval_every)
             progress["wall_time_s"] += time.perf_counter() - t0
-            if (stage, trainer.iteration) in done:
-                continue
-            ckpt = CheckpointManager(directory / "checkpoints").latest()
-            ev = evaluate_checkpoint(ckpt, episodes=proto.eval_episodes, max_steps=proto.eval_max_steps, baseline=False)
-            progress["evals"].append({"frames": frame_offset + trainer.frames, "iteration": trainer.iteration,
-                                      "stage": stage, "train_wall_s": round(progress["wall_time_s"], 1),
-                                      **ev["overall"]})
-            save(progress)
         frames = trainer.frames
     finally:
         trainer.close()

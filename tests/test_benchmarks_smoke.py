@@ -168,6 +168,36 @@ def test_learning_quick_writes_curves_and_metrics_and_resumes(tmp_path):
         assert last["final_metrics"]["dagger_mmppo"][key] == data["final_metrics"]["dagger_mmppo"][key]
 
 
+def test_learning_resumes_a_dagger_run_killed_in_stage_2_before_its_evaluation(tmp_path):
+    """Before: --resume of a DAgger-MMPPO run killed during stage 2 raised "stage 2 trains with the DAgger
+    teacher ... pass --init-from" (the stage-1 actor was not handed to a resumed stage-2 trainer). Here the
+    kill lands after stage 2's first checkpoint was written and before it was evaluated: the resumed run
+    evaluates that checkpoint and ends with the uninterrupted run's evaluations and final metrics."""
+    import dataclasses
+
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import learning
+
+    proto = dataclasses.replace(learning.QUICK, seeds=(0,), stage2_iterations=4)
+    whole = learning.run_arm("dagger_mmppo", 0, proto, tmp_path)
+    assert [(e["stage"], e["iteration"]) for e in whole["eval_curve"]] == [(1, 2), (2, 2), (2, 4)]
+    folder = tmp_path / "dagger_mmppo_seed0"
+    (folder / learning.RESULT_FILE).unlink()
+    ckpts = sorted((folder / "stage2" / "checkpoints").glob("*.pt"))
+    assert len(ckpts) == 2
+    ckpts[-1].unlink()  # stage 2 stopped at iteration 2 ...
+    progress = json.loads((folder / learning.PROGRESS_FILE).read_text())
+    progress["evals"] = progress["evals"][:1]  # ... before that checkpoint's evaluation was saved
+    (folder / learning.PROGRESS_FILE).write_text(json.dumps(progress))
+    resumed = learning.run_arm("dagger_mmppo", 0, proto, tmp_path, resume=True)
+
+    def points(result):
+        return [{k: v for k, v in e.items() if k != "train_wall_s"} for e in result["eval_curve"]]
+
+    assert points(resumed) == points(whole)
+    assert resumed["final"] == whole["final"]
+
+
 def test_learning_walk_scratch_arm_is_the_walk_preset_and_the_recipe_study_walk_arm():
     """The walk protocol's ppo_scratch run trains exactly ``--preset walk`` (675 iterations); its DAgger arm
     runs the same PPO settings in both stages, so only the teacher and the stage-1 frames differ."""
