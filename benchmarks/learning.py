@@ -50,7 +50,7 @@ the study's ``walk`` arm is still their scratch run. ``walk_ground`` holds stage
 reference height (``fixed_base_lift: 0``: the feet touch the floor, the teacher learns with contacts)
 instead of 0.3 m above it; ``walk_assist`` trains stage 2 on the assisted floating base
 (``stage2.assist``: the root PD wrench's scale falls from 1 to 0 over stage 2's first 150 iterations,
-gone by 2.05M frames, before the 2.76M frames at which the "half the frames" target is read);
+gone by 2.05M frames, before half of the frames PPO from scratch needs, where the target is read);
 ``walk_ground_assist`` does both.
 
 Run ``python benchmarks/learning.py --out benchmarks/results/learning`` (writes
@@ -132,11 +132,7 @@ WALK = Protocol(seeds=(0, 1), num_envs=256, steps_per_env=32, stage1_iterations=
                 eval_every=25, eval_episodes=1, final_eval_episodes=1, eval_max_steps=None, preset="walk",
                 overrides=("ppo.schedule=fixed", "ppo.lr=3e-4", "curriculum.enabled=true", "env.nthread=1",
                            "run.update_threads=1"))
-# The walk protocol with the two hand-off levers on the DAgger-MMPPO arm: stage 1 holds the root AT the
-# reference (feet on the floor, so the teacher learns with foot contacts) instead of 0.3 m above it, and
-# stage 2 starts on the assisted floating base (the root PD wrench's scale falls from 1 to 0 over 150
-# iterations, i.e. by 2.05M frames, before the 2.76M-frame mark of the "half the frames" target).
-# walk_ground and walk_assist take one lever each.
+# The hand-off levers of the DAgger-MMPPO arm (module docstring).
 GROUND = ("stage1.env.kwargs={fixed_base_lift: 0.0}",)
 ASSIST = ("stage2.assist.enabled=true", "stage2.assist.decay_iterations=150")
 WALK_GROUND_ASSIST = dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST)
