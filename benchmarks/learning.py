@@ -51,7 +51,13 @@ reference height (``fixed_base_lift: 0``: the feet touch the floor, the teacher 
 instead of 0.3 m above it; ``walk_assist`` trains stage 2 on the assisted floating base
 (``stage2.assist``: the root PD wrench's scale falls from 1 to 0 over stage 2's first 150 iterations,
 gone by 2.05M frames, before half of the frames PPO from scratch needs, where the target is read);
-``walk_ground_assist`` does both.
+``walk_ground_assist`` does both. ``walk_ground_assist_lambda0`` is ``walk_ground_assist`` with the
+imitation weight lambda_I decaying to 0 instead of to its 0.05 floor: the ``kl`` imitation term is the
+student's negative log-likelihood of the DAgger network's *sampled* action, so while it is on it holds
+the student's std near the DAgger network's, which stays frozen at stage 1's end (``train/action_std``
+in ``metrics.csv``). ``--stage1-from RUNS`` copies each seed's finished stage 1 from another
+protocol's run folders (refused unless its configuration, stage 2's section aside, is this one's), so
+protocols that differ in stage 2 alone share one stage 1.
 
 Run ``python benchmarks/learning.py --out benchmarks/results/learning`` (writes
 ``learning.json`` and ``learning.png`` there, plus the run folders under ``runs/``);
@@ -135,10 +141,12 @@ WALK = Protocol(seeds=(0, 1), num_envs=256, steps_per_env=32, stage1_iterations=
 # The hand-off levers of the DAgger-MMPPO arm (module docstring).
 GROUND = ("stage1.env.kwargs={fixed_base_lift: 0.0}",)
 ASSIST = ("stage2.assist.enabled=true", "stage2.assist.decay_iterations=150")
+LAMBDA0 = ("stage2.teacher.teacher_loss_coef_range=[0.0, 1.0]",)
 WALK_GROUND_ASSIST = dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST)
 PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK, "walk_ground_assist": WALK_GROUND_ASSIST,
              "walk_ground": dataclasses.replace(WALK, dagger_overrides=GROUND),
-             "walk_assist": dataclasses.replace(WALK, dagger_overrides=ASSIST)}
+             "walk_assist": dataclasses.replace(WALK, dagger_overrides=ASSIST),
+             "walk_ground_assist_lambda0": dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0)}
 PROGRESS_FILE = "progress.json"
 QUICK = Protocol(clips=CLIPS[:2], seeds=(0, 1), num_envs=8, steps_per_env=16, stage1_iterations=2,
                  stage2_iterations=2, eval_every=2, eval_episodes=1, final_eval_episodes=1, eval_max_steps=20,
@@ -208,11 +216,54 @@ def train_curve(directory: Path, stage: int, frame_offset: int = 0) -> list[dict
             for r in read_metrics(directory / "metrics.csv")]
 
 
-def run_arm(arm: str, seed: int, proto: Protocol, root: Path, *, resume: bool = False) -> dict:
+def _stage1_config(cfg) -> dict:
+    """What a DAgger-MMPPO run's stage 1 depends on: the whole configuration but stage 2's section."""
+    from torchrl_mmppo.training.config import config_to_dict
+
+    return {k: v for k, v in config_to_dict(cfg).items() if k != "stage2"}
+
+
+def take_stage1(source_root: Path, seed: int, cfg, proto: Protocol, out: Path) -> dict:
+    """Copy a finished stage 1 of another protocol's DAgger-MMPPO run of ``seed`` into ``out``; return its
+    progress (the stage-1 evaluation points and training time).
+
+    Refused unless that stage 1 ran ``proto.stage1_iterations`` under the same configuration (everything
+    but stage 2's section), i.e. unless training it again would repeat it: protocols that change only
+    the DAgger-MMPPO arm's stage 2 (``walk_assist``, a teacher schedule) then share their stage 1.
+    """
+    from torchrl_mmppo.training import CheckpointManager
+
+    source = source_root / f"dagger_mmppo_seed{seed}"
+    ckpt = CheckpointManager(source / "stage1" / "checkpoints").latest()
+    if ckpt is None:
+        raise SystemExit(f"--stage1-from: {source / 'stage1'} has no checkpoint; run that protocol's stage 1 first")
+    state = CheckpointManager.load(ckpt)
+    if state["iteration"] != proto.stage1_iterations:
+        raise SystemExit(f"--stage1-from: {ckpt} is stage-1 iteration {state['iteration']}, this protocol trains "
+                         f"{proto.stage1_iterations}; take a finished stage 1 of the same length")
+    ours = _stage1_config(cfg)
+    theirs = {k: v for k, v in state["config"].items() if k != "stage2"}
+    if theirs != ours:
+        diff = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
+        raise SystemExit(f"--stage1-from: {source} trained stage 1 under another configuration (sections {diff} "
+                         "differ), so it is not this protocol's stage 1; train it instead (drop --stage1-from)")
+    stored = json.loads((source / PROGRESS_FILE).read_text())
+    evals = [e for e in stored["evals"] if e["stage"] == 1]
+    if out.exists():
+        shutil.rmtree(out)
+    shutil.copytree(source / "stage1", out / "stage1")
+    wall = max((e["train_wall_s"] for e in evals if e["iteration"] == proto.stage1_iterations), default=0.0)
+    return {"evals": evals, "wall_time_s": wall, "stage1_from": str(source)}
+
+
+def run_arm(arm: str, seed: int, proto: Protocol, root: Path, *, resume: bool = False,
+            stage1_from: Path | None = None) -> dict:
     """Train one (arm, seed) and evaluate its final checkpoint; return its curves and metrics.
 
     With ``resume``, a run interrupted under the same protocol continues from its checkpoints and keeps
-    its evaluation points (``progress.json``); otherwise its folder starts empty.
+    its evaluation points (``progress.json``); otherwise its folder starts empty. ``stage1_from`` (a
+    ``--runs`` folder of another protocol) gives DAgger-MMPPO the stage 1 it trained there, when its
+    configuration is this protocol's (:func:`take_stage1`), instead of training it again.
     """
     from torchrl_mmppo.training import CheckpointManager, evaluate_checkpoint
 
@@ -228,6 +279,9 @@ def run_arm(arm: str, seed: int, proto: Protocol, root: Path, *, resume: bool = 
 
     if arm == "dagger_mmppo":
         cfg = _config(proto, seed, scratch=False, eval_every=proto.eval_every)
+        if stage1_from is not None and CheckpointManager(out / "stage1" / "checkpoints").latest() is None:
+            progress = take_stage1(stage1_from, seed, cfg, proto, out)
+            save(progress)
         train1, frames1 = _train_stage(cfg, 1, out / "stage1", proto, progress, save)
         train2, _ = _train_stage(cfg, 2, out / "stage2", proto, progress, save, init_from=out / "stage1",
                                  frame_offset=frames1)
@@ -242,7 +296,7 @@ def run_arm(arm: str, seed: int, proto: Protocol, root: Path, *, resume: bool = 
                                 baseline=False)
     result = {"arm": arm, "seed": seed, "wall_time_s": progress["wall_time_s"], "train_curve": train,
               "eval_curve": progress["evals"], "final": final["overall"], "final_per_clip": final["per_clip"],
-              "run_folder": str(out)}
+              "run_folder": str(out), **({"stage1_from": progress["stage1_from"]} if "stage1_from" in progress else {})}
     write_json(out / RESULT_FILE, {"protocol": _protocol_dict(proto), **result})
     return result
 
@@ -470,7 +524,7 @@ def _collect(arm: str, seed: int, proto: Protocol, args) -> tuple[dict, str]:
     if args.report_only:
         partial = partial_result(arm, seed, proto, args.runs)
         return partial, "partial" if partial else "not run"
-    return run_arm(arm, seed, proto, args.runs, resume=args.resume), "trained"
+    return run_arm(arm, seed, proto, args.runs, resume=args.resume, stage1_from=args.stage1_from), "trained"
 
 
 def _parse(argv) -> argparse.Namespace:
@@ -485,7 +539,8 @@ def _parse(argv) -> argparse.Namespace:
                              "walk recipe, 256 x 32, 675 iterations per run, evaluated to each clip's end; "
                              "walk_ground_assist: walk, with DAgger-MMPPO's stage 1 at the reference height "
                              "and its stage 2 on the assisted floating base; walk_ground, walk_assist: one of "
-                             "the two")
+                             "the two; walk_ground_assist_lambda0: walk_ground_assist with the imitation weight decaying to 0 "
+                             "instead of to its 0.05 floor")
     parser.add_argument("--quick", action="store_true", help="toy sizes, 2 seeds (checks the pipeline)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply both stages' iteration counts")
@@ -495,6 +550,9 @@ def _parse(argv) -> argparse.Namespace:
     parser.add_argument("--reuse-scratch", type=Path, default=None, metavar="STUDY_DIR",
                         help="take the ppo_scratch runs from the recipe study's walk arm (e.g. "
                              "benchmarks/results/recipe), after checking that they are this protocol's")
+    parser.add_argument("--stage1-from", type=Path, default=None, metavar="RUNS_DIR",
+                        help="DAgger-MMPPO: copy the finished stage 1 of each seed from another protocol's --runs "
+                             "folder instead of training it, after checking that its configuration is this one's")
     parser.add_argument("--report-only", action="store_true",
                         help="train nothing: write the JSON and plot from finished and interrupted runs")
     args = parser.parse_args(argv)

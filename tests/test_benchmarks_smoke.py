@@ -252,6 +252,48 @@ def test_learning_walk_ground_assist_changes_only_the_dagger_arm(tmp_path):
     assert one_lever["walk_assist"]["stage2"]["assist"]["enabled"]
 
 
+def test_learning_stage1_from_copies_a_same_config_stage1_and_refuses_another(tmp_path):
+    """--stage1-from: walk_ground_assist_lambda0 changes only stage 2's teacher schedule, so it takes
+    walk_ground_assist's finished stage 1 (checkpoints, stage-1 evaluation points, their training time);
+    a stage 1 of another configuration (walk: root 0.3 m up) or an unfinished one is refused."""
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import learning
+    from torchrl_mmppo.training import CheckpointManager
+    from torchrl_mmppo.training.config import config_to_dict
+
+    proto = learning.PROTOCOLS["walk_ground_assist_lambda0"]
+    cfg = learning._config(proto, 0, scratch=False, eval_every=25)
+    assert cfg.stage2.teacher.teacher_loss_coef_range == (0.0, 1.0)
+    ga_cfg = config_to_dict(learning._config(learning.WALK_GROUND_ASSIST, 0, scratch=False, eval_every=25))
+    ga_cfg["stage2"]["teacher"]["teacher_loss_coef_range"] = [0.0, 1.0]
+    assert ga_cfg == config_to_dict(cfg)  # nothing else differs from walk_ground_assist
+
+    def source(name, config, iteration):
+        run = tmp_path / name / "dagger_mmppo_seed0"
+        CheckpointManager(run / "stage1" / "checkpoints").save({"iteration": iteration, "config": config}, iteration)
+        evals = [{"stage": 1, "iteration": 100, "frames": 819200, "train_wall_s": 900.0, "success_rate": 1.0},
+                 {"stage": 2, "iteration": 25, "frames": 1024000, "train_wall_s": 1200.0, "success_rate": 0.0}]
+        (run / "progress.json").write_text(json.dumps({"protocol": {}, "evals": evals, "wall_time_s": 1200.0}))
+        return tmp_path / name
+
+    ga = source("ga", config_to_dict(learning._config(learning.WALK_GROUND_ASSIST, 0, scratch=False, eval_every=25)), 100)
+    out = tmp_path / "ours" / "dagger_mmppo_seed0"
+    progress = learning.take_stage1(ga, 0, cfg, proto, out)
+    assert progress["evals"] == [e for e in json.loads((ga / "dagger_mmppo_seed0" / "progress.json").read_text())["evals"]
+                                 if e["stage"] == 1]
+    assert progress["wall_time_s"] == 900.0 and progress["stage1_from"] == str(ga / "dagger_mmppo_seed0")
+    assert CheckpointManager(out / "stage1" / "checkpoints").latest().name == "ckpt_00000100.pt"
+    walk = source("walk", config_to_dict(learning._config(learning.WALK, 0, scratch=False, eval_every=25)), 100)
+    with pytest.raises(SystemExit, match=r"another configuration \(sections \['stage1'\]"):
+        learning.take_stage1(walk, 0, cfg, proto, tmp_path / "x")
+    short = source("short", config_to_dict(cfg), 75)
+    with pytest.raises(SystemExit, match="stage-1 iteration 75, this protocol trains 100"):
+        learning.take_stage1(short, 0, cfg, proto, tmp_path / "y")
+    with pytest.raises(SystemExit, match="has no checkpoint"):
+        learning.take_stage1(tmp_path / "none", 0, cfg, proto, tmp_path / "z")
+    assert learning._parse(["--stage1-from", "r"]).stage1_from == Path("r")
+
+
 def test_learning_reuse_scratch_reads_the_study_curve_and_refuses_another_protocol(tmp_path):
     sys.path.insert(0, str(ROOT))
     import dataclasses

@@ -245,6 +245,23 @@ def test_logged_lr_is_what_the_update_steps_used(tmp_path, decide):
         assert len(set(seen)) == 1
 
 
+def test_logged_action_std_is_the_noise_the_batch_was_collected_with(tmp_path):
+    """``train/action_std`` is the mean std of the actor that collected the batch: 0.3 (the initial std)
+    on the first iteration, then the std the previous update left. (It showed the DAgger imitation term
+    holding the student's std at the frozen teacher's through stage 2.)"""
+    trainer = StageTrainer(tiny_config("iterations=2"), 1, tmp_path / "stage1")
+    try:
+        first = trainer.train(stop_after=1)
+        log_std = dict(trainer.actor.named_parameters())["module.0.module.scale.state_independent_scale"]
+        expected = float(log_std.detach().exp().mean())
+        second = trainer.train(stop_after=1)
+    finally:
+        trainer.close()
+    assert first["train/action_std"] == pytest.approx(0.3, rel=1e-6)
+    assert expected != pytest.approx(0.3, rel=1e-6)  # the update moved it, so the second value is informative
+    assert second["train/action_std"] == pytest.approx(expected, rel=1e-6)
+
+
 def test_gae_on_collection_values_equals_torchrl_gae_and_mini_batches_are_the_rows(tmp_path):
     from torchrl.objectives.value import GAE
 

@@ -297,6 +297,8 @@ class StageTrainer(StageParts):
             m["train/success_rate"] = float((~terminated).float().mean())
             m["train/episode_return"] = float(nxt.get("episode_reward").squeeze(-1)[done].mean())
             m["train/episodes"] = float(done.sum())
+        if "scale" in batch.keys():  # the exploration noise the batch was collected with (a Gaussian actor)
+            m["train/action_std"] = float(batch.get("scale").float().mean())
         return m
 
     def _joint_step(self, loss: torch.Tensor, groups: list[tuple]) -> list[torch.Tensor]:
