@@ -55,7 +55,11 @@ gone by 2.05M frames, before half of the frames PPO from scratch needs, where th
 imitation weight lambda_I decaying to 0 instead of to its 0.05 floor: the ``kl`` imitation term is the
 student's negative log-likelihood of the DAgger network's *sampled* action, so while it is on it holds
 the student's std near the DAgger network's, which stays frozen at stage 1's end (``train/action_std``
-in ``metrics.csv``). ``--stage1-from RUNS`` copies each seed's finished stage 1 from another
+in ``metrics.csv``). ``walk_ground_assist_lambda0_norm`` adds the normaliser hand-off
+``stage2.normalizer_handoff_weight=0.01``: the observation statistics copied from stage 1 weigh as 1% of
+stage 1's frames (about one iteration), so stage 2's own take over at once; under stage 1's, the root
+terms of full physics (reference root position and orientation relative to the body, gravity, root
+velocities) spread 3-17x wider than the fixed base ever showed. ``--stage1-from RUNS`` copies each seed's finished stage 1 from another
 protocol's run folders (refused unless its configuration, stage 2's section aside, is this one's), so
 protocols that differ in stage 2 alone share one stage 1.
 
@@ -142,11 +146,14 @@ WALK = Protocol(seeds=(0, 1), num_envs=256, steps_per_env=32, stage1_iterations=
 GROUND = ("stage1.env.kwargs={fixed_base_lift: 0.0}",)
 ASSIST = ("stage2.assist.enabled=true", "stage2.assist.decay_iterations=150")
 LAMBDA0 = ("stage2.teacher.teacher_loss_coef_range=[0.0, 1.0]",)
+NORM_HANDOFF = ("stage2.normalizer_handoff_weight=0.01",)
 WALK_GROUND_ASSIST = dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST)
 PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK, "walk_ground_assist": WALK_GROUND_ASSIST,
              "walk_ground": dataclasses.replace(WALK, dagger_overrides=GROUND),
              "walk_assist": dataclasses.replace(WALK, dagger_overrides=ASSIST),
-             "walk_ground_assist_lambda0": dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0)}
+             "walk_ground_assist_lambda0": dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0),
+             "walk_ground_assist_lambda0_norm": dataclasses.replace(
+                 WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + NORM_HANDOFF)}
 PROGRESS_FILE = "progress.json"
 QUICK = Protocol(clips=CLIPS[:2], seeds=(0, 1), num_envs=8, steps_per_env=16, stage1_iterations=2,
                  stage2_iterations=2, eval_every=2, eval_episodes=1, final_eval_episodes=1, eval_max_steps=20,
@@ -540,7 +547,8 @@ def _parse(argv) -> argparse.Namespace:
                              "walk_ground_assist: walk, with DAgger-MMPPO's stage 1 at the reference height "
                              "and its stage 2 on the assisted floating base; walk_ground, walk_assist: one of "
                              "the two; walk_ground_assist_lambda0: walk_ground_assist with the imitation weight decaying to 0 "
-                             "instead of to its 0.05 floor")
+                             "instead of to its 0.05 floor; walk_ground_assist_lambda0_norm: that, with stage 1's "
+                             "observation statistics weighing 1%% of their frames at the hand-off")
     parser.add_argument("--quick", action="store_true", help="toy sizes, 2 seeds (checks the pipeline)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply both stages' iteration counts")

@@ -112,6 +112,8 @@ def test_validate_catches_direct_edits():
     cfg.run.update_threads = 0
     with pytest.raises(ConfigError, match="run.update_threads=0: must be >= 1 or None"):
         cfg.validate()
+    with pytest.raises(ConfigError, match=r"stage2.normalizer_handoff_weight=1.5: must be in \[0, 1\]"):
+        make_config("smoke", overrides=["stage2.normalizer_handoff_weight=1.5"])
     cfg = make_config("smoke")
     with pytest.raises(ConfigError, match="must be <= frames per batch"):
         apply_overrides(cfg, ["env.num_envs=1", "ppo.steps_per_env=1", "ppo.num_minibatches=4"])

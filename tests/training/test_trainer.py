@@ -88,6 +88,39 @@ def test_stage2_starts_from_stage1_and_keeps_its_normaliser(stage1_run, tmp_path
         trainer.close()
 
 
+def test_normalizer_handoff_weight_scales_how_much_stage1_statistics_weigh(stage1_run, tmp_path):
+    """With weight w the stage-1 statistics count floor(w * count) observations: the collector's first reset
+    of the 4 envs (mean x) then moves each moment m to m + 4 / (floor(w * c) + 4) * (x - m), where x is
+    recovered from the weight-1 start; w = 0 takes the reset's statistics alone."""
+    root, s1 = stage1_run
+    before = normalizer_moments(s1.vecnorm)
+    starts = {}
+    for w in (1.0, 0.25, 0.0):
+        trainer = StageTrainer(tiny_config(f"stage2.normalizer_handoff_weight={w}"), 2, tmp_path / f"w{w}", init_from=root)
+        try:
+            starts[w] = normalizer_moments(trainer.vecnorm)
+        finally:
+            trainer.close()
+    checked = 0
+    for key in before.keys(True, True):
+        if key[0] != "count":
+            continue
+        c = int(before[key])
+        assert int(starts[1.0][key]) == c + 4 and int(starts[0.25][key]) == c // 4 + 4 and int(starts[0.0][key]) == 4
+        for moment in ("loc", "var"):
+            mkey = (moment, *key[1:])
+            m, m1 = before[mkey].double(), starts[1.0][mkey].double()
+            reset_mean = m + (m1 - m) * (c + 4) / 4
+            for w, n in ((0.25, c // 4), (0.0, 0)):
+                expected = m + 4 / (n + 4) * (reset_mean - m)
+                torch.testing.assert_close(starts[w][mkey].double(), expected, rtol=1e-4, atol=1e-4)
+            checked += 1
+    assert checked >= 4
+    moved = [k for k in before.keys(True, True) if k[0] == "loc"
+             and not torch.allclose(starts[0.25][k], starts[1.0][k], atol=1e-6)]
+    assert moved, "a quarter-weight prior must move further toward stage 2's data than the full one"
+
+
 def _recording(trainer, name, seen):
     inner = getattr(trainer, name)
 

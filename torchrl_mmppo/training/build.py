@@ -23,7 +23,7 @@ from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl_mmppo.objectives.value import ReuseValueGAE
 from torchrl_mmppo.training.checkpoint import CheckpointError
 from torchrl_mmppo.training.collector import make_collector
-from torchrl_mmppo.training.components import make_env, make_networks
+from torchrl_mmppo.training.components import make_env, make_networks, weigh_normalizer_state
 from torchrl_mmppo.training.config import config_to_dict
 from torchrl_mmppo.training.precision import autocast_forward
 from torchrl_mmppo.transforms.normalize import get_vecnorm, normalized_keys, normalized_mirror
@@ -74,8 +74,10 @@ class StageParts:
     def _build_env_and_networks(self, init_state: dict | None) -> None:
         # mujoco.batch lives on the CPU; the warp backend steps on the run's device, so no frame leaves it
         self.env_device = self.device if self.scfg.env.backend == "warp" else torch.device("cpu")
-        self.env = make_env(self.scfg, seed=self.seed, device=self.env_device,
-                            normalizer_state=None if init_state is None else init_state["normalizer"])
+        normalizer_state = None
+        if init_state is not None:  # stage 1's statistics, weighed against this stage's data
+            normalizer_state = weigh_normalizer_state(init_state["normalizer"], self.scfg.normalizer_handoff_weight)
+        self.env = make_env(self.scfg, seed=self.seed, device=self.env_device, normalizer_state=normalizer_state)
         self.vecnorm = get_vecnorm(self.env)
         self.base_env = self.env.base_env
         self.actor, self.critic = make_networks(self.env, self.cfg.network)

@@ -25,7 +25,7 @@ from torchrl_mmppo.training.config import NetworkConfig, StageConfig
 from torchrl_mmppo.transforms.normalize import ObservationNormalizer, normalized_keys
 from torchrl_mmppo.transforms.residual_action import ReferenceResidualAction
 
-__all__ = ["make_env", "split_clips", "make_networks"]
+__all__ = ["make_env", "split_clips", "make_networks", "weigh_normalizer_state"]
 
 
 def split_clips(env_config) -> tuple[list[str], list[str]]:
@@ -95,6 +95,32 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
     if freeze_normalizer:
         vecnorm.freeze()
     return env
+
+
+def weigh_normalizer_state(state: dict, weight: float) -> dict:
+    """A copy of an :class:`~torchrl_mmppo.transforms.normalize.ObservationNormalizer` state dict whose
+    statistics count as ``weight`` times as many observations (rounded down), means and second moments
+    unchanged: the weight of a stage-1 prior against the next stage's data (``normalizer_handoff_weight``).
+
+    ``VecNormV2`` with ``decay=1`` keeps a running mean over every observation it has seen, so a batch of
+    ``n`` observations moves the statistics by ``n / (count + n)``: scaling ``count`` scales how long
+    the copied statistics hold out.
+
+    Example:
+        >>> state = {"initialized": torch.tensor(True),
+        ...          "_extra_state": {"loc.-|-.x": torch.tensor([1.0]), "count.-|-.x": torch.tensor(1000)}}
+        >>> weigh_normalizer_state(state, 0.01)["_extra_state"]["count.-|-.x"]
+        tensor(10)
+    """
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"weight must be in [0, 1], got {weight}")
+    extra = state.get("_extra_state")
+    if not isinstance(extra, dict) or not any(str(k).startswith("count.") for k in extra):
+        raise ValueError(f"not a VecNormV2 state dict with statistics (keys: {sorted(state)})")
+    if weight == 1.0:
+        return state
+    counts = {k: torch.floor(v.double() * weight).to(v.dtype) for k, v in extra.items() if str(k).startswith("count.")}
+    return {**state, "_extra_state": {**extra, **counts}}
 
 
 def make_networks(env, network: NetworkConfig) -> tuple[Any, Any]:

@@ -147,9 +147,17 @@ class StageConfig:
     symmetry: SymmetryConfig = field(default_factory=SymmetryConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     assist: RootAssistConfig = field(default_factory=RootAssistConfig)
+    normalizer_handoff_weight: float = 1.0
+    """A stage started from a stage-1 checkpoint (stage 2) starts its observation normaliser from stage 1's
+    statistics, their observation count multiplied by this (in [0, 1]): 1 keeps them worth all of stage 1's
+    frames, so for a long time they outweigh the new stage's data (full physics moves the root 3-17x more than
+    the fixed base); 0.01 lets stage 2's own statistics take over after about 1% of stage 1's frames; 0 starts
+    them afresh from stage 2's first step."""
 
     def validate(self, path: str) -> None:
         _check(self.iterations >= 1, f"{path}.iterations", self.iterations, "must be >= 1")
+        _check(0.0 <= self.normalizer_handoff_weight <= 1.0, f"{path}.normalizer_handoff_weight",
+               self.normalizer_handoff_weight, "must be in [0, 1]")
         for name in ("env", "ppo", "teacher", "amp", "rnd", "symmetry", "curriculum", "assist"):
             getattr(self, name).validate(f"{path}.{name}")
         _check(not (self.assist.enabled and self.fixed_base), f"{path}.assist.enabled", self.assist.enabled,
