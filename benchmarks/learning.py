@@ -248,8 +248,12 @@ def take_stage1(source_root: Path, seed: int, cfg, proto: Protocol, out: Path) -
     if state["iteration"] != proto.stage1_iterations:
         raise SystemExit(f"--stage1-from: {ckpt} is stage-1 iteration {state['iteration']}, this protocol trains "
                          f"{proto.stage1_iterations}; take a finished stage 1 of the same length")
+    from torchrl_mmppo.training.config import config_from_dict
+
     ours = _stage1_config(cfg)
-    theirs = {k: v for k, v in state["config"].items() if k != "stage2"}
+    # through today's dataclasses: a field added since that run was saved reads as its default (the
+    # behaviour the run had), so only settings that were really different refuse the copy
+    theirs = _stage1_config(config_from_dict(state["config"]))
     if theirs != ours:
         diff = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
         raise SystemExit(f"--stage1-from: {source} trained stage 1 under another configuration (sections {diff} "

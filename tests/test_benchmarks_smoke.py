@@ -283,6 +283,16 @@ def test_learning_stage1_from_copies_a_same_config_stage1_and_refuses_another(tm
                                  if e["stage"] == 1]
     assert progress["wall_time_s"] == 900.0 and progress["stage1_from"] == str(ga / "dagger_mmppo_seed0")
     assert CheckpointManager(out / "stage1" / "checkpoints").latest().name == "ckpt_00000100.pt"
+    # a run saved before a field existed (here the stage sections' normalizer_handoff_weight) lacks its key:
+    # it reads as the default, the behaviour that run had, and the stage 1 is still taken
+    older = config_to_dict(learning._config(learning.WALK_GROUND_ASSIST, 0, scratch=False, eval_every=25))
+    for stage in ("stage1", "stage2"):
+        del older[stage]["normalizer_handoff_weight"]
+    learning.take_stage1(source("older", older, 100), 0, cfg, proto, tmp_path / "o")
+    changed = config_to_dict(learning._config(learning.WALK_GROUND_ASSIST, 0, scratch=False, eval_every=25))
+    changed["stage1"]["normalizer_handoff_weight"] = 0.5
+    with pytest.raises(SystemExit, match=r"another configuration \(sections \['stage1'\]"):
+        learning.take_stage1(source("changed", changed, 100), 0, cfg, proto, tmp_path / "c")
     walk = source("walk", config_to_dict(learning._config(learning.WALK, 0, scratch=False, eval_every=25)), 100)
     with pytest.raises(SystemExit, match=r"another configuration \(sections \['stage1'\]"):
         learning.take_stage1(walk, 0, cfg, proto, tmp_path / "x")
