@@ -57,9 +57,10 @@ student's negative log-likelihood of the DAgger network's *sampled* action, so w
 the student's std near the DAgger network's, which stays frozen at stage 1's end (``train/action_std``
 in ``metrics.csv``). ``walk_ground_assist_lambda0_norm`` adds the normaliser hand-off
 ``stage2.normalizer_handoff_weight=0.01``: the observation statistics copied from stage 1 weigh as 1% of
-stage 1's frames (about one iteration), so stage 2's own take over at once; under stage 1's, the root
-terms of full physics (reference root position and orientation relative to the body, gravity, root
-velocities) spread 3-17x wider than the fixed base ever showed. ``--stage1-from RUNS`` copies each seed's finished stage 1 from another
+stage 1's frames (about one iteration), so stage 2's own take over at once: under full physics the
+reference root position spreads up to 10x wider than on the fixed base and the root angular velocity up to
+8x, and the stage-1 actor survives 1.29 / 1.28 s of full physics with refitted statistics against 1.07 /
+1.03 s with stage 1's (``benchmarks/handoff_probe.py``, seeds 0 / 1). ``--stage1-from RUNS`` copies each seed's finished stage 1 from another
 protocol's run folders (refused unless its configuration, stage 2's section aside, is this one's), so
 protocols that differ in stage 2 alone share one stage 1.
 

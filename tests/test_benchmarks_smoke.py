@@ -348,3 +348,32 @@ def test_learning_target_is_the_frames_dagger_needs_for_scratch_final_success():
     equal = learning.at_equal_frames(results)
     assert equal["frames"] == 300 and equal["arms"]["dagger_mmppo"]["success_rate"] == 0.75
     assert equal["arms"]["ppo_scratch"] == {"success_rate": 0.625, "episode_s": 1.0, "mpjpe_local_mm": 50.0, "runs": 2}
+
+
+def test_handoff_probe_measures_the_spread_and_the_stage1_actor_in_full_physics(tmp_path):
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import handoff_probe
+    from tests.training.conftest import tiny_config
+    from torchrl_mmppo.training import CheckpointManager, StageTrainer
+
+    trainer = StageTrainer(tiny_config("iterations=1", "env.clips=[CMU_016_22,CMU_069_01]"), 1,
+                           tmp_path / "run" / "stage1")
+    try:
+        trainer.train()
+    finally:
+        trainer.close()
+    ckpt = CheckpointManager(tmp_path / "run" / "stage1" / "checkpoints").latest()
+    out = handoff_probe.main([str(ckpt), "--json", str(tmp_path / "probe.json")])
+    assert json.loads((tmp_path / "probe.json").read_text())["full_physics"] == out["full_physics"]
+    assert set(out["full_physics"]) == {"w=1.0", "w=0.01", "w=0.0", "zero_residual"}
+    assert all(v["episode_s"] > 0 for v in out["full_physics"].values())
+    assert {"observation/root_ang_vel", "ref_observation/root_pos"} <= set(out["spread"])
+    # stage 1's own statistics against themselves: no spread, no shift
+    state = CheckpointManager.load(ckpt)
+    same = handoff_probe.observation_spread(state["normalizer"], state["normalizer"])
+    assert same.keys() == out["spread"].keys()
+    assert all(v["std_ratio_max"] == 1.0 and v["mean_shift_max"] == 0.0 for v in same.values())
+    # full physics spreads the root's angular velocity wider than the fixed base did
+    assert out["spread"]["observation/root_ang_vel"]["std_ratio_max"] > 1.0
+    with pytest.raises(SystemExit, match="stage-1 checkpoint"):
+        handoff_probe.main([str(ckpt), "--stage2", str(ckpt)])

@@ -121,6 +121,27 @@ def test_normalizer_handoff_weight_scales_how_much_stage1_statistics_weigh(stage
     assert moved, "a quarter-weight prior must move further toward stage 2's data than the full one"
 
 
+def test_make_env_copies_the_normalizer_state_it_starts_from(stage1_run):
+    """VecNormV2 updates its statistics in place: the state handed to make_env (a checkpoint's, here at
+    weight 0.5) must not change while that env collects, and the env's own statistics must."""
+    from torchrl_mmppo.training import CheckpointManager
+    from torchrl_mmppo.training.components import make_env, weigh_normalizer_state
+
+    root, _ = stage1_run
+    state = CheckpointManager.load(CheckpointManager(root / "stage1" / "checkpoints").latest())
+    handed = weigh_normalizer_state(state["normalizer"], 0.5)
+    before = {k: v.clone() for k, v in handed["_extra_state"].items()}
+    assert all(torch.equal(v, state["normalizer"]["_extra_state"][k]) for k, v in before.items() if "count" not in k)
+    env = make_env(tiny_config().stage2, seed=3, normalizer_state=handed)
+    try:
+        env.rollout(3, break_when_any_done=False)
+        after = env.transform[0].state_dict()["_extra_state"]
+    finally:
+        env.close()
+    assert all(torch.equal(before[k], handed["_extra_state"][k]) for k in before)
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("loc."))
+
+
 def _recording(trainer, name, seen):
     inner = getattr(trainer, name)
 

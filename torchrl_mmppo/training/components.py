@@ -16,6 +16,7 @@ Example:
 """
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import torch
@@ -60,7 +61,8 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
             assist's scale starts at 0, the trainer sets it per iteration, so evaluation runs without it).
         seed: seed of the env's start-state sampling.
         num_envs: overrides ``stage.env.num_envs`` (evaluation, rendering).
-        normalizer_state: a ``VecNormV2`` state dict to start from (stage 2, evaluation).
+        normalizer_state: a ``VecNormV2`` state dict to start from (stage 2, evaluation); copied, never
+            modified.
         freeze_normalizer: keep the statistics fixed (evaluation).
     """
     from torchrl_mmppo.envs import HumanoidMimicEnv
@@ -91,7 +93,9 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
     if e.residual_actions:
         env.append_transform(ReferenceResidualAction(e.residual_scale))
     if normalizer_state is not None:
-        vecnorm.load_state_dict(normalizer_state)
+        # VecNormV2 keeps the loaded tensors and updates them in place: load a copy, so that the
+        # caller's state (a checkpoint's, or one handed to several envs) never changes under it
+        vecnorm.load_state_dict(copy.deepcopy(normalizer_state))
     if freeze_normalizer:
         vecnorm.freeze()
     return env
@@ -117,8 +121,6 @@ def weigh_normalizer_state(state: dict, weight: float) -> dict:
     extra = state.get("_extra_state")
     if not isinstance(extra, dict) or not any(str(k).startswith("count.") for k in extra):
         raise ValueError(f"not a VecNormV2 state dict with statistics (keys: {sorted(state)})")
-    if weight == 1.0:
-        return state
     counts = {k: torch.floor(v.double() * weight).to(v.dtype) for k, v in extra.items() if str(k).startswith("count.")}
     return {**state, "_extra_state": {**extra, **counts}}
 
