@@ -377,3 +377,28 @@ def test_handoff_probe_measures_the_spread_and_the_stage1_actor_in_full_physics(
     assert out["spread"]["observation/root_ang_vel"]["std_ratio_max"] > 1.0
     with pytest.raises(SystemExit, match="stage-1 checkpoint"):
         handoff_probe.main([str(ckpt), "--stage2", str(ckpt)])
+
+
+def test_teacher_probe_evaluates_student_and_dagger_network_of_a_stage2_checkpoint(tmp_path):
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import teacher_probe
+    from tests.training.conftest import tiny_config
+    from torchrl_mmppo.training import CheckpointManager, StageTrainer
+
+    cfg = tiny_config("iterations=1", "env.clips=[CMU_016_22,CMU_069_01]", "stage2.teacher.teacher_apply_interval=1")
+    for stage in (1, 2):
+        trainer = StageTrainer(cfg, stage, tmp_path / "run" / f"stage{stage}",
+                               init_from=tmp_path / "run" if stage == 2 else None)
+        try:
+            trainer.train()
+        finally:
+            trainer.close()
+    ckpt = CheckpointManager(tmp_path / "run" / "stage2" / "checkpoints").latest()
+    out = teacher_probe.main([str(ckpt), "--json", str(tmp_path / "t.json")])
+    row = out["checkpoints"][str(ckpt)]
+    assert row["iteration"] == 1 and set(row) == {"iteration", "stage_frames", "student", "dagger"}
+    assert all(0 < row[w]["episode_s"] and 0 <= row[w]["success_rate"] <= 1 for w in ("student", "dagger"))
+    assert json.loads((tmp_path / "t.json").read_text())["checkpoints"][str(ckpt)] == row
+    stage1 = CheckpointManager(tmp_path / "run" / "stage1" / "checkpoints").latest()
+    with pytest.raises(SystemExit, match="not a stage-2 checkpoint"):
+        teacher_probe.main([str(stage1)])
