@@ -350,19 +350,27 @@ def test_learning_target_is_the_frames_dagger_needs_for_scratch_final_success():
     assert equal["arms"]["ppo_scratch"] == {"success_rate": 0.625, "episode_s": 1.0, "mpjpe_local_mm": 50.0, "runs": 2}
 
 
-def test_handoff_probe_measures_the_spread_and_the_stage1_actor_in_full_physics(tmp_path):
-    sys.path.insert(0, str(ROOT))
-    from benchmarks import handoff_probe
+def _tiny_run(run: Path, stages) -> Path:
+    """Train the given stages of a tiny run (one iteration each, two clips); return the last stage's checkpoint."""
     from tests.training.conftest import tiny_config
     from torchrl_mmppo.training import CheckpointManager, StageTrainer
 
-    trainer = StageTrainer(tiny_config("iterations=1", "env.clips=[CMU_016_22,CMU_069_01]"), 1,
-                           tmp_path / "run" / "stage1")
-    try:
-        trainer.train()
-    finally:
-        trainer.close()
-    ckpt = CheckpointManager(tmp_path / "run" / "stage1" / "checkpoints").latest()
+    cfg = tiny_config("iterations=1", "env.clips=[CMU_016_22,CMU_069_01]", "stage2.teacher.teacher_apply_interval=1")
+    for stage in stages:
+        trainer = StageTrainer(cfg, stage, run / f"stage{stage}", init_from=run if stage == 2 else None)
+        try:
+            trainer.train()
+        finally:
+            trainer.close()
+    return CheckpointManager(run / f"stage{stages[-1]}" / "checkpoints").latest()
+
+
+def test_handoff_probe_measures_the_spread_and_the_stage1_actor_in_full_physics(tmp_path):
+    sys.path.insert(0, str(ROOT))
+    from benchmarks import handoff_probe
+    from torchrl_mmppo.training import CheckpointManager
+
+    ckpt = _tiny_run(tmp_path / "run", stages=(1,))
     out = handoff_probe.main([str(ckpt), "--json", str(tmp_path / "probe.json")])
     assert json.loads((tmp_path / "probe.json").read_text())["full_physics"] == out["full_physics"]
     assert set(out["full_physics"]) == {"w=1.0", "w=0.01", "w=0.0", "zero_residual"}
@@ -382,18 +390,9 @@ def test_handoff_probe_measures_the_spread_and_the_stage1_actor_in_full_physics(
 def test_teacher_probe_evaluates_student_and_dagger_network_of_a_stage2_checkpoint(tmp_path):
     sys.path.insert(0, str(ROOT))
     from benchmarks import teacher_probe
-    from tests.training.conftest import tiny_config
-    from torchrl_mmppo.training import CheckpointManager, StageTrainer
+    from torchrl_mmppo.training import CheckpointManager
 
-    cfg = tiny_config("iterations=1", "env.clips=[CMU_016_22,CMU_069_01]", "stage2.teacher.teacher_apply_interval=1")
-    for stage in (1, 2):
-        trainer = StageTrainer(cfg, stage, tmp_path / "run" / f"stage{stage}",
-                               init_from=tmp_path / "run" if stage == 2 else None)
-        try:
-            trainer.train()
-        finally:
-            trainer.close()
-    ckpt = CheckpointManager(tmp_path / "run" / "stage2" / "checkpoints").latest()
+    ckpt = _tiny_run(tmp_path / "run", stages=(1, 2))
     out = teacher_probe.main([str(ckpt), "--json", str(tmp_path / "t.json")])
     row = out["checkpoints"][str(ckpt)]
     assert row["iteration"] == 1 and set(row) == {"iteration", "stage_frames", "student", "dagger"}
