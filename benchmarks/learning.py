@@ -60,7 +60,10 @@ in ``metrics.csv``). ``walk_ground_assist_lambda0_norm`` adds the normaliser han
 stage 1's frames (about one iteration), so stage 2's own take over at once: under full physics the
 reference root position spreads up to 10x wider than on the fixed base and the root angular velocity up to
 8x, and the stage-1 actor survives 1.29 / 1.28 s of full physics with refitted statistics against 1.07 /
-1.03 s with stage 1's (``benchmarks/handoff_probe.py``, seeds 0 / 1). ``--stage1-from RUNS`` copies each seed's finished stage 1 from another
+1.03 s with stage 1's (``benchmarks/handoff_probe.py``, seeds 0 / 1). ``walk_ground_assist_lambda0_mse`` is
+``walk_ground_assist_lambda0`` with ``stage2.teacher.teacher_coef_mode=mse``: the imitation term is the squared
+distance of the student's mean to the DAgger network's (mean over the action dims), which leaves the student's
+std to PPO from the first stage-2 iteration. ``--stage1-from RUNS`` copies each seed's finished stage 1 from another
 protocol's run folders (refused unless its configuration, stage 2's section aside, is this one's), so
 protocols that differ in stage 2 alone share one stage 1.
 
@@ -148,13 +151,16 @@ GROUND = ("stage1.env.kwargs={fixed_base_lift: 0.0}",)
 ASSIST = ("stage2.assist.enabled=true", "stage2.assist.decay_iterations=150")
 LAMBDA0 = ("stage2.teacher.teacher_loss_coef_range=[0.0, 1.0]",)
 NORM_HANDOFF = ("stage2.normalizer_handoff_weight=0.01",)
+MSE = ("stage2.teacher.teacher_coef_mode=mse",)
 WALK_GROUND_ASSIST = dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST)
 PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK, "walk_ground_assist": WALK_GROUND_ASSIST,
              "walk_ground": dataclasses.replace(WALK, dagger_overrides=GROUND),
              "walk_assist": dataclasses.replace(WALK, dagger_overrides=ASSIST),
              "walk_ground_assist_lambda0": dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0),
              "walk_ground_assist_lambda0_norm": dataclasses.replace(
-                 WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + NORM_HANDOFF)}
+                 WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + NORM_HANDOFF),
+             "walk_ground_assist_lambda0_mse": dataclasses.replace(
+                 WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + MSE)}
 PROGRESS_FILE = "progress.json"
 QUICK = Protocol(clips=CLIPS[:2], seeds=(0, 1), num_envs=8, steps_per_env=16, stage1_iterations=2,
                  stage2_iterations=2, eval_every=2, eval_episodes=1, final_eval_episodes=1, eval_max_steps=20,
@@ -553,7 +559,8 @@ def _parse(argv) -> argparse.Namespace:
                              "and its stage 2 on the assisted floating base; walk_ground, walk_assist: one of "
                              "the two; walk_ground_assist_lambda0: walk_ground_assist with the imitation weight decaying to 0 "
                              "instead of to its 0.05 floor; walk_ground_assist_lambda0_norm: that, with stage 1's "
-                             "observation statistics weighing 1%% of their frames at the hand-off")
+                             "observation statistics weighing 1%% of their frames at the hand-off; "
+                             "walk_ground_assist_lambda0_mse: walk_ground_assist_lambda0 imitating the mean only")
     parser.add_argument("--quick", action="store_true", help="toy sizes, 2 seeds (checks the pipeline)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply both stages' iteration counts")

@@ -250,6 +250,16 @@ def test_learning_walk_ground_assist_changes_only_the_dagger_arm(tmp_path):
     assert not one_lever["walk_ground"]["stage2"]["assist"]["enabled"]
     assert one_lever["walk_assist"]["stage1"]["env"]["kwargs"] == {}
     assert one_lever["walk_assist"]["stage2"]["assist"]["enabled"]
+    # the stage-2 variants of walk_ground_assist_lambda0: one setting each, stage 1 shared
+    lambda0 = config_to_dict(learning._config(learning.PROTOCOLS["walk_ground_assist_lambda0"], 0, scratch=False,
+                                              eval_every=25))
+    for name, section, key, value in (("walk_ground_assist_lambda0_norm", None, "normalizer_handoff_weight", 0.01),
+                                      ("walk_ground_assist_lambda0_mse", "teacher", "teacher_coef_mode", "mse")):
+        variant = config_to_dict(learning._config(learning.PROTOCOLS[name], 0, scratch=False, eval_every=25))
+        where = variant["stage2"] if section is None else variant["stage2"][section]
+        assert where[key] == value
+        where[key] = (lambda0["stage2"] if section is None else lambda0["stage2"][section])[key]
+        assert variant == lambda0, name
 
 
 def test_learning_stage1_from_copies_a_same_config_stage1_and_refuses_another(tmp_path):
