@@ -102,9 +102,10 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
 
 
 def weigh_normalizer_state(state: dict, weight: float) -> dict:
-    """A copy of an :class:`~torchrl_mmppo.transforms.normalize.ObservationNormalizer` state dict whose
-    statistics count as ``weight`` times as many observations (rounded down), means and second moments
-    unchanged: the weight of a stage-1 prior against the next stage's data (``normalizer_handoff_weight``).
+    """An :class:`~torchrl_mmppo.transforms.normalize.ObservationNormalizer` state dict whose statistics
+    count as ``weight`` times as many observations (rounded down), means and second moments unchanged: the
+    weight of a stage-1 prior against the next stage's data (``normalizer_handoff_weight``). A new dict
+    with new count tensors; the moment tensors are the input's (``make_env`` loads a copy of either).
 
     ``VecNormV2`` with ``decay=1`` keeps a running mean over every observation it has seen, so a batch of
     ``n`` observations moves the statistics by ``n / (count + n)``: scaling ``count`` scales how long

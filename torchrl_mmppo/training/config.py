@@ -151,8 +151,9 @@ class StageConfig:
     """A stage started from a stage-1 checkpoint (stage 2) starts its observation normaliser from stage 1's
     statistics, their observation count multiplied by this (in [0, 1]): 1 keeps them worth all of stage 1's
     frames, so for a long time they outweigh the new stage's data (under full physics the reference root
-    position spreads up to 10x wider than on the fixed base, the root angular velocity up to 8x); 0.01 lets stage 2's own statistics take over after about 1% of stage 1's frames; 0 starts
-    them afresh from stage 2's first step."""
+    position spreads up to 10x wider than on the fixed base, the root angular velocity up to 8x); 0.01
+    lets stage 2's own statistics take over after about 1% of stage 1's frames; 0 starts them afresh
+    from stage 2's first step."""
 
     def validate(self, path: str) -> None:
         _check(self.iterations >= 1, f"{path}.iterations", self.iterations, "must be >= 1")
