@@ -324,7 +324,8 @@ def _collect(actor, rollout, *extras: Callable | None):
     return rollout
 
 
-def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: bool = False, order=()):
+def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: bool = False, order=(),
+                       prepare: Callable | None = None):
     """GAE once, then ``epochs x mini_batches`` calls of ``step(mini_batch)``.
 
     The mini-batch buffer receives the rollout without its "next" entries (GAE consumed them), so
@@ -332,17 +333,20 @@ def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: 
     out as one matrix (:class:`~torchrl_mmppo.transforms.PackTensors`, as the trainer does), so a
     mini-batch is one gather; ``order``: the keys it packs first (the actor's ``in_keys``: the
     actor's and the DAgger network's input is then a view of the mini-batch, not a concatenation).
+    ``prepare(batch)``: once per update after GAE, returns a function that completes each mini-batch
+    (the full MMPPO variants: the DAgger network's input layer computed once, as the trainer does).
     """
     buffer = _buffer(cfg, pack, order)
 
     def update():
         with torch.no_grad():
-            data = gae(rollout)
+            data = gae(rollout).exclude("next").reshape(-1)
         buffer.empty()
-        buffer.extend(data.exclude("next").reshape(-1))
+        buffer.extend(data)
+        complete = prepare(data) if prepare is not None else None
         for _ in range(cfg.epochs):
             for mini_batch in buffer:
-                step(mini_batch)
+                step(mini_batch if complete is None else complete(mini_batch))
 
     return update
 
@@ -448,7 +452,8 @@ def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
     mean (no second student pass), one backward of the summed losses (disjoint parameters), then
     each optimiser clips and steps its own parameters.
     """
-    from torchrl_mmppo.modules import lora_parameters, make_dagger_network
+    from torchrl_mmppo.modules import DAggerInputCache, lora_parameters, make_dagger_network
+    from torchrl_mmppo.modules.dagger import input_layer
     from torchrl_mmppo.objectives import DAggerLoRALoss, MMPPOLoss
     from torchrl_mmppo.training.precision import autocast_forward
 
@@ -490,13 +495,25 @@ def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
             dagger_optimizer.step()
 
         parts["full_step"] = full_step
+        parts["prepare"] = None
+        if input_layer(dagger) is not None:  # an MLP backbone: the trainer's DAggerInputCache
+            cache = DAggerInputCache(dagger, chunk_size=cfg.frames // cfg.mini_batches)
+            key = dagger_loss.tensor_keys.input_base
+
+            def prepare(batch):
+                with torch.no_grad():
+                    input_base = cache.compute(batch)
+                return lambda mini_batch: mini_batch.set(key, input_base[mini_batch.get("index")])
+
+            parts["prepare"] = prepare
     return parts
 
 
 def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False):
     parts = _mmppo_parts(cfg, rollout, backbone=backbone, imitation=imitation, bf16=bf16)
     step = parts["full_step"] if imitation else parts["ppo_step"]
-    return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], step, pack=True, order=parts["actor"].in_keys)
+    return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], step, pack=True, order=parts["actor"].in_keys,
+                              prepare=parts.get("prepare"))
 
 
 def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
@@ -505,9 +522,11 @@ def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
     Each piece is timed on one fixed mini-batch (best of ``repeats``): the mini-batch gather from
     the replay buffer, the MMPPOLoss step alone (forward, backward, clip, Adam), the full stage-2
     step (the same plus the DAggerLoRALoss term, its share of the joint backward, clip and AdamW),
-    the DAgger network's forward with gradient (a part of the full step), and GAE once per update.
-    ``dagger_share_ms`` = full step - MMPPOLoss step. ``share_of_update`` projects each piece onto
-    one update (``epochs x mini_batches`` mini-batch pieces plus one GAE).
+    the DAgger network's forward with gradient, without the input cache (a part of the full step),
+    and, once per update, GAE and the DAgger network's input layer over the batch (``input_cache``;
+    the full step reads the mini-batch's rows of it). ``dagger_share_ms`` = full step - MMPPOLoss
+    step. ``share_of_update`` projects each piece onto one update (``epochs x mini_batches``
+    mini-batch pieces plus the per-update ones).
     """
     import time
 
@@ -518,13 +537,18 @@ def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
     buffer = _buffer(cfg, pack=True, order=parts["actor"].in_keys)
     buffer.extend(data)
     mini_batch = buffer.sample()
+    complete = parts["prepare"](data)
+    full_batch = complete(mini_batch.copy())
+    parts["full_step"](full_batch.copy())  # the loss checks the cache on its first batch of this shape
 
+    per_update_pieces = ("gae", "input_cache")
     pieces = {
         "gather_mini_batch": lambda: buffer.sample(),
         "mmppo_loss_step": lambda: parts["ppo_step"](mini_batch),
-        "full_step": lambda: parts["full_step"](mini_batch.copy()),
+        "full_step": lambda: parts["full_step"](full_batch.copy()),
         "dagger_network_forward": lambda: dagger.get_dist_params(mini_batch.select(*dagger.in_keys)),
         "gae": lambda: _no_grad_call(parts["gae"], parts["rollout"]),
+        "input_cache": lambda: parts["prepare"](data),
     }
     ms = {}
     for name, fn in pieces.items():
@@ -538,11 +562,12 @@ def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
         ms[name] = best * 1000.0
     ms["dagger_share"] = ms["full_step"] - ms["mmppo_loss_step"]
     steps = cfg.epochs * cfg.mini_batches
-    per_update = {name: (v if name == "gae" else v * steps) for name, v in ms.items()}
-    total = sum(per_update[k] for k in ("gather_mini_batch", "full_step", "gae"))
+    per_update = {name: (v if name in per_update_pieces else v * steps) for name, v in ms.items()}
+    total = sum(per_update[k] for k in ("gather_mini_batch", "full_step", *per_update_pieces))
     return {
-        "ms_per_mini_batch": {k: v for k, v in ms.items() if k != "gae"},
+        "ms_per_mini_batch": {k: v for k, v in ms.items() if k not in per_update_pieces},
         "gae_ms_per_update": ms["gae"],
+        "input_cache_ms_per_update": ms["input_cache"],
         "share_of_update": {k: v / total for k, v in per_update.items()},
         "projected_update_s": total / 1000.0,
         "mini_batch_size": cfg.frames // cfg.mini_batches,
@@ -734,6 +759,8 @@ def format_result(result: dict) -> str:
     if profile:
         rows = [[k, v, profile["share_of_update"].get(k, "")] for k, v in profile["ms_per_mini_batch"].items()]
         rows.append(["gae (once per update)", profile["gae_ms_per_update"], profile["share_of_update"]["gae"]])
+        rows.append(["input_cache (once per update)", profile["input_cache_ms_per_update"],
+                     profile["share_of_update"]["input_cache"]])
         lines += ["", format_table(["mmppo_full piece", "ms", "share of update"], rows),
                   f"(projected update {profile['projected_update_s']:.3f} s; {profile['note']})"]
     m = result["machine"]

@@ -75,8 +75,9 @@ def test_breakdown_pieces(result):
     assert set(ms) == timed | {"dagger_share"}
     assert all(ms[k] > 0 for k in timed)
     assert ms["dagger_share"] == pytest.approx(ms["full_step"] - ms["mmppo_loss_step"])
+    assert profile["input_cache_ms_per_update"] > 0
     shares = profile["share_of_update"]
-    top = ("gather_mini_batch", "full_step", "gae")
+    top = ("gather_mini_batch", "full_step", "gae", "input_cache")
     assert sum(shares[k] for k in top) == pytest.approx(1.0)
 
 

@@ -367,6 +367,34 @@ def test_actor_and_dagger_take_their_mini_batch_input_from_the_packed_block_with
         trainer.close()
 
 
+def test_dagger_input_cache_changes_nothing_but_the_work(stage1_run, tmp_path, monkeypatch):
+    """Stage 2 computes the DAgger network's frozen input layer once per update and gives each
+    mini-batch its rows: the trained actor, critic and DAgger network are bit-identical to a run
+    without the cache, and the cache was used (all but the checked first mini-batch)."""
+    from torchrl_mmppo.modules import LoRALinear
+
+    root, _ = stage1_run
+    given = []
+    take = LoRALinear._take_given_base_output
+    monkeypatch.setattr(LoRALinear, "_take_given_base_output", lambda self, x: given.append(1) or take(self, x))
+    cfg = tiny_config("iterations=3")
+    runs = {}
+    for name in ("cached", "plain"):
+        trainer = StageTrainer(cfg, 2, tmp_path / name, init_from=root)
+        try:
+            assert trainer.dagger_input_cache is not None
+            if name == "plain":
+                trainer.dagger_input_cache = None
+            trainer.train()
+        finally:
+            trainer.close()
+        runs[name] = _params(trainer)
+    steps = 3 * 2 * 2  # iterations x epochs x mini-batches, a DAgger update on each
+    assert len(given) == steps - 1
+    assert runs["cached"].keys() == runs["plain"].keys()
+    assert all(torch.equal(runs["cached"][k], runs["plain"][k]) for k in runs["plain"])
+
+
 def _metrics_rows(folder):
     return (folder / "metrics.csv").read_text().splitlines()
 

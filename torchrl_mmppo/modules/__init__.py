@@ -10,6 +10,7 @@ _EXPORTS = {
     "lora_parameters": ".lora",
     "merge_lora": ".lora",
     "make_dagger_network": ".dagger",
+    "DAggerInputCache": ".dagger",
     "Discriminator": ".discriminator",
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -12,8 +12,9 @@ uses explicit ``q_proj``/``k_proj``/``v_proj``/``out_proj`` layers that are call
 """
 from __future__ import annotations
 
+import contextlib
 import math
-from typing import Iterable, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import torch
 from torch import nn
@@ -34,6 +35,10 @@ class LoRALinear(nn.Module):
     :meth:`merge` folds ``scaling * B @ A`` into the base weight (for deployment: one matmul, same
     outputs to float tolerance); :meth:`unmerge` takes it out again. While merged the adapter
     branch is skipped.
+
+    The base layer is frozen, so where the layer reads the network's input (data, no gradient)
+    ``base(x)`` is the same in every epoch over a batch: :meth:`given_base_output` lets a caller
+    that computed it once hand it in (:class:`~torchrl_mmppo.modules.DAggerInputCache`).
 
     Args:
         base: the layer to adapt (kept as ``self.base``).
@@ -76,6 +81,7 @@ class LoRALinear(nn.Module):
         self.register_buffer("merge_state", torch.zeros((), dtype=torch.bool, device=base.weight.device))
         # a host-side copy of the flag: reading the buffer in forward would sync a GPU every call
         self._merged = False
+        self._given_base_output: torch.Tensor | None = None
 
     @property
     def merged(self) -> bool:
@@ -102,13 +108,60 @@ class LoRALinear(nn.Module):
             # autocast would cast x for the base layer and again for the adapter: cast it once (the
             # same values; with a gradient to x the two casts' gradients are summed in fp32, so not then)
             x = x.to(torch.get_autocast_dtype(x.device.type))
-        out = self.base(x)
+        out = self.base(x) if self._given_base_output is None else self._take_given_base_output(x)
         if self.merged:
             return out
         # scale the rank-r activation (not the output) and fuse the add into the second matmul:
         # two fewer elementwise passes over the layer's output, forward and backward
         h = (self.lora_dropout(x) @ self.lora_A.t()) * self.scaling
         return torch.addmm(out.reshape(-1, out.shape[-1]), h.reshape(-1, self.r), self.lora_B.t()).view(out.shape)
+
+    @contextlib.contextmanager
+    def given_base_output(self, base_output: torch.Tensor) -> Iterator[None]:
+        """Within this context ``forward`` takes ``base_output`` as ``base(x)`` instead of computing it.
+
+        For a layer whose input needs no gradient (the network's input): ``base(x)`` then depends on
+        the data alone, so one computation over a batch serves every epoch while the adapter
+        trains. ``forward`` refuses an input that requires grad (a layer after a trainable one:
+        its ``base(x)`` changes as the parameters train) or of another batch shape.
+
+        Example:
+            >>> import torch
+            >>> from torch import nn
+            >>> layer = LoRALinear(nn.Linear(4, 3), r=2)
+            >>> x = torch.randn(5, 4)
+            >>> with torch.no_grad():
+            ...     cached = layer.base(x)
+            >>> with layer.given_base_output(cached):
+            ...     y = layer(x)
+            >>> torch.equal(y, layer(x))
+            True
+        """
+        if self.merged:
+            raise RuntimeError("LoRALinear.given_base_output: the layer is merged, so its base includes the adapter "
+                               "and changes as it trains; unmerge() first")
+        if base_output.requires_grad:
+            raise ValueError("LoRALinear.given_base_output: base_output requires grad; the base layer is frozen, "
+                             "so compute it under torch.no_grad()")
+        previous, self._given_base_output = self._given_base_output, base_output
+        try:
+            yield
+        finally:
+            self._given_base_output = previous
+
+    def _take_given_base_output(self, x: torch.Tensor) -> torch.Tensor:
+        given = self._given_base_output
+        if x.requires_grad:
+            raise RuntimeError(
+                "LoRALinear: a base output was given, but this layer's input requires grad, so base(x) "
+                "changes as the earlier layers train; give it only to a layer that reads the network's input"
+            )
+        if given.shape != (*x.shape[:-1], self.out_features):
+            raise ValueError(
+                f"LoRALinear: the given base output has shape {tuple(given.shape)}, but the input "
+                f"{tuple(x.shape)} needs {(*x.shape[:-1], self.out_features)}"
+            )
+        return given
 
     @torch.no_grad()
     def merge(self) -> None:

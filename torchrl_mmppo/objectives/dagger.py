@@ -1,6 +1,7 @@
 """DAggerLoRALoss: pull the DAgger network's mean toward the student's (spec section 4)."""
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -9,6 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
+from torchrl_mmppo.modules.dagger import input_layer
 from torchrl_mmppo.objectives.mmppo import SmoothL2Loss
 from torchrl_mmppo.objectives.utils import batch_mask, train_mode
 
@@ -73,6 +75,11 @@ class DAggerLoRALoss(LossModule):
     ``return_student_loc=True`` outputs exactly this from the forward pass it runs anyway, so a loop
     that puts it into the mini-batch saves one student forward per mini-batch; the two losses then
     touch disjoint parameters and one ``backward()`` of their sum serves both optimizers.
+    ``input_base`` (``("dagger", "input_base")``, optional) is the frozen half of the DAgger network's
+    input layer as :class:`~torchrl_mmppo.modules.DAggerInputCache` writes it once per batch; when the
+    input holds it the layer takes it instead of recomputing it. The first batch of each shape is
+    computed afresh and compared with it bit for bit; a mismatch is warned about and the cache ignored
+    for that shape, so the loss, its gradients and the random numbers drawn are those without it.
     Returns ``loss_dagger`` and detached diagnostics ``dagger_student_distance`` (mean over rows of
     ``||mu_D - mu_S||_2``) and ``teacher_coef``.
 
@@ -112,12 +119,16 @@ class DAggerLoRALoss(LossModule):
             is_mirrored: bool ``[*B]``, True on mirrored rows (left out). Defaults to ``"is_mirrored"``.
             student_loc: the student's current mean if already computed (e.g. by MMPPOLoss with
                 ``return_student_loc=True``); absent, the student runs. Defaults to ``"student_loc"``.
+            input_base: the DAgger network's input layer's frozen output, from
+                :class:`~torchrl_mmppo.modules.DAggerInputCache` (optional). Defaults to
+                ``("dagger", "input_base")``.
         """
 
         dagger_loc: NestedKey = ("dagger", "loc")
         loc: NestedKey = "loc"
         is_mirrored: NestedKey = "is_mirrored"
         student_loc: NestedKey = "student_loc"
+        input_base: NestedKey = ("dagger", "input_base")
 
     default_keys = _AcceptedKeys
     _schedulable_buffers = frozenset({"teacher_coef"})
@@ -146,6 +157,8 @@ class DAggerLoRALoss(LossModule):
         self.delta = float(delta)
         self.smooth_l2 = SmoothL2Loss(delta, reduction="none")
         self.reduction = reduction
+        # (shape, dtype) of an input_base -> whether it equalled a fresh computation
+        self._input_base_checked: dict[tuple, bool] = {}
 
     def __setattr__(self, name: str, value) -> None:
         # ``loss.teacher_coef = 5.0`` after construction is checked like the constructor's argument
@@ -172,11 +185,48 @@ class DAggerLoRALoss(LossModule):
         mirrored = batch_mask(tensordict, self.tensor_keys.is_mirrored)
         return tensordict if mirrored is None else tensordict[~mirrored]
 
+    def _dagger_loc(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The DAgger network's mean, its input layer's base taken from ``input_base`` where it checks out."""
+        def run():
+            return _read(_dist_params(self.dagger_network, tensordict), self.tensor_keys.dagger_loc, self.dagger_network)
+
+        given = tensordict.get(self.tensor_keys.input_base, default=None)
+        if given is None:
+            return run()
+        layer = input_layer(self.dagger_network)
+        if layer is None:
+            raise ValueError(
+                f"DAggerLoRALoss: the input holds {self.tensor_keys.input_base!r}, but the DAgger network has no "
+                "LoRA input layer to give it to (an MLP backbone has one); drop the key"
+            )
+        signature = (tuple(given.shape), given.dtype)
+        usable = self._input_base_checked.get(signature)
+        if usable is None:  # first of its shape: compute afresh, and compare
+            fresh = []
+            hook = layer.base.register_forward_hook(lambda module, args, out: fresh.append(out.detach()))
+            try:
+                mu_d = run()
+            finally:
+                hook.remove()
+            usable = len(fresh) == 1 and fresh[0].dtype == given.dtype and torch.equal(fresh[0], given)
+            self._input_base_checked[signature] = usable
+            if not usable:
+                warnings.warn(
+                    f"DAggerLoRALoss: {self.tensor_keys.input_base!r} differs from a fresh computation of the "
+                    f"DAgger network's input layer for batches of shape {tuple(given.shape)}; it is ignored for "
+                    "them (the loss is unchanged; the layer is computed on every mini-batch)", stacklevel=3,
+                )
+            return mu_d
+        if not usable:
+            return run()
+        with layer.given_base_output(given):
+            return run()
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self._kept_rows(tensordict)
         keys = self.tensor_keys
         with train_mode(self.dagger_network):
-            mu_d = _read(_dist_params(self.dagger_network, tensordict), keys.dagger_loc, self.dagger_network)
+            mu_d = self._dagger_loc(tensordict)
         mu_s, source = tensordict.get(keys.student_loc, default=None), keys.student_loc
         if mu_s is not None:
             mu_s = mu_s.detach()

@@ -27,6 +27,7 @@ from torchrl_mmppo.training.components import make_env, make_networks, weigh_nor
 from torchrl_mmppo.training.config import config_to_dict
 from torchrl_mmppo.training.precision import autocast_forward
 from torchrl_mmppo.transforms.normalize import get_vecnorm, normalized_keys, normalized_mirror
+from torchrl_mmppo.modules.dagger import DAggerInputCache, input_layer
 from torchrl_mmppo.transforms.pack import PackTensors
 
 __all__ = ["StageParts"]
@@ -237,6 +238,11 @@ class StageParts:
             # network's) one contiguous block, taken as it is (no per-forward concatenation)
             transform=PackTensors(blocks=[list(self.actor.in_keys)]),
         )
+        # the frozen half of the DAgger network's input layer, computed once per update instead of on
+        # every mini-batch of every epoch (an MLP backbone; DAggerLoRALoss checks it before use)
+        self.dagger_input_cache = None
+        if self.dagger is not None and input_layer(self.dagger) is not None:
+            self.dagger_input_cache = DAggerInputCache(self.dagger, chunk_size=self.replay_buffer.batch_size)
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:

@@ -323,9 +323,14 @@ class StageTrainer(StageParts):
         logs: dict[str, list] = {}
         rb = self.replay_buffer
         rb.empty()
+        flat = batch.reshape(-1).exclude("next")  # the losses read only the current step (GAE already ran)
         with quiet_storage_init():  # torchrl's INFO line on the first extend would cut into the progress bar
-            rb.extend(batch.reshape(-1).exclude("next"))  # the losses read only the current step (GAE already ran)
-        lr_steps = [self._minibatch_step(rb.sample(), logs) for _ in range(p.num_epochs * p.num_minibatches)]
+            rb.extend(flat)
+        input_base = None  # the DAgger network's frozen input layer over the batch, gathered per mini-batch
+        if self.dagger_input_cache is not None and self.objective.dagger_update:
+            with torch.no_grad():
+                input_base = self.dagger_input_cache.compute(flat)
+        lr_steps = [self._minibatch_step(rb.sample(), logs, input_base) for _ in range(p.num_epochs * p.num_minibatches)]
         if self.amp_loss is not None:
             self._discriminator_update(k, logs)
         if self.rnd is not None:
@@ -340,8 +345,10 @@ class StageTrainer(StageParts):
             metrics["train/kl_last"] = float(logs["train/kl"][-1])  # the policy's whole move over the update
         return metrics
 
-    def _minibatch_step(self, mb: TensorDictBase, logs: dict[str, list]) -> float:
+    def _minibatch_step(self, mb: TensorDictBase, logs: dict[str, list], input_base: torch.Tensor | None = None) -> float:
         """One optimiser step of the objective on mini-batch ``mb``; returns the lr the step used."""
+        if input_base is not None:
+            mb.set(self.dagger_loss.tensor_keys.input_base, input_base[mb.get("index")])
         if self.augment is not None:
             mb = self.augment(mb.exclude("index"))
         # the teacher schedule gated this call: lambda_I is 0 off-schedule, and loss_dagger
