@@ -354,10 +354,11 @@ def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: 
 def _buffer(cfg: BenchConfig, pack: bool, order=()):
     from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 
-    from torchrl_mmppo.transforms import PackTensors
+    from torchrl_mmppo.transforms import PackTensors, RowGatherStorage
 
+    storage = RowGatherStorage if pack else LazyTensorStorage  # the trainer's buffer, or TorchRL's as it comes
     return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(cfg.frames, device=cfg.device),
+        storage=storage(cfg.frames, device=cfg.device),
         sampler=SamplerWithoutReplacement(),
         batch_size=cfg.frames // cfg.mini_batches,
         transform=PackTensors(blocks=[order] if order else ()) if pack else None,
@@ -503,7 +504,7 @@ def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
             def prepare(batch):
                 with torch.no_grad():
                     input_base = cache.compute(batch)
-                return lambda mini_batch: mini_batch.set(key, input_base[mini_batch.get("index")])
+                return lambda mini_batch: mini_batch.set(key, input_base.index_select(0, mini_batch.get("index")))
 
             parts["prepare"] = prepare
     return parts

@@ -140,3 +140,54 @@ def test_mmppo_loss_and_gradients_are_bit_identical_with_packed_mini_batches(tmp
         for key in a.keys():
             assert torch.equal(a[key], b[key]), key
         assert all(torch.equal(x, y) for x, y in zip(ga, gb, strict=True))
+
+
+@pytest.mark.parametrize("fill", [N, N - 5])
+def test_row_gather_storage_gets_exactly_what_lazy_tensor_storage_gets(fill):
+    """A 1-D integer index (what a sampler draws) is gathered with index_select, with the same
+    values, keys, dtypes and batch size as LazyTensorStorage; a partly filled storage gathers only
+    from its filled rows; every other index goes through LazyTensorStorage.get unchanged."""
+    from torchrl_mmppo.transforms import RowGatherStorage
+
+    data = make_batch()[:fill]
+    ours, theirs = RowGatherStorage(N), LazyTensorStorage(N)
+    for storage in (ours, theirs):
+        storage.set(torch.arange(fill), data)
+    gathers = []
+    original = torch.Tensor.index_select
+
+    def counting(self, *args, **kwargs):
+        gathers.append(self.shape)
+        return original(self, *args, **kwargs)
+
+    index = torch.randint(0, fill, (11,))
+    torch.Tensor.index_select = counting
+    try:
+        mine = ours.get(index)
+    finally:
+        torch.Tensor.index_select = original
+    assert len(gathers) == len(list(data.keys(True, True)))  # one index_select per leaf, no advanced indexing
+    expected = theirs.get(index)
+    assert mine.batch_size == expected.batch_size == torch.Size([11])
+    assert set(mine.keys(True, True)) == set(expected.keys(True, True))
+    for key in expected.keys(True, True):
+        assert mine[key].dtype == expected[key].dtype and torch.equal(mine[key], expected[key])
+    for other in (slice(1, 4), 3, torch.rand(fill) > 0.5, torch.tensor([[0, 1], [2, 3]])):
+        assert (ours.get(other) == theirs.get(other)).all()
+    with pytest.raises(IndexError):
+        ours.get(torch.tensor([fill + N]))  # out of range is an error, as with td[index]
+
+
+def test_row_gather_storage_in_a_packed_buffer_samples_the_same_mini_batches():
+    from torchrl_mmppo.transforms import RowGatherStorage
+
+    batches = []
+    for storage in (RowGatherStorage(N), LazyTensorStorage(N)):
+        torch.manual_seed(3)
+        rb = TensorDictReplayBuffer(storage=storage, sampler=SamplerWithoutReplacement(), batch_size=8,
+                                    transform=PackTensors(blocks=[[("observation", "q"), "ref_mask"]]))
+        rb.extend(make_batch())
+        batches.append([rb.sample() for _ in range(4)])
+    for mine, theirs in zip(*batches):
+        assert set(mine.keys(True, True)) == set(theirs.keys(True, True))
+        assert all(torch.equal(mine[k], theirs[k]) for k in theirs.keys(True, True))

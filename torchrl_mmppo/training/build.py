@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 
 from torchrl_mmppo.objectives.value import ReuseValueGAE
@@ -28,7 +28,7 @@ from torchrl_mmppo.training.config import config_to_dict
 from torchrl_mmppo.training.precision import autocast_forward
 from torchrl_mmppo.transforms.normalize import get_vecnorm, normalized_keys, normalized_mirror
 from torchrl_mmppo.modules.dagger import DAggerInputCache, input_layer
-from torchrl_mmppo.transforms.pack import PackTensors
+from torchrl_mmppo.transforms.pack import PackTensors, RowGatherStorage
 
 __all__ = ["StageParts"]
 
@@ -231,7 +231,7 @@ class StageParts:
         )
         self._batches = iter(self.collector)
         self.replay_buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(self.frames_per_batch, device=self.device),
+            storage=RowGatherStorage(self.frames_per_batch, device=self.device),
             sampler=SamplerWithoutReplacement(drop_last=True),
             batch_size=self.frames_per_batch // p.num_minibatches,
             # the batch laid out once: a mini-batch is one gather, and the actor's input (also the DAgger

@@ -5,7 +5,7 @@ Data flows one way (ARCHITECTURE.md): ``HumanoidMimicEnv`` (+ ``VecNormV2`` obse
 normalisation) -> TorchRL ``Collector`` (policy: the student actor and the critic, plus in stage 2 the
 DAgger network writing ``("dagger", ...)``) -> optional RND intrinsic reward and AMP style reward on
 the batch -> ``ReuseValueGAE`` (TorchRL's GAE on the values stored at collection) -> whole-batch
-advantage normalisation -> ``TensorDictReplayBuffer(LazyTensorStorage, SamplerWithoutReplacement,
+advantage normalisation -> ``TensorDictReplayBuffer(RowGatherStorage, SamplerWithoutReplacement,
 PackTensors)`` mini-batches (one gather each) -> optional ``SymmetryAugment`` ->
 ``MMPPOLoss`` (+ ``DAggerLoRALoss`` with its own AdamW on the LoRA parameters, ``AMPLoss``, the RND
 predictor) -> optimisers with gradient clipping -> schedules (``TeacherSchedule.apply`` every
@@ -348,7 +348,7 @@ class StageTrainer(StageParts):
     def _minibatch_step(self, mb: TensorDictBase, logs: dict[str, list], input_base: torch.Tensor | None = None) -> float:
         """One optimiser step of the objective on mini-batch ``mb``; returns the lr the step used."""
         if input_base is not None:
-            mb.set(self.dagger_loss.tensor_keys.input_base, input_base[mb.get("index")])
+            mb.set(self.dagger_loss.tensor_keys.input_base, input_base.index_select(0, mb.get("index")))
         if self.augment is not None:
             mb = self.augment(mb.exclude("index"))
         # the teacher schedule gated this call: lambda_I is 0 off-schedule, and loss_dagger

@@ -1,10 +1,11 @@
-"""Transforms: RNDTransform, SymmetryAugment, StyleRewardTransform (AMP), PackTensors (replay buffers), ObservationNormalizer, ReferenceResidualAction."""
+"""Transforms: RNDTransform, SymmetryAugment, StyleRewardTransform (AMP), PackTensors and RowGatherStorage (replay buffers), ObservationNormalizer, ReferenceResidualAction."""
 from torchrl_mmppo._lazy import lazy_exports
 
 _EXPORTS = {
     "RNDTransform": ".rnd",
     "SymmetryAugment": ".symmetry",
     "PackTensors": ".pack",
+    "RowGatherStorage": ".pack",
     "StyleRewardTransform": ".amp_reward",
     "ObservationNormalizer": ".normalize",
     "ReferenceResidualAction": ".residual_action",
