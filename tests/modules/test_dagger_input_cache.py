@@ -4,8 +4,9 @@ import warnings
 
 import pytest
 import torch
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded
 
+from tests.objectives.test_dagger import _spec  # the same small observation spec
 from torchrl_mmppo import modules as nets
 from torchrl_mmppo.modules.dagger import input_layer
 from torchrl_mmppo.objectives import DAggerLoRALoss
@@ -14,16 +15,6 @@ from torchrl_mmppo.training.precision import autocast_forward
 torch.set_num_threads(1)
 
 KEY = ("dagger", "input_base")
-
-
-def _spec(n):
-    b = (n,)
-    return Composite(
-        observation=Composite(q=Unbounded(shape=b + (10,)), qd=Unbounded(shape=b + (3, 10)), shape=b),
-        ref_observation=Composite(ref_q=Unbounded(shape=b + (20,)), shape=b),
-        ref_mask=Categorical(2, shape=b, dtype=torch.bool),
-        shape=b,
-    )
 
 
 def _networks(backbone="mlp", dropout=0.0, seed=0):
