@@ -35,6 +35,9 @@ Variants:
   critic and a ``RolloutStorage``;
 * ``mmppo_full_bf16`` / ``rsl_rl_bf16``: (c) and (e) with bf16 autocast (the trainer's
   ``run.precision=bf16`` path; rsl_rl's ``use_mixed_precision=True``), compared with each other.
+* ``mmppo_full_no_input_cache`` / ``mmppo_full_lazy_storage``: (c) without one of its two latest
+  changes (the DAgger network's input layer on every mini-batch; TorchRL's ``LazyTensorStorage``
+  gather), so each is measured against its absence in the same rounds.
 
 Run ``python benchmarks/bench_update.py --json benchmarks/results/bench_update.json``; ``--quick``
 shrinks everything for a seconds-long smoke run. Timings: ``warmup`` untimed updates per variant,
@@ -76,6 +79,8 @@ VARIANTS = (
     "rsl_rl",
     "mmppo_full_bf16",
     "rsl_rl_bf16",
+    "mmppo_full_no_input_cache",
+    "mmppo_full_lazy_storage",
 )
 RATIOS = {
     "mmppo_full_vs_rsl_rl": ("mmppo_full", "rsl_rl"),
@@ -86,6 +91,9 @@ RATIOS = {
     "mmppo_full_transformer_vs_mmppo_full": ("mmppo_full_transformer", "mmppo_full"),
     "mmppo_full_bf16_vs_rsl_rl_bf16": ("mmppo_full_bf16", "rsl_rl_bf16"),
     "mmppo_full_bf16_vs_mmppo_full": ("mmppo_full_bf16", "mmppo_full"),
+    # each of the two changes of issue 17's second round against its absence, in the same rounds
+    "mmppo_full_vs_no_input_cache": ("mmppo_full", "mmppo_full_no_input_cache"),
+    "mmppo_full_vs_lazy_storage": ("mmppo_full", "mmppo_full_lazy_storage"),
 }
 TARGETS = {"mmppo_full_vs_rsl_rl": 1.35, "mmppo_full_vs_clip_ppo": 1.35, "mmppo_no_imitation_vs_clip_ppo": 1.02,
            "mmppo_full_bf16_vs_rsl_rl_bf16": 1.5}
@@ -325,7 +333,7 @@ def _collect(actor, rollout, *extras: Callable | None):
 
 
 def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: bool = False, order=(),
-                       prepare: Callable | None = None):
+                       prepare: Callable | None = None, row_gather: bool = True):
     """GAE once, then ``epochs x mini_batches`` calls of ``step(mini_batch)``.
 
     The mini-batch buffer receives the rollout without its "next" entries (GAE consumed them), so
@@ -336,7 +344,7 @@ def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: 
     ``prepare(batch)``: once per update after GAE, returns a function that completes each mini-batch
     (the full MMPPO variants: the DAgger network's input layer computed once, as the trainer does).
     """
-    buffer = _buffer(cfg, pack, order)
+    buffer = _buffer(cfg, pack, order, row_gather=row_gather)
 
     def update():
         with torch.no_grad():
@@ -351,12 +359,13 @@ def _torchrl_update_fn(cfg: BenchConfig, rollout, gae, step: Callable, *, pack: 
     return update
 
 
-def _buffer(cfg: BenchConfig, pack: bool, order=()):
+def _buffer(cfg: BenchConfig, pack: bool, order=(), *, row_gather: bool = True):
     from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 
     from torchrl_mmppo.transforms import PackTensors, RowGatherStorage
 
-    storage = RowGatherStorage if pack else LazyTensorStorage  # the trainer's buffer, or TorchRL's as it comes
+    # the trainer's buffer, or TorchRL's storage as it comes
+    storage = RowGatherStorage if pack and row_gather else LazyTensorStorage
     return TensorDictReplayBuffer(
         storage=storage(cfg.frames, device=cfg.device),
         sampler=SamplerWithoutReplacement(),
@@ -445,7 +454,8 @@ def build_clip_ppo_mm_nets(cfg: BenchConfig, layout, rollout):
     return _torchrl_update_fn(cfg, rollout, _gae(cfg, critic), _ppo_step(loss_module, optimizer, params, cfg))
 
 
-def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False) -> dict:
+def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False,
+                 input_cache: bool = True) -> dict:
     """Networks, losses, optimisers, collected rollout, GAE and mini-batch steps of an MMPPO variant.
 
     ``ppo_step`` is the MMPPOLoss step alone; ``full_step`` (imitation variants) is the trainer's
@@ -497,7 +507,7 @@ def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
 
         parts["full_step"] = full_step
         parts["prepare"] = None
-        if input_layer(dagger) is not None:  # an MLP backbone: the trainer's DAggerInputCache
+        if input_cache and input_layer(dagger) is not None:  # an MLP backbone: the trainer's DAggerInputCache
             cache = DAggerInputCache(dagger, chunk_size=cfg.frames // cfg.mini_batches)
             key = dagger_loss.tensor_keys.input_base
 
@@ -510,11 +520,12 @@ def _mmppo_parts(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, b
     return parts
 
 
-def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False):
-    parts = _mmppo_parts(cfg, rollout, backbone=backbone, imitation=imitation, bf16=bf16)
+def _build_mmppo(cfg: BenchConfig, rollout, *, backbone: str, imitation: bool, bf16: bool = False,
+                 input_cache: bool = True, row_gather: bool = True):
+    parts = _mmppo_parts(cfg, rollout, backbone=backbone, imitation=imitation, bf16=bf16, input_cache=input_cache)
     step = parts["full_step"] if imitation else parts["ppo_step"]
     return _torchrl_update_fn(cfg, parts["rollout"], parts["gae"], step, pack=True, order=parts["actor"].in_keys,
-                              prepare=parts.get("prepare"))
+                              prepare=parts.get("prepare"), row_gather=row_gather)
 
 
 def breakdown(cfg: BenchConfig, layout, rollout, repeats: int = 10) -> dict:
@@ -618,6 +629,16 @@ def build_mmppo_full_transformer_paper_group_bf16(cfg, layout, rollout):
     return build_mmppo_full_transformer_paper_group(cfg, layout, rollout, bf16=True)
 
 
+def build_mmppo_full_no_input_cache(cfg, layout, rollout):
+    """(c) computing the DAgger network's input layer on every mini-batch (no DAggerInputCache)."""
+    return _build_mmppo(cfg, rollout, backbone="mlp", imitation=True, input_cache=False)
+
+
+def build_mmppo_full_lazy_storage(cfg, layout, rollout):
+    """(c) gathering mini-batches with TorchRL's LazyTensorStorage (``td[index]``) instead of RowGatherStorage."""
+    return _build_mmppo(cfg, rollout, backbone="mlp", imitation=True, row_gather=False)
+
+
 def build_mmppo_full_bf16(cfg, layout, rollout):
     """(c) with bf16 autocast on the network forwards (the trainer's ``run.precision=bf16``)."""
     return _build_mmppo(cfg, rollout, backbone="mlp", imitation=True, bf16=True)
@@ -687,6 +708,8 @@ BUILDERS = {
     "mmppo_full_transformer_paper_group_bf16": build_mmppo_full_transformer_paper_group_bf16,
     "rsl_rl": build_rsl_rl,
     "mmppo_full_bf16": build_mmppo_full_bf16,
+    "mmppo_full_no_input_cache": build_mmppo_full_no_input_cache,
+    "mmppo_full_lazy_storage": build_mmppo_full_lazy_storage,
     "rsl_rl_bf16": build_rsl_rl_bf16,
 }
 

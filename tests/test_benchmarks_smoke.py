@@ -40,7 +40,7 @@ def test_json_has_documented_sections(result):
 
 def test_every_variant_ran(result):
     expected = {"clip_ppo", "clip_ppo_mm_nets", "mmppo_no_imitation", "mmppo_full", "mmppo_full_transformer",
-                "mmppo_full_bf16"}
+                "mmppo_full_bf16", "mmppo_full_no_input_cache", "mmppo_full_lazy_storage"}
     if HAS_RSL_RL:
         expected |= {"rsl_rl", "rsl_rl_bf16"}
     if HAS_RSL_RL:
@@ -60,6 +60,8 @@ def test_ratios_are_consistent(result):
     seconds = result["seconds_per_1k_frames"]
     ratios = result["ratios"]
     assert ratios["mmppo_full_vs_clip_ppo"] == pytest.approx(seconds["mmppo_full"] / seconds["clip_ppo"])
+    for ablation in ("no_input_cache", "lazy_storage"):
+        assert ratios[f"mmppo_full_vs_{ablation}"] == pytest.approx(seconds["mmppo_full"] / seconds[f"mmppo_full_{ablation}"])
     if HAS_RSL_RL:
         assert ratios["mmppo_full_vs_rsl_rl"] == pytest.approx(seconds["mmppo_full"] / seconds["rsl_rl"])
         assert set(result["targets"]) == {"mmppo_full_vs_rsl_rl", "mmppo_full_vs_clip_ppo",
