@@ -743,6 +743,8 @@ def run(cfg: BenchConfig, variants=VARIANTS, *, with_breakdown: bool = False) ->
     with torch.device(cfg.device):
         profile = breakdown(cfg, layout, rollout) if with_breakdown else None
     ratios = {key: seconds[a] / seconds[b] for key, (a, b) in RATIOS.items() if a in seconds and b in seconds}
+    # the same ratios of each variant's fastest round: on a machine whose rounds vary, the least disturbed
+    fastest = {key: raw[a]["min_s"] / raw[b]["min_s"] for key, (a, b) in RATIOS.items() if a in raw and b in raw}
     for name in EXTRA_VARIANTS:  # how many times faster than the reference
         if name in seconds:
             ratios[f"reference_paper_vs_{name}"] = REFERENCE_PAPER_S_PER_1K / seconds[name]
@@ -754,6 +756,7 @@ def run(cfg: BenchConfig, variants=VARIANTS, *, with_breakdown: bool = False) ->
     return {
         "seconds_per_1k_frames": seconds,
         "ratios": ratios,
+        "ratios_fastest_rounds": fastest,
         "targets": {**{k: {"max": v, "met": ratios[k] <= v} for k, v in TARGETS.items() if k in ratios},
                     **{k: {"min": v, "met": ratios[k] >= v} for k, v in TARGETS_MIN.items() if k in ratios}},
         "update_seconds": raw,
@@ -777,8 +780,9 @@ def format_result(result: dict) -> str:
     def target(k):
         return f"<= {TARGETS[k]}" if k in TARGETS else (f">= {TARGETS_MIN[k]}" if k in TARGETS_MIN else "")
 
-    ratio_rows = [[k, v, target(k)] for k, v in result["ratios"].items()]
-    lines.append(format_table(["ratio", "value", "target"], ratio_rows))
+    fastest = result.get("ratios_fastest_rounds", {})
+    ratio_rows = [[k, v, fastest.get(k, ""), target(k)] for k, v in result["ratios"].items()]
+    lines.append(format_table(["ratio", "value (medians)", "fastest rounds", "target"], ratio_rows))
     profile = result.get("breakdown_mmppo_full")
     if profile:
         rows = [[k, v, profile["share_of_update"].get(k, "")] for k, v in profile["ms_per_mini_batch"].items()]

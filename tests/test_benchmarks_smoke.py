@@ -60,6 +60,10 @@ def test_ratios_are_consistent(result):
     seconds = result["seconds_per_1k_frames"]
     ratios = result["ratios"]
     assert ratios["mmppo_full_vs_clip_ppo"] == pytest.approx(seconds["mmppo_full"] / seconds["clip_ppo"])
+    fastest = result["ratios_fastest_rounds"]
+    assert set(fastest) == set(ratios) - {k for k in ratios if k.startswith("reference_paper_vs_")}
+    minimum = {name: stats["min_s"] for name, stats in result["update_seconds"].items()}
+    assert fastest["mmppo_full_vs_clip_ppo"] == pytest.approx(minimum["mmppo_full"] / minimum["clip_ppo"])
     for ablation in ("no_input_cache", "lazy_storage"):
         assert ratios[f"mmppo_full_vs_{ablation}"] == pytest.approx(seconds["mmppo_full"] / seconds[f"mmppo_full_{ablation}"])
     if HAS_RSL_RL:
