@@ -172,6 +172,29 @@ def table(records: list[dict], every: int = 4) -> str:
     return "\n".join(rows)
 
 
+def compare(records: list[dict], arms: list[str], every: int = 2) -> str:
+    """A markdown table of ``arms`` side by side at the frames they all reached: per arm the success
+    of each seed and its mean, then episode steps and MPJPE (seeds ``0 / 1 / ...``)."""
+    by_arm: dict = {arm: sorted((r for r in records if r["arm"] == arm), key=lambda r: r["seed"]) for arm in arms}
+    missing = [arm for arm, recs in by_arm.items() if not recs]
+    if missing:
+        raise SystemExit(f"--compare: no curve for {missing}; arms with curves: {sorted({r['arm'] for r in records})}")
+    frames = [{p["frames"]: p for p in r["points"]} for recs in by_arm.values() for r in recs]
+    shared = sorted(set.intersection(*(set(f) for f in frames)))
+    head = "| frames (M) | " + " | ".join(f"{a}: success | mean | steps | MPJPE (mm)" for a in arms) + " |"
+    rows = [head, "|---" * (1 + 4 * len(arms)) + "|"]
+    for i in sorted({*range(every - 1, len(shared), every), len(shared) - 1}) if shared else []:
+        cells = [f"{shared[i] / 1e6:.2f}"]
+        for recs in by_arm.values():
+            pts = [{p["frames"]: p for p in r["points"]}[shared[i]] for r in recs]
+            cells += [" / ".join(f"{p['success_rate']:.2f}" for p in pts),
+                      f"{statistics.fmean(p['success_rate'] for p in pts):.3f}",
+                      " / ".join(f"{p['episode_steps']:.0f}" for p in pts),
+                      " / ".join(f"{p['mpjpe_local_mm']:.0f}" for p in pts)]
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--arms", nargs="+", default=["base256"])
@@ -184,12 +207,17 @@ def main(argv=None) -> dict:
     parser.add_argument("--runs", type=Path, default=Path("runs/recipe"))
     parser.add_argument("--list", action="store_true")
     parser.add_argument("--table", action="store_true", help="print the curves so far as a markdown table and stop")
+    parser.add_argument("--compare", nargs="+", metavar="ARM",
+                        help="print these arms' curves side by side at the frames all reached, and stop")
     args = parser.parse_args(argv)
     if args.list:
         for arm, over in ARMS.items():
             print(f"{arm}: {' '.join(over) or '(base)'}")
         for arm, (preset, over) in PRESET_ARMS.items():
             print(f"{arm}: --preset {preset} {' '.join(over)}")
+        return {}
+    if args.compare:
+        print(compare([json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))], args.compare))
         return {}
     if args.table:
         print(table([json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))]))

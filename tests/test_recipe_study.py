@@ -57,6 +57,18 @@ def test_table_rows_put_seeds_side_by_side():
     assert lines[2] == "| a | 0.20 | 3 / 2 | 0.75 / 0.25 | 100 / 80 | 100 / 120 |"
 
 
+def test_compare_puts_arms_side_by_side_at_the_frames_all_reached():
+    recs = [{"arm": "a", "seed": 0, "points": [_point(1e5, 60, 0.0, 50, 170), _point(2e5, 120, 0.5, 80, 120)]},
+            {"arm": "a", "seed": 1, "points": [_point(1e5, 60, 0.25, 55, 160), _point(2e5, 120, 0.75, 90, 110)]},
+            {"arm": "b", "seed": 0, "points": [_point(1e5, 70, 0.0, 40, 180), _point(2e5, 140, 0.25, 60, 150),
+                                              _point(3e5, 210, 1.0, 99, 50)]}]
+    lines = recipe_study.compare(recs, ["a", "b"], every=1).splitlines()
+    assert len(lines) == 4  # header, rule, 0.1M and 0.2M (b's 0.3M point is not shared)
+    assert lines[3] == "| 0.20 | 0.50 / 0.75 | 0.625 | 80 / 90 | 120 / 110 | 0.25 | 0.250 | 60 | 150 |"
+    with pytest.raises(SystemExit, match="no curve for"):
+        recipe_study.compare(recs, ["a", "c"])
+
+
 def test_study_resumes_and_keeps_its_points(tmp_path):
     tiny = ["env.num_envs=4", "ppo.steps_per_env=8", "ppo.num_epochs=1", "ppo.num_minibatches=1",
             "env.clips=[CMU_016_22]"]
