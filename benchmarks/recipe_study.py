@@ -47,6 +47,13 @@ PRESET_ARMS = {
     "walk_no_curriculum": ("walk", ("curriculum.enabled=false",)),
     # the assisted floating base: a PD wrench on the root toward the reference, fading out over 300 iterations
     "walk_assist": ("walk", ("stage2.assist.enabled=true", "stage2.assist.decay_iterations=300")),
+    # one lever each on top of the preset, first measured at the demo's budget (150 iterations, 1.23M frames)
+    "walk_std0.15": ("walk", ("network.actor_kwargs={init_std: 0.15}",)),  # initial action std 0.3 -> 0.15
+    "walk_gamma0.98": ("walk", ("ppo.gamma=0.98",)),  # a ~1.5 s horizon at 33 Hz instead of ~0.6 s
+    "walk_assist100": ("walk", ("stage2.assist.enabled=true", "stage2.assist.decay_iterations=100")),
+    # a looser termination early (0.6), tightened linearly to the env's 0.3 over 100 iterations
+    "walk_termination": ("walk", ("curriculum.termination_start=0.6", "curriculum.termination_iterations=100")),
+    "walk_epochs10": ("walk", ("ppo.num_epochs=10",)),  # twice the gradient steps per frame
 }
 # run-time settings of every arm: two arms share the 2 cores, one thread each
 RUNTIME = ("run.progress=false", "run.render=false", "env.nthread=1", "run.update_threads=1")
