@@ -39,6 +39,24 @@ def test_walk_arm_trains_the_walk_preset():
                                                                            "stage2.assist.decay_iterations"}
 
 
+@pytest.mark.parametrize("arm, lever", [
+    ("walk_std0.15", {"network.actor_kwargs": {"init_std": 0.15}}),
+    ("walk_gamma0.98", {"stage2.ppo.gamma": 0.98}),
+    ("walk_assist100", {"stage2.assist.enabled": True}),  # decay_iterations=100 is the default
+    ("walk_termination", {"stage2.curriculum.termination_start": 0.6, "stage2.curriculum.termination_iterations": 100}),
+    ("walk_epochs10", {"stage2.ppo.num_epochs": 10}),
+])
+def test_one_lever_arms_change_the_walk_preset_in_that_lever_only(arm, lever):
+    cfg, _ = recipe_study.arm_config(arm, seed=0, iterations=150, eval_every=25)
+    preset, flat = _flat(make_config("walk")), _flat(cfg)
+    assert flat["run.stages"] == [2]  # an un-prefixed override also sets stage 1, which this preset never trains
+    changed = {k for k in flat if flat[k] != preset.get(k) and not k.startswith("stage1.")}
+    assert changed - RUNTIME_KEYS == set(lever)
+    assert {k: flat[k] for k in lever} == lever
+    if arm == "walk_assist100":
+        assert flat["stage2.assist.decay_iterations"] == 100 and cfg.stage2.assist.scale(50) == 0.5
+
+
 def test_unknown_arm_names_the_known_ones():
     with pytest.raises(SystemExit, match="walk_no_curriculum"):
         recipe_study.arm_config("no_such_arm", seed=0, iterations=1, eval_every=1)
