@@ -202,6 +202,40 @@ def compare(records: list[dict], arms: list[str], every: int = 2) -> str:
     return "\n".join(rows)
 
 
+def levers(records: list[dict], arms: list[str], every: int = 2) -> str:
+    """A markdown table of one-lever arms against a base arm (``arms[0]``) at the frames all of them reached:
+    one row per arm, the mean over seeds of the eval seconds survived at each shared point (seeds in
+    brackets), then at the last shared point the change of that mean against the base, the mean success
+    and the mean root-relative MPJPE."""
+    by_arm: dict = {arm: sorted((r for r in records if r["arm"] == arm), key=lambda r: r["seed"]) for arm in arms}
+    missing = [arm for arm, recs in by_arm.items() if not recs]
+    if missing:
+        raise SystemExit(f"--levers: no curve for {missing}; arms with curves: {sorted({r['arm'] for r in records})}")
+    points = {arm: [{p["frames"]: p for p in r["points"]} for r in recs] for arm, recs in by_arm.items()}
+    shared = sorted(set.intersection(*(set(f) for per_seed in points.values() for f in per_seed)))
+    if not shared:
+        raise SystemExit(f"--levers: {arms} share no evaluation point (same frames)")
+    at = [shared[i] for i in sorted({*range(every - 1, len(shared), every), len(shared) - 1})]
+
+    def mean(arm, frames, key):
+        return statistics.fmean(f[frames][key] for f in points[arm])
+
+    last = at[-1]
+    head = ("| arm | " + " | ".join(f"seconds survived at {f / 1e6:.2f}M" for f in at)
+            + f" | change at {last / 1e6:.2f}M | success at {last / 1e6:.2f}M | MPJPE root-relative at {last / 1e6:.2f}M (mm) |")
+    rows = [head, "|---" * (len(at) + 4) + "|"]
+    for arm in arms:
+        cells = []
+        for f in at:
+            seeds = " / ".join(format(per_seed[f]["episode_s"], ".2f") for per_seed in points[arm])
+            cells.append(f"{mean(arm, f, 'episode_s'):.2f} ({seeds})")
+        change = mean(arm, last, "episode_s") - mean(arms[0], last, "episode_s")
+        cells += ["(base)" if arm == arms[0] else f"{change:+.2f} s", f"{mean(arm, last, 'success_rate'):.3f}",
+                  f"{mean(arm, last, 'mpjpe_local_mm'):.0f}"]
+        rows.append(f"| {arm} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--arms", nargs="+", default=["base256"])
@@ -216,6 +250,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--table", action="store_true", help="print the curves so far as a markdown table and stop")
     parser.add_argument("--compare", nargs="+", metavar="ARM",
                         help="print these arms' curves side by side at the frames all reached, and stop")
+    parser.add_argument("--levers", nargs="+", metavar="ARM",
+                        help="print the first arm (the base) and one-lever arms, a row each, at the frames all reached, and stop")
     args = parser.parse_args(argv)
     if args.list:
         for arm, over in ARMS.items():
@@ -225,6 +261,9 @@ def main(argv=None) -> dict:
         return {}
     if args.compare:
         print(compare([json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))], args.compare))
+        return {}
+    if args.levers:
+        print(levers([json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))], args.levers))
         return {}
     if args.table:
         print(table([json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))]))

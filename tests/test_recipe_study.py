@@ -87,6 +87,25 @@ def test_compare_puts_arms_side_by_side_at_the_frames_all_reached():
         recipe_study.compare(recs, ["a", "c"])
 
 
+def _seconds_point(frames, seconds, success, mpjpe):
+    return {"frames": frames, "episode_s": seconds, "success_rate": success, "mpjpe_local_mm": mpjpe}
+
+
+def test_levers_puts_one_row_per_arm_against_the_base():
+    recs = [{"arm": "base", "seed": 0, "points": [_seconds_point(1e5, 1.0, 0.0, 170), _seconds_point(2e5, 2.0, 0.25, 120)]},
+            {"arm": "base", "seed": 1, "points": [_seconds_point(1e5, 1.5, 0.0, 160), _seconds_point(2e5, 2.5, 0.0, 110)]},
+            {"arm": "x", "seed": 0, "points": [_seconds_point(1e5, 1.2, 0.0, 150), _seconds_point(2e5, 3.0, 0.5, 90),
+                                               _seconds_point(3e5, 3.3, 1.0, 50)]},
+            {"arm": "x", "seed": 1, "points": [_seconds_point(1e5, 1.4, 0.0, 150), _seconds_point(2e5, 2.6, 0.25, 100)]}]
+    lines = recipe_study.levers(recs, ["base", "x"], every=1).splitlines()
+    assert len(lines) == 4  # header, rule, a row per arm; x seed 0's 0.3M point is not shared
+    assert lines[0].startswith("| arm | seconds survived at 0.10M | seconds survived at 0.20M | change at 0.20M |")
+    assert lines[2] == "| base | 1.25 (1.00 / 1.50) | 2.25 (2.00 / 2.50) | (base) | 0.125 | 115 |"
+    assert lines[3] == "| x | 1.30 (1.20 / 1.40) | 2.80 (3.00 / 2.60) | +0.55 s | 0.375 | 95 |"
+    with pytest.raises(SystemExit, match="no curve for"):
+        recipe_study.levers(recs, ["base", "y"])
+
+
 def test_study_resumes_and_keeps_its_points(tmp_path):
     tiny = ["env.num_envs=4", "ppo.steps_per_env=8", "ppo.num_epochs=1", "ppo.num_minibatches=1",
             "env.clips=[CMU_016_22]"]
