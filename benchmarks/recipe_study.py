@@ -54,6 +54,7 @@ PRESET_ARMS = {
     # a looser termination early (0.6), tightened linearly to the env's 0.3 over 100 iterations
     "walk_termination": ("walk", ("curriculum.termination_start=0.6", "curriculum.termination_iterations=100")),
     "walk_epochs10": ("walk", ("ppo.num_epochs=10",)),  # twice the gradient steps per frame
+    "walk_lr1e-3": ("walk", ("ppo.lr=1e-3",)),
 }
 # run-time settings of every arm: two arms share the 2 cores, one thread each
 RUNTIME = ("run.progress=false", "run.render=false", "env.nthread=1", "run.update_threads=1")

@@ -45,6 +45,7 @@ def test_walk_arm_trains_the_walk_preset():
     ("walk_assist100", {"stage2.assist.enabled": True}),  # decay_iterations=100 is the default
     ("walk_termination", {"stage2.curriculum.termination_start": 0.6, "stage2.curriculum.termination_iterations": 100}),
     ("walk_epochs10", {"stage2.ppo.num_epochs": 10}),
+    ("walk_lr1e-3", {"stage2.ppo.lr": 1e-3}),
 ])
 def test_one_lever_arms_change_the_walk_preset_in_that_lever_only(arm, lever):
     cfg, _ = recipe_study.arm_config(arm, seed=0, iterations=150, eval_every=25)
