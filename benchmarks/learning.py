@@ -63,7 +63,10 @@ reference root position spreads up to 10x wider than on the fixed base and the r
 1.03 s with stage 1's (``benchmarks/handoff_probe.py``, seeds 0 / 1). ``walk_ground_assist_lambda0_mse`` is
 ``walk_ground_assist_lambda0`` with ``stage2.teacher.teacher_coef_mode=mse``: the imitation term is the squared
 distance of the student's mean to the DAgger network's (mean over the action dims), which leaves the student's
-std to PPO from the first stage-2 iteration. ``--stage1-from RUNS`` copies each seed's finished stage 1 from another
+std to PPO from the first stage-2 iteration. ``walk_ground_assist_lambda0_fresh_critic`` is
+``walk_ground_assist_lambda0`` with ``stage2.critic_handoff=false``: stage 2 starts from stage 1's actor and
+normaliser but a freshly initialised critic (stage 1's learned the values of a base that never falls).
+``--stage1-from RUNS`` copies each seed's finished stage 1 from another
 protocol's run folders (refused unless its configuration, stage 2's section aside, is this one's), so
 protocols that differ in stage 2 alone share one stage 1.
 
@@ -152,6 +155,7 @@ ASSIST = ("stage2.assist.enabled=true", "stage2.assist.decay_iterations=150")
 LAMBDA0 = ("stage2.teacher.teacher_loss_coef_range=[0.0, 1.0]",)
 NORM_HANDOFF = ("stage2.normalizer_handoff_weight=0.01",)
 MSE = ("stage2.teacher.teacher_coef_mode=mse",)
+FRESH_CRITIC = ("stage2.critic_handoff=false",)
 WALK_GROUND_ASSIST = dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST)
 PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK, "walk_ground_assist": WALK_GROUND_ASSIST,
              "walk_ground": dataclasses.replace(WALK, dagger_overrides=GROUND),
@@ -160,7 +164,9 @@ PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK, "walk_ground_assist": WALK_GR
              "walk_ground_assist_lambda0_norm": dataclasses.replace(
                  WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + NORM_HANDOFF),
              "walk_ground_assist_lambda0_mse": dataclasses.replace(
-                 WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + MSE)}
+                 WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + MSE),
+             "walk_ground_assist_lambda0_fresh_critic": dataclasses.replace(
+                 WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + FRESH_CRITIC)}
 PROGRESS_FILE = "progress.json"
 QUICK = Protocol(clips=CLIPS[:2], seeds=(0, 1), num_envs=8, steps_per_env=16, stage1_iterations=2,
                  stage2_iterations=2, eval_every=2, eval_episodes=1, final_eval_episodes=1, eval_max_steps=20,

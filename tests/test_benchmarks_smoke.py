@@ -261,7 +261,8 @@ def test_learning_walk_ground_assist_changes_only_the_dagger_arm(tmp_path):
     lambda0 = config_to_dict(learning._config(learning.PROTOCOLS["walk_ground_assist_lambda0"], 0, scratch=False,
                                               eval_every=25))
     for name, section, key, value in (("walk_ground_assist_lambda0_norm", None, "normalizer_handoff_weight", 0.01),
-                                      ("walk_ground_assist_lambda0_mse", "teacher", "teacher_coef_mode", "mse")):
+                                      ("walk_ground_assist_lambda0_mse", "teacher", "teacher_coef_mode", "mse"),
+                                      ("walk_ground_assist_lambda0_fresh_critic", None, "critic_handoff", False)):
         variant = config_to_dict(learning._config(learning.PROTOCOLS[name], 0, scratch=False, eval_every=25))
         where = variant["stage2"] if section is None else variant["stage2"][section]
         assert where[key] == value

@@ -121,6 +121,31 @@ def test_normalizer_handoff_weight_scales_how_much_stage1_statistics_weigh(stage
     assert moved, "a quarter-weight prior must move further toward stage 2's data than the full one"
 
 
+def test_critic_handoff_false_starts_stage2_with_a_fresh_critic_and_stage1_actor(stage1_run, tmp_path):
+    """critic_handoff=false: the actor (and so the DAgger network's base) is stage 1's, the critic is the one a
+    stage started without a checkpoint builds from the same seed, not stage 1's; the default hands both off."""
+    root, s1 = stage1_run
+    stage1 = _params(s1)
+    built = {}
+    for name, extra, init in (("handoff", (), root), ("fresh", ("stage2.critic_handoff=false",), root),
+                              ("scratch", ("stage2.teacher.enabled=false",), None)):
+        trainer = StageTrainer(tiny_config(*extra), 2, tmp_path / name, init_from=init)
+        try:
+            built[name] = _params(trainer)
+        finally:
+            trainer.close()
+    critic = [k for k in stage1 if k.startswith("critic.")]
+    actor = [k for k in stage1 if k.startswith("actor.")]
+    assert critic and actor
+    for k in actor:
+        assert torch.equal(built["handoff"][k], stage1[k]) and torch.equal(built["fresh"][k], stage1[k]), k
+    for k in critic:
+        assert torch.equal(built["handoff"][k], stage1[k]), k
+        assert torch.equal(built["fresh"][k], built["scratch"][k]), k
+    weights = [k for k in critic if k.endswith("weight")]
+    assert weights and all(not torch.equal(built["fresh"][k], stage1[k]) for k in weights)
+
+
 def test_make_env_copies_the_normalizer_state_it_starts_from(stage1_run):
     """VecNormV2 updates its statistics in place: the state handed to make_env (a checkpoint's, here at
     weight 0.5) must not change while that env collects, and the env's own statistics must."""

@@ -155,6 +155,12 @@ class StageConfig:
     lets stage 2's own statistics take over after about 1% of stage 1's frames; 0 starts them afresh
     from stage 2's first step."""
 
+    critic_handoff: bool = True
+    """A stage started from a stage-1 checkpoint (stage 2) starts its critic from stage 1's (``True``) or from
+    a fresh initialisation (``False``; the actor, the normaliser and the DAgger network still come from stage 1).
+    Stage 1's critic learned the values of a fixed base that never falls; under full physics episodes end
+    within ~2 s, so its first stage-2 estimates are too high for every state."""
+
     def validate(self, path: str) -> None:
         _check(self.iterations >= 1, f"{path}.iterations", self.iterations, "must be >= 1")
         _check(0.0 <= self.normalizer_handoff_weight <= 1.0, f"{path}.normalizer_handoff_weight",

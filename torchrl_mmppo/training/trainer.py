@@ -200,7 +200,8 @@ class StageTrainer(StageParts):
 
     # ------------------------------------------------------------------ construction
     def _load_init(self, state: dict) -> None:
-        for name, module in (("actor", self.actor), ("critic", self.critic)):
+        handed_off = (("actor", self.actor), ("critic", self.critic)) if self.scfg.critic_handoff else (("actor", self.actor),)
+        for name, module in handed_off:
             try:
                 module.load_state_dict(state[name])
             except (RuntimeError, KeyError) as err:
