@@ -566,7 +566,9 @@ def _parse(argv) -> argparse.Namespace:
                              "the two; walk_ground_assist_lambda0: walk_ground_assist with the imitation weight decaying to 0 "
                              "instead of to its 0.05 floor; walk_ground_assist_lambda0_norm: that, with stage 1's "
                              "observation statistics weighing 1%% of their frames at the hand-off; "
-                             "walk_ground_assist_lambda0_mse: walk_ground_assist_lambda0 imitating the mean only")
+                             "walk_ground_assist_lambda0_mse: walk_ground_assist_lambda0 imitating the mean only; "
+                             "walk_ground_assist_lambda0_fresh_critic: walk_ground_assist_lambda0 with a fresh "
+                             "stage-2 critic")
     parser.add_argument("--quick", action="store_true", help="toy sizes, 2 seeds (checks the pipeline)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply both stages' iteration counts")
