@@ -248,6 +248,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/recipe"))
     parser.add_argument("--runs", type=Path, default=Path("runs/recipe"))
     parser.add_argument("--list", action="store_true")
+    parser.add_argument("--summary", action="store_true",
+                        help="train nothing: rewrite summary.json and study.png from the curves in --out")
     parser.add_argument("--table", action="store_true", help="print the curves so far as a markdown table and stop")
     parser.add_argument("--compare", nargs="+", metavar="ARM",
                         help="print these arms' curves side by side at the frames all reached, and stop")
@@ -269,7 +271,7 @@ def main(argv=None) -> dict:
     if args.table:
         print(table([json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))]))
         return {}
-    records = [run_arm(arm, seed, args) for arm in args.arms for seed in args.seeds]
+    records = [] if args.summary else [run_arm(arm, seed, args) for arm in args.arms for seed in args.seeds]
     all_records = [json.loads(p.read_text()) for p in sorted(args.out.glob(f"*/{CURVE}"))]
     summary = summarize(all_records)
     write_json(args.out / "summary.json", {"base": list(BASE), "arms": {a: list(ARMS[a]) for a in ARMS},

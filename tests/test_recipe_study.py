@@ -125,6 +125,10 @@ def test_study_resumes_and_keeps_its_points(tmp_path):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["final"]["walk"]["0"]["iteration"] == 2
     assert "walk" in summary["preset_arms"]
+    (tmp_path / "out" / "summary.json").unlink()
+    recipe_study.main([*argv, "--iterations", "3", "--summary"])  # rewrites the summary, trains nothing
+    assert json.loads((tmp_path / "out" / "summary.json").read_text()) == summary
+    assert [p["iteration"] for p in json.loads(curve.read_text())["points"]] == [1, 2]
 
 
 WALK = ROOT / "benchmarks" / "results" / "recipe" / "walk"
