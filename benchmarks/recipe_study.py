@@ -180,21 +180,26 @@ def table(records: list[dict], every: int = 4) -> str:
     return "\n".join(rows)
 
 
-def compare(records: list[dict], arms: list[str], every: int = 2) -> str:
-    """A markdown table of ``arms`` side by side at the frames they all reached: per arm the success
-    of each seed and its mean, then episode steps and MPJPE (seeds ``0 / 1 / ...``)."""
+def _shared_points(records: list[dict], arms: list[str], option: str) -> tuple[dict, list]:
+    """Per arm, each seed's points keyed by frames (seeds in order), and the frames every seed of every arm reached."""
     by_arm: dict = {arm: sorted((r for r in records if r["arm"] == arm), key=lambda r: r["seed"]) for arm in arms}
     missing = [arm for arm, recs in by_arm.items() if not recs]
     if missing:
-        raise SystemExit(f"--compare: no curve for {missing}; arms with curves: {sorted({r['arm'] for r in records})}")
-    frames = [{p["frames"]: p for p in r["points"]} for recs in by_arm.values() for r in recs]
-    shared = sorted(set.intersection(*(set(f) for f in frames)))
+        raise SystemExit(f"{option}: no curve for {missing}; arms with curves: {sorted({r['arm'] for r in records})}")
+    points = {arm: [{p["frames"]: p for p in r["points"]} for r in recs] for arm, recs in by_arm.items()}
+    return points, sorted(set.intersection(*(set(f) for per_seed in points.values() for f in per_seed)))
+
+
+def compare(records: list[dict], arms: list[str], every: int = 2) -> str:
+    """A markdown table of ``arms`` side by side at the frames they all reached: per arm the success
+    of each seed and its mean, then episode steps and MPJPE (seeds ``0 / 1 / ...``)."""
+    points, shared = _shared_points(records, arms, "--compare")
     head = "| frames (M) | " + " | ".join(f"{a}: success | mean | steps | MPJPE (mm)" for a in arms) + " |"
     rows = [head, "|---" * (1 + 4 * len(arms)) + "|"]
     for i in sorted({*range(every - 1, len(shared), every), len(shared) - 1}) if shared else []:
         cells = [f"{shared[i] / 1e6:.2f}"]
-        for recs in by_arm.values():
-            pts = [{p["frames"]: p for p in r["points"]}[shared[i]] for r in recs]
+        for per_seed in points.values():
+            pts = [f[shared[i]] for f in per_seed]
             cells += [" / ".join(f"{p['success_rate']:.2f}" for p in pts),
                       f"{statistics.fmean(p['success_rate'] for p in pts):.3f}",
                       " / ".join(f"{p['episode_steps']:.0f}" for p in pts),
@@ -208,12 +213,7 @@ def levers(records: list[dict], arms: list[str], every: int = 2) -> str:
     one row per arm, the mean over seeds of the eval seconds survived at each shared point (seeds in
     brackets), then at the last shared point the change of that mean against the base, the mean success
     and the mean root-relative MPJPE."""
-    by_arm: dict = {arm: sorted((r for r in records if r["arm"] == arm), key=lambda r: r["seed"]) for arm in arms}
-    missing = [arm for arm, recs in by_arm.items() if not recs]
-    if missing:
-        raise SystemExit(f"--levers: no curve for {missing}; arms with curves: {sorted({r['arm'] for r in records})}")
-    points = {arm: [{p["frames"]: p for p in r["points"]} for r in recs] for arm, recs in by_arm.items()}
-    shared = sorted(set.intersection(*(set(f) for per_seed in points.values() for f in per_seed)))
+    points, shared = _shared_points(records, arms, "--levers")
     if not shared:
         raise SystemExit(f"--levers: {arms} share no evaluation point (same frames)")
     at = [shared[i] for i in sorted({*range(every - 1, len(shared), every), len(shared) - 1})]
