@@ -55,6 +55,11 @@ PRESET_ARMS = {
     "walk_termination": ("walk", ("curriculum.termination_start=0.6", "curriculum.termination_iterations=100")),
     "walk_epochs10": ("walk", ("ppo.num_epochs=10",)),  # twice the gradient steps per frame
     "walk_lr1e-3": ("walk", ("ppo.lr=1e-3",)),
+    "walk_lambda0.98": ("walk", ("ppo.lmbda=0.98",)),  # GAE lambda 0.95 -> 0.98: longer credit, noisier advantages
+    "walk_minibatches8": ("walk", ("ppo.num_minibatches=8",)),  # 1024-frame mini-batches, twice the gradient steps
+    "walk_no_value_clip": ("walk", ("ppo.clip_value=false",)),  # plain squared value error
+    "walk_residual0.5": ("walk", ("env.residual_scale=0.5",)),  # half the residual range around the reference pose
+    "walk_reward_scale1": ("walk", ("ppo.reward_scale=1.0",)),  # unscaled rewards in GAE (0.1 by default)
 }
 # run-time settings of every arm: two arms share the 2 cores, one thread each
 RUNTIME = ("run.progress=false", "run.render=false", "env.nthread=1", "run.update_threads=1")

@@ -46,6 +46,11 @@ def test_walk_arm_trains_the_walk_preset():
     ("walk_termination", {"stage2.curriculum.termination_start": 0.6, "stage2.curriculum.termination_iterations": 100}),
     ("walk_epochs10", {"stage2.ppo.num_epochs": 10}),
     ("walk_lr1e-3", {"stage2.ppo.lr": 1e-3}),
+    ("walk_lambda0.98", {"stage2.ppo.lmbda": 0.98}),
+    ("walk_minibatches8", {"stage2.ppo.num_minibatches": 8}),
+    ("walk_no_value_clip", {"stage2.ppo.clip_value": False}),
+    ("walk_residual0.5", {"stage2.env.residual_scale": 0.5}),
+    ("walk_reward_scale1", {"stage2.ppo.reward_scale": 1.0}),
 ])
 def test_one_lever_arms_change_the_walk_preset_in_that_lever_only(arm, lever):
     cfg, _ = recipe_study.arm_config(arm, seed=0, iterations=150, eval_every=25)
