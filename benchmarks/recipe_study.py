@@ -61,6 +61,7 @@ PRESET_ARMS = {
     "walk_residual0.5": ("walk", ("env.residual_scale=0.5",)),  # half the residual range around the reference pose
     "walk_reward_scale1": ("walk", ("ppo.reward_scale=1.0",)),  # unscaled rewards in GAE (0.1 by default)
     "walk_entropy0.005": ("walk", ("ppo.entropy_coeff=0.005",)),  # an entropy bonus (summed over the 56 dims), mjlab's value
+    "walk_alive0.2": ("walk", ("env.reward_weights={alive: 0.2}",)),  # a survival bonus per step beside CoMic's ~0.4
 }
 # run-time settings of every arm: two arms share the 2 cores, one thread each
 RUNTIME = ("run.progress=false", "run.render=false", "env.nthread=1", "run.update_threads=1")

@@ -52,6 +52,7 @@ def test_walk_arm_trains_the_walk_preset():
     ("walk_residual0.5", {"stage2.env.residual_scale": 0.5}),
     ("walk_reward_scale1", {"stage2.ppo.reward_scale": 1.0}),
     ("walk_entropy0.005", {"stage2.ppo.entropy_coeff": 0.005}),
+    ("walk_alive0.2", {"stage2.env.reward_weights": {"alive": 0.2}}),
 ])
 def test_one_lever_arms_change_the_walk_preset_in_that_lever_only(arm, lever):
     cfg, _ = recipe_study.arm_config(arm, seed=0, iterations=150, eval_every=25)
