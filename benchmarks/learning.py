@@ -157,6 +157,10 @@ NORM_HANDOFF = ("stage2.normalizer_handoff_weight=0.01",)
 MSE = ("stage2.teacher.teacher_coef_mode=mse",)
 FRESH_CRITIC = ("stage2.critic_handoff=false",)
 WALK_GROUND_ASSIST = dataclasses.replace(WALK, dagger_overrides=GROUND + ASSIST)
+# the action space DAgger-MMPPO was designed for (GBC, Isaac Lab's JointPositionAction): joint targets
+# around a fixed standing pose, scale 0.5 (issue 29's ablation; transforms/action_modes.py)
+DEFAULT_OFFSET = ("env.action_mode=default_offset", "env.action_scale=0.5")
+WALK_DEFAULT_OFFSET = dataclasses.replace(WALK, overrides=WALK.overrides + DEFAULT_OFFSET)
 PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK, "walk_ground_assist": WALK_GROUND_ASSIST,
              "walk_ground": dataclasses.replace(WALK, dagger_overrides=GROUND),
              "walk_assist": dataclasses.replace(WALK, dagger_overrides=ASSIST),
@@ -166,7 +170,10 @@ PROTOCOLS = {"quickstart": PROTOCOL, "walk": WALK, "walk_ground_assist": WALK_GR
              "walk_ground_assist_lambda0_mse": dataclasses.replace(
                  WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + MSE),
              "walk_ground_assist_lambda0_fresh_critic": dataclasses.replace(
-                 WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + FRESH_CRITIC)}
+                 WALK, dagger_overrides=GROUND + ASSIST + LAMBDA0 + FRESH_CRITIC),
+             "walk_default_offset": WALK_DEFAULT_OFFSET,
+             "walk_default_offset_ground_assist_lambda0": dataclasses.replace(
+                 WALK_DEFAULT_OFFSET, dagger_overrides=GROUND + ASSIST + LAMBDA0)}
 PROGRESS_FILE = "progress.json"
 QUICK = Protocol(clips=CLIPS[:2], seeds=(0, 1), num_envs=8, steps_per_env=16, stage1_iterations=2,
                  stage2_iterations=2, eval_every=2, eval_episodes=1, final_eval_episodes=1, eval_max_steps=20,
@@ -568,7 +575,9 @@ def _parse(argv) -> argparse.Namespace:
                              "observation statistics weighing 1%% of their frames at the hand-off; "
                              "walk_ground_assist_lambda0_mse: walk_ground_assist_lambda0 imitating the mean only; "
                              "walk_ground_assist_lambda0_fresh_critic: walk_ground_assist_lambda0 with a fresh "
-                             "stage-2 critic")
+                             "stage-2 critic; walk_default_offset, walk_default_offset_ground_assist_lambda0: walk and "
+                             "walk_ground_assist_lambda0 with actions around a fixed standing pose (env.action_mode="
+                             "default_offset, scale 0.5) instead of the reference pose")
     parser.add_argument("--quick", action="store_true", help="toy sizes, 2 seeds (checks the pipeline)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply both stages' iteration counts")

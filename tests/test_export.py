@@ -35,7 +35,13 @@ BACKBONES = {
     # a reference-free student pi(o): the export takes no ref_observation / ref_mask inputs
     "transformer_noref": ["network.backbone=transformer", "network.actor_kwargs={transformer: cpu, use_reference: false}",
                           "network.critic_kwargs={transformer: cpu}"],
+    # the other action modes (transforms/action_modes.py): the command's offset is folded into the export
+    "mlp_default_offset": ["network.actor_kwargs={hidden_sizes: [32, 32]}", "network.critic_kwargs={hidden_sizes: [32, 32]}",
+                           "env.action_mode=default_offset", "env.action_scale=0.5"],
+    "mlp_absolute": ["network.actor_kwargs={hidden_sizes: [32, 32]}", "network.critic_kwargs={hidden_sizes: [32, 32]}",
+                     "env.action_mode=absolute"],
 }
+MODES = {"mlp_default_offset": "default_offset", "mlp_absolute": "absolute"}
 TOLERANCE = 1e-5
 NUM_ENVS, ROUNDS, STEPS = 16, 2, 4  # 16 envs x 2 rounds x (reset + 3 steps) = 128 observations
 
@@ -106,15 +112,15 @@ def _paired_actions(run, export_dir, network):
     from torchrl_mmppo.deploy import ExportedPolicy
     from torchrl_mmppo.deploy.export import EVAL_SEED, find_checkpoint
     from torchrl_mmppo.deploy.playback import make_play_env
-    from torchrl_mmppo.transforms.residual_action import ReferenceResidualAction
     from torchrl_mmppo.training.evaluate import load_policy
+    from torchrl_mmppo.transforms.action_modes import ActionMode
 
     ckpt = find_checkpoint(run)
     policy = ExportedPolicy.load(export_dir)
     env, actor, _, scfg = load_policy(ckpt, num_envs=NUM_ENVS)
     eager_net = _eager_network(ckpt, network, actor, scfg)
     raw = make_play_env(policy.metadata, num_envs=NUM_ENVS, seed=EVAL_SEED)  # load_policy's seed: same auto-resets
-    residual = next(t for t in env.transform if isinstance(t, ReferenceResidualAction))
+    mode = next(t for t in env.transform if isinstance(t, ActionMode))  # the training stack's own action transform
     rng = np.random.default_rng(0)
     n_clips = raw.core.reference.length.shape[0]
     exported, eager, masks = [], [], []
@@ -126,7 +132,7 @@ def _paired_actions(run, export_dir, network):
             for _ in range(STEPS):
                 td = eager_net(td)
                 key = ("dagger", "action") if network == "dagger" else "action"
-                command = residual.inv(td.select(key).rename_key_(key, "action"))["action"].clamp(-1, 1)
+                command = mode.inv(td.select(key).rename_key_(key, "action"))["action"].clamp(-1, 1)
                 inputs = policy.inputs_from(td_raw, raw.core.reference_action(1))
                 exported.append(policy(*inputs))
                 eager.append(command)
@@ -143,6 +149,7 @@ def _paired_actions(run, export_dir, network):
 CASES = [(b, f, "student") for b in ("mlp", "transformer") for f in ("torchscript", "onnx")]
 CASES += [("transformer_noref", "onnx", "student")]
 CASES += [("mlp", "onnx", "dagger"), ("transformer", "torchscript", "dagger")]
+CASES += [(b, "torchscript", "student") for b in MODES] + [("mlp_default_offset", "onnx", "student")]
 
 
 @pytest.mark.parametrize("backbone,fmt,network", CASES)
@@ -162,7 +169,10 @@ def test_exported_policy_matches_the_training_stack(runs, exports, backbone, fmt
     meta = json.loads((out / "policy.json").read_text())
     expected = ["observation", "reference_action"] if backbone.endswith("noref") else \
         ["observation", "ref_observation", "ref_mask", "reference_action"]
+    if backbone in MODES:  # no reference action: the offset is a constant of the module, or there is none
+        expected = expected[:-1]
     assert [i["name"] for i in meta["inputs"]] == expected
+    assert meta["action"]["action_mode"] == MODES.get(backbone, "reference_residual")
     assert meta["parity"]["samples"] >= 100 and meta["parity"]["max_abs_diff"] <= TOLERANCE
 
 
@@ -224,7 +234,9 @@ def test_play_reports_what_eval_reports(runs, exports, tmp_path, backbone):
     for key in ("overall", "per_clip", "baseline", "clips", "control_dt", "max_steps", "episodes_per_clip"):
         assert res[key] == ev[key], key
     assert json.loads(files[0].read_text())["overall"] == ev["overall"]
-    assert ev["overall"]["episode_steps"] > 10 and ev["overall"] != ev["baseline"]["overall"]
+    # an untrained absolute-target policy commands about mid-range on every joint: it falls within ~8 steps
+    assert ev["overall"]["episode_steps"] > (5 if backbone == "mlp_absolute" else 10)
+    assert ev["overall"] != ev["baseline"]["overall"]
     if backbone == "mlp" and all(_has(m) for m in ("onnxscript", "onnxruntime")):
         res, _, _ = play(exports(backbone, "onnx"), clips=PLAY_CLIPS, episodes=1, max_steps=20, render=False,
                          baseline=False, out=tmp_path / "onnx")

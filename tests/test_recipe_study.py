@@ -49,7 +49,7 @@ def test_walk_arm_trains_the_walk_preset():
     ("walk_lambda0.98", {"stage2.ppo.lmbda": 0.98}),
     ("walk_minibatches8", {"stage2.ppo.num_minibatches": 8}),
     ("walk_no_value_clip", {"stage2.ppo.clip_value": False}),
-    ("walk_residual0.5", {"stage2.env.residual_scale": 0.5}),
+    ("walk_residual0.5", {"stage2.env.action_scale": 0.5}),
     ("walk_reward_scale1", {"stage2.ppo.reward_scale": 1.0}),
     ("walk_entropy0.005", {"stage2.ppo.entropy_coeff": 0.005}),
     ("walk_alive0.2", {"stage2.env.reward_weights": {"alive": 0.2}}),

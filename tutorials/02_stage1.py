@@ -8,7 +8,7 @@ the adaptive-KL learning rate) and writes a stage folder with checkpoints and me
 evaluate the final policy per clip with deterministic actions.
 
 The policy's action is a residual around the action that holds the next reference pose
-(`env.residual_actions`, on by default): a zero action already tracks the reference open loop.
+(`env.action_mode=reference_residual`, the default): a zero action already tracks the reference open loop.
 
 Run:  python tutorials/02_stage1.py --iterations 10        (the folder is reused by tutorial 03)
 """

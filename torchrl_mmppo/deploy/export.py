@@ -166,13 +166,17 @@ def _deployed_policy(ckpt: str | Path, *, network: str = "student"):
         observation=list(zip(keys[:n_obs], backbone.obs_shapes.values())),
         reference=list(zip(keys[n_obs:n_obs + n_ref], backbone.ref_shapes.values())),
         has_mask=backbone.has_mask,
-        residual=scfg.env.residual_actions,
+        residual=scfg.env.action_mode == "reference_residual",
         action_dim=int(env.action_spec.shape[-1]),
     )
     if backbone.has_mask and keys[-1] != "ref_mask":
         raise ExportError(f"the network reads its mask from {keys[-1]!r}; the export expects 'ref_mask'")
+    mode, scale = scfg.env.action_mode, scfg.env.action_scale
+    offset = _action_mode(env).offset() if mode == "default_offset" else None
     policy = DeployedPolicy(_without_adapters(backbone), layout, _normalizer_stats(env),
-                            residual_scale=scfg.env.residual_scale if scfg.env.residual_actions else None)
+                            residual_scale=scale if mode == "reference_residual" else None,
+                            default_action=None if offset is None else offset.detach().cpu(),
+                            offset_scale=scale if mode == "default_offset" else None)
     return policy.eval().requires_grad_(False), eager, env, state  # inference only: outputs need no graph
 
 
@@ -258,10 +262,12 @@ def write_export(policy: DeployedPolicy, example: list[torch.Tensor], out: str |
     meaning = "the env's action in [-1, 1] (actuator order), deterministic (the Gaussian mean"
     if layout.residual:
         meaning += f", as a residual: {policy.residual_scale} * mean + reference_action"
+    elif policy.action_mode == "default_offset":
+        meaning += f", as an offset: {policy.offset_scale} * mean + default_action"
     full = {"format": format, "file": FORMATS[format], "inputs": layout.describe(),
             "outputs": [{"name": "action", "dtype": "float32", "shape": ["B", layout.action_dim],
                          "meaning": meaning + "), clipped to [-1, 1]"}],
-            **(metadata or {})}
+            "action": policy.describe_action(), **(metadata or {})}
     path = out / METADATA
     path.write_text(json.dumps(full, indent=2))
     return path
@@ -364,13 +370,12 @@ def _parity(out: Path, eager, env, samples: list, inputs: list[torch.Tensor]) ->
 @torch.no_grad()
 def _eager_actions(eager, env, samples: list) -> torch.Tensor:
     """The actions the TRAINING stack takes on raw observations: the env's normaliser (``VecNormV2``,
-    frozen) -> the TorchRL actor or DAgger network in deterministic mode -> ``ReferenceResidualAction``
-    -> the env's clip to [-1, 1]."""
+    frozen) -> the TorchRL actor or DAgger network in deterministic mode -> the env's action mode
+    (``ReferenceResidualAction``, ``DefaultOffsetAction`` or ``AbsoluteAction``) -> the env's clip to [-1, 1]."""
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from torchrl_mmppo.transforms.normalize import get_vecnorm
-    from torchrl_mmppo.transforms.residual_action import ReferenceResidualAction
 
     vecnorm = get_vecnorm(env)
     vecnorm.set_missing_tolerance(True)
@@ -379,7 +384,19 @@ def _eager_actions(eager, env, samples: list) -> torch.Tensor:
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = eager(td)
     action = td.get(("dagger", "action")) if ("dagger", "action") in td.keys(True) else td.get("action")
-    residual = [t for t in env.transform if isinstance(t, ReferenceResidualAction)]
-    if residual:
-        action = residual[0].residual_scale * action + td.get("reference_action")
+    mode = _action_mode(env)
+    if mode.mode == "reference_residual":
+        action = mode.scale * action + td.get("reference_action")
+    elif mode.mode == "default_offset":
+        action = mode.scale * action + mode.offset().to(action)
     return action.clamp(-1.0, 1.0)
+
+
+def _action_mode(env):
+    """The env's :class:`~torchrl_mmppo.transforms.action_modes.ActionMode` transform (every run env has one)."""
+    from torchrl_mmppo.transforms.action_modes import ActionMode
+
+    modes = [t for t in env.transform if isinstance(t, ActionMode)]
+    if len(modes) != 1:
+        raise ExportError(f"the stage's env has {len(modes)} action-mode transforms, expected 1")
+    return modes[0]

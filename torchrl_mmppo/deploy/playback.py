@@ -22,6 +22,7 @@ import torch
 
 from torchrl_mmppo.deploy.runtime import ExportedPolicy, ExportError
 from torchrl_mmppo.rollout import evaluate_episodes, record_episode, write_media
+from torchrl_mmppo.transforms.action_modes import zero_action_control
 
 __all__ = ["play", "make_play_env"]
 
@@ -57,9 +58,23 @@ def _exported_actor(policy: ExportedPolicy, env):
     return act
 
 
-def _hold_reference(env):
-    """The zero-residual control of ``eval``'s baseline on the raw env: the action holding the next reference pose."""
+def _action_mode(metadata: dict[str, Any]) -> str:
+    """The exported policy's action mode (exports older than ``policy.json``'s ``"action"`` were residual or absolute)."""
+    if "action" in metadata:
+        return metadata["action"]["action_mode"]
+    return "reference_residual" if any(i["name"] == "reference_action" for i in metadata["inputs"]) else "absolute"
+
+
+def _zero_action_control(env, metadata: dict[str, Any]):
+    """``eval``'s baseline on the raw env: the command of a zero policy action in the export's action mode
+    (the next reference pose, the default pose of ``policy.json``, or mid-range)."""
     core = env.core
+    mode = _action_mode(metadata)
+    if mode == "default_offset":
+        hold = torch.tensor(metadata["action"]["default_action"], dtype=torch.float32)
+        return lambda td: td.set("action", hold.expand(*td.batch_size, -1).clone())
+    if mode == "absolute" and "action" in metadata:
+        return lambda td: td.set("action", torch.zeros(*td.batch_size, env.action_spec.shape[-1]))
     return lambda td: td.set("action", torch.as_tensor(core.reference_action(1), dtype=torch.float32))
 
 
@@ -86,7 +101,7 @@ def play(export_dir: str | Path, *, clips: Sequence[str] | None = None, episodes
         render: also write ``filmstrip_stage<s>_<clip>.png`` and ``clip_stage<s>_<clip>.mp4`` of the
             first clip (default: the stage's first training clip, as ``render`` does).
         render_steps: control steps rendered (default: the run's ``render_steps``).
-        baseline: also play the zero-residual control (``"baseline"``, as in ``eval``).
+        baseline: also play the zero-action control of the export's action mode (``"baseline"``, as in ``eval``).
         seed: start-state seed (default: ``eval``'s).
 
     Returns ``(results, files, note)``: the eval results, the files written, and a note when the
@@ -114,7 +129,7 @@ def play(export_dir: str | Path, *, clips: Sequence[str] | None = None, episodes
 
     def run(kind: str):
         env = make_play_env(meta, num_envs=len(clip_index), clips=ids, seed=seed)
-        actor = _exported_actor(policy, env) if kind == "policy" else _hold_reference(env)
+        actor = _exported_actor(policy, env) if kind == "policy" else _zero_action_control(env, meta)
         return evaluate_episodes(env, actor, clip_index, ids, split, ref_steps=meta["env"]["ref_steps"],
                                  max_steps=max_steps)
 
@@ -127,8 +142,7 @@ def play(export_dir: str | Path, *, clips: Sequence[str] | None = None, episodes
         results["overall_by_split"] = by_split
     if baseline:
         b_clip, b_overall, b_split, _ = run("baseline")
-        results["baseline"] = {"name": "zero_residual", "description": "holds the next reference pose (residual 0)",
-                               "overall": b_overall, "per_clip": b_clip, **({"overall_by_split": b_split} if b_split else {})}
+        results["baseline"] = {**zero_action_control(_action_mode(meta)), "overall": b_overall, "per_clip": b_clip, **({"overall_by_split": b_split} if b_split else {})}
     out.mkdir(parents=True, exist_ok=True)
     files = [out / "eval.json"]
     files[0].write_text(json.dumps(results, indent=2))

@@ -8,14 +8,16 @@ nothing else:
 1. the observation normaliser (``VecNormV2``'s frozen statistics): ``z = (x - loc) / scale``;
 2. the split of each flat input into the network's terms (:class:`InputLayout`);
 3. the deterministic action: the Gaussian mean ``loc`` (the std is not exported);
-4. the reference-residual action transform when the env applied one:
-   ``command = clip(residual_scale * loc + reference_action, -1, 1)``, else ``clip(loc, -1, 1)``.
+4. the action mode of the run (:mod:`torchrl_mmppo.transforms.action_modes`):
+   ``reference_residual``: ``command = clip(scale * loc + reference_action, -1, 1)``;
+   ``default_offset``: ``command = clip(scale * loc + default_action, -1, 1)`` (``default_action`` a
+   constant of the module, also written in ``policy.json``); ``absolute``: ``clip(loc, -1, 1)``.
 
 Inputs, in this order (``layout.input_names``): ``observation`` ``[B, D_obs]`` (float32, the raw
 observation terms flattened row-major and concatenated in ``layout.observation`` order), then, when the
 network reads a reference, ``ref_observation`` ``[B, D_ref]`` and ``ref_mask`` ``[B]`` (bool; False:
-no reference, the reference values are ignored, any finite values will do), then, with residual actions,
-``reference_action`` ``[B, A]``. Output: ``action`` ``[B, A]`` in [-1, 1], the env's action.
+no reference, the reference values are ignored, any finite values will do), then, in ``reference_residual``
+mode, ``reference_action`` ``[B, A]``. Output: ``action`` ``[B, A]`` in [-1, 1], the env's action.
 """
 from __future__ import annotations
 
@@ -100,8 +102,11 @@ class DeployedPolicy(nn.Module):
         layout: the input layout (term keys, shapes and order of ``backbone``'s inputs).
         normalizer: ``key -> (loc, scale)`` per term of the layout (the normalised term is
             ``(x - loc) / scale``), or ``None`` when the policy was trained on raw observations.
-        residual_scale: ``None``: the network's mean is the action; otherwise the command is
-            ``residual_scale * mean + reference_action``. Both are clipped to [-1, 1] as the env does.
+        residual_scale: ``reference_residual`` mode: the command is ``residual_scale * mean + reference_action``
+            (``layout.residual`` must be True).
+        default_action, offset_scale: ``default_offset`` mode: the command is ``offset_scale * mean +
+            default_action`` (``[A]``, kept as a buffer). With neither, the mean is the command (``absolute``).
+            Every command is clipped to [-1, 1] as the env does.
 
     Example:
         >>> import torch
@@ -120,14 +125,27 @@ class DeployedPolicy(nn.Module):
 
     def __init__(self, backbone: nn.Module, layout: InputLayout,
                  normalizer: Mapping[Key, tuple[torch.Tensor, torch.Tensor]] | None, *,
-                 residual_scale: float | None = None):
+                 residual_scale: float | None = None, default_action: torch.Tensor | None = None,
+                 offset_scale: float | None = None):
         super().__init__()
         if layout.residual != (residual_scale is not None):
             raise ValueError(f"layout.residual={layout.residual} needs residual_scale set exactly when True, "
                              f"got residual_scale={residual_scale}")
+        if (default_action is None) != (offset_scale is None) or (default_action is not None and layout.residual):
+            raise ValueError("default_offset mode needs both default_action and offset_scale, and no residual")
         self.backbone = backbone
         self.layout = layout
         self.residual_scale = None if residual_scale is None else float(residual_scale)
+        self.offset_scale = None if offset_scale is None else float(offset_scale)
+        self.action_mode = ("reference_residual" if layout.residual else
+                            "default_offset" if default_action is not None else "absolute")
+        if default_action is not None:
+            default_action = torch.as_tensor(default_action, dtype=torch.float32).reshape(-1)
+            if default_action.numel() != layout.action_dim:
+                raise ValueError(f"default_action has {default_action.numel()} entries, the action {layout.action_dim}")
+            self.register_buffer("default_action", default_action.clone())
+        else:
+            self.default_action = None
         self._obs_sizes = [math.prod(s) for _, s in layout.observation]
         self._ref_sizes = [math.prod(s) for _, s in layout.reference]
         self._obs_shapes = [tuple(s) for _, s in layout.observation]
@@ -175,4 +193,18 @@ class DeployedPolicy(nn.Module):
         loc = self.backbone(*terms)
         if self.residual_scale is not None:
             loc = self.residual_scale * loc + given["reference_action"]
+        elif self.default_action is not None:
+            loc = self.offset_scale * loc + self.default_action
         return loc.clamp(-1.0, 1.0)
+
+    def describe_action(self) -> dict:
+        """The action mode, the formula of the command and its constants (``policy.json``'s ``"action"``)."""
+        if self.action_mode == "reference_residual":
+            return {"action_mode": self.action_mode, "scale": self.residual_scale,
+                    "formula": f"command = clip({self.residual_scale} * mean + reference_action, -1, 1)"}
+        if self.action_mode == "default_offset":
+            return {"action_mode": self.action_mode, "scale": self.offset_scale,
+                    "formula": f"command = clip({self.offset_scale} * mean + default_action, -1, 1), default_action "
+                               "folded into the module (the action holding the default standing pose)",
+                    "default_action": [float(x) for x in self.default_action]}
+        return {"action_mode": self.action_mode, "scale": 1.0, "formula": "command = clip(mean, -1, 1)"}

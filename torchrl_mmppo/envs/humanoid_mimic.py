@@ -266,6 +266,10 @@ class HumanoidMimicEnv(GymLikeEnv):
         """``[N, 56]`` float32 actions holding each env's reference pose ``steps_ahead`` frames on (:meth:`MimicTask.reference_action`)."""
         return self._env.reference_action(steps_ahead).float()
 
+    def default_pose_action(self) -> torch.Tensor:
+        """``[56]`` float32 action holding the ``default_offset`` mode's standing pose (:meth:`MimicTask.default_pose_action`)."""
+        return self._env.default_pose_action().float()
+
     @property
     def num_start_frames(self) -> torch.Tensor:
         """``[num_clips]`` valid start frames per clip (:attr:`MimicTask.num_start_frames`)."""

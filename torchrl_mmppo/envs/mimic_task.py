@@ -510,6 +510,23 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         g = ref.start[self.clip] + torch.minimum(self.frame + int(steps_ahead), ref.length[self.clip] - 1)
         return self._pose_to_action(ref.fields["joints"][g])
 
+    def default_pose_action(self) -> torch.Tensor:
+        """``[56]`` the action holding the default standing pose of the ``default_offset`` action mode.
+
+        The pose is the mean joint pose over every frame of the 36 bundled walking clips (whatever clips
+        this env tracks, so that it is one constant of the library), made left/right symmetric by
+        averaging its action with its mirror. Why this pose: it is where walking spends its time (knees
+        and elbows slightly bent, arms down), the counterpart of the default joint positions Isaac Lab
+        robots are trained around; a symmetric pose makes the policy's action mirror with the linear part
+        of the actuator mirror, as a residual does. The walker's all-zero joint pose is further from
+        every walk frame.
+        """
+        from torchrl_mmppo.envs.motions import MotionLibrary
+
+        mean = MotionLibrary().fields["joints"].double().mean(0)
+        action = self._pose_to_action(mean.to(device=self.device, dtype=self.dtype)).cpu().float()
+        return (0.5 * (action + self.mirror_operator().action(action))).to(device=self.device, dtype=self.dtype)
+
     def reference_qpos(self, env_index: int) -> torch.Tensor:
         """The reference pose of one env at its current frame, as a qpos of the walker ([nq], raised in fixed-base mode)."""
         g = self.reference.start[self.clip[env_index]] + self.frame[env_index]

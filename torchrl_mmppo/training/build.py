@@ -161,7 +161,7 @@ class StageParts:
         self.mirror = self.mirror_normalized = self.augment = None
         if sym.augment or sym.mirror_loss_coeff > 0:
             self.mirror = self.base_env.mirror
-            self.mirror_normalized = normalized_mirror(self.mirror, residual_actions=self.scfg.env.residual_actions)
+            self.mirror_normalized = normalized_mirror(self.mirror, action_mode=self.scfg.env.action_mode)
         if sym.augment:
             from torchrl_mmppo.transforms import SymmetryAugment
 

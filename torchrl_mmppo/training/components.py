@@ -24,7 +24,7 @@ from torchrl.envs import RewardSum, TransformedEnv
 
 from torchrl_mmppo.training.config import NetworkConfig, StageConfig
 from torchrl_mmppo.transforms.normalize import ObservationNormalizer, normalized_keys
-from torchrl_mmppo.transforms.residual_action import ReferenceResidualAction
+from torchrl_mmppo.transforms.action_modes import make_action_mode
 
 __all__ = ["make_env", "split_clips", "make_networks", "weigh_normalizer_state"]
 
@@ -90,8 +90,8 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
                                     reduce_batch_dims=True)
     env = TransformedEnv(base, vecnorm)
     env.append_transform(RewardSum())
-    if e.residual_actions:
-        env.append_transform(ReferenceResidualAction(e.residual_scale))
+    default = base.default_pose_action() if e.action_mode == "default_offset" else None
+    env.append_transform(make_action_mode(e.action_mode, e.action_scale, default))
     if normalizer_state is not None:
         # VecNormV2 keeps the loaded tensors and updates them in place: load a copy, so that the
         # caller's state (a checkpoint's, or one handed to several envs) never changes under it

@@ -32,7 +32,7 @@ from typing import Any, Optional
 
 import yaml
 
-from torchrl_mmppo.training.overrides import ConfigError, flatten, is_config, set_dotted, yaml_problem
+from torchrl_mmppo.training.overrides import ConfigError, flatten, is_config, rename_legacy_keys, set_dotted, yaml_problem
 from torchrl_mmppo.training.overrides import check as _check
 from torchrl_mmppo.training.overrides import check_choice as _check_choice
 from torchrl_mmppo.training.sections import (
@@ -318,7 +318,7 @@ def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any] | list[str]) -> 
             k, v = item.split("=", 1)
             pairs[k.strip()] = v.strip()
         overrides = pairs
-    for key, value in flatten(dict(overrides)).items():
+    for key, value in rename_legacy_keys(flatten(dict(overrides))).items():
         if key.split(".")[0] in _STAGE_FIELDS:
             set_dotted(cfg, f"stage1.{key}", value)
             set_dotted(cfg, f"stage2.{key}", value)

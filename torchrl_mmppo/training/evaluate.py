@@ -14,9 +14,10 @@ deterministic actions (the Gaussian mean) and reports per clip and under ``"over
 - ``joint_error_rad``: mean absolute joint-angle error over the episode's steps;
 - ``mpjpe_mm`` / ``mpjpe_local_mm``: mean per-body position error, global and root-relative.
 
-The same numbers for the zero-residual control (a policy that only holds the next reference pose:
-residual 0 on :class:`~torchrl_mmppo.transforms.ReferenceResidualAction`) come under
-``"baseline"``: every learning result needs it beside it (in stage 1 it tracks every clip too).
+The same numbers for the zero-action control of the run's action mode (``env.action_mode``) come under
+``"baseline"``: every learning result needs it beside it. With the default ``reference_residual`` it is
+the zero-residual control, a policy that only holds the next reference pose (in stage 1 it tracks every
+clip); with ``default_offset`` it holds the default standing pose (:func:`~torchrl_mmppo.transforms.action_modes.zero_action_control`).
 Clips of the run's held-out split (``env.eval_clips``) are marked ``"held_out"`` and summarised
 separately under ``"overall_by_split"``.
 
@@ -53,6 +54,7 @@ from torchrl_mmppo.rollout import METRICS, evaluate_episodes, record_episode, wr
 from torchrl_mmppo.training.checkpoint import CheckpointManager
 from torchrl_mmppo.training.components import make_env, make_networks, split_clips
 from torchrl_mmppo.training.config import config_from_dict
+from torchrl_mmppo.transforms.action_modes import zero_action_control
 
 __all__ = ["evaluate_checkpoint", "render_checkpoint", "load_policy", "check_positive_int", "METRICS",
            "ZeroResidualPolicy"]
@@ -97,7 +99,7 @@ def _resolve_clips(scfg, clips: Sequence[str] | None) -> tuple[list[str], dict[s
 
 
 def load_policy(ckpt: str | Path, *, num_envs: int, seed: int = 12345, clips: Sequence[str] | None = None,
-                residual_actions: bool | None = None):
+                action_mode: str | None = None):
     """``(env, actor, state, stage_config)`` for a checkpoint: env with the frozen normaliser, actor in eval mode.
 
     Args:
@@ -105,15 +107,17 @@ def load_policy(ckpt: str | Path, *, num_envs: int, seed: int = 12345, clips: Se
         num_envs: humanoids in the env.
         seed: seed of the env.
         clips: clip ids of the env (any of the library; ``None``: the stage's training clips).
-        residual_actions: override the stage's ``env.residual_actions`` (the zero-residual control needs True).
+        action_mode: the mode the checkpoint was trained in (``env.action_mode``), if the caller expects
+            one: another is refused, naming both (``None``: take the checkpoint's).
     """
     state = CheckpointManager.load(ckpt)
     cfg = config_from_dict(state["config"])
     scfg = copy.deepcopy(cfg.stage(int(state["stage"])))
     if clips is not None:
         scfg.env.clips, scfg.env.eval_clips = list(clips), None
-    if residual_actions is not None:
-        scfg.env.residual_actions = bool(residual_actions)
+    if action_mode is not None and action_mode != scfg.env.action_mode:
+        raise ValueError(f"{str(ckpt)!r} was trained with env.action_mode={scfg.env.action_mode!r}, not {action_mode!r}: "
+                         "its policy's actions mean something else in another mode; use the checkpoint's mode")
     scfg.env.backend = "mujoco"  # evaluation on the CPU with MuJoCo C, whatever engine trained the policy
     env = make_env(scfg, seed=seed, num_envs=num_envs, normalizer_state=state["normalizer"], freeze_normalizer=True)
     env.base_env.root_assist_scale = 0.0  # a policy is judged without the training-time root assist
@@ -152,7 +156,7 @@ def evaluate_checkpoint(ckpt: str | Path, *, clips: Sequence[str] | None = None,
             its held-out ``env.eval_clips``).
         episodes: episodes per clip (>= 1).
         max_steps: cap on an episode's steps (``None``: run to the clip's end); cut episodes fail.
-        baseline: also evaluate the zero-residual control (``"baseline"`` in the result).
+        baseline: also evaluate the zero-action control of the run's action mode (``"baseline"`` in the result).
     """
     episodes = check_positive_int(episodes, "episodes")
     max_steps = check_positive_int(max_steps, "max_steps", allow_none=True)
@@ -162,8 +166,7 @@ def evaluate_checkpoint(ckpt: str | Path, *, clips: Sequence[str] | None = None,
     clip_index = np.repeat(np.arange(len(ids)), episodes)
 
     def run(policy_kind: str) -> tuple[dict, dict, dict, float]:
-        env, actor, _, _ = load_policy(ckpt, num_envs=len(clip_index), clips=ids,
-                                       residual_actions=True if policy_kind == "baseline" else None)
+        env, actor, _, _ = load_policy(ckpt, num_envs=len(clip_index), clips=ids)
         policy = actor if policy_kind == "policy" else ZeroResidualPolicy(env.action_spec.shape[-1])
         return evaluate_episodes(env, policy, clip_index, ids, split, ref_steps=scfg.env.ref_steps,
                                  max_steps=max_steps)
@@ -176,8 +179,7 @@ def evaluate_checkpoint(ckpt: str | Path, *, clips: Sequence[str] | None = None,
         out["overall_by_split"] = by_split
     if baseline:
         b_clip, b_overall, b_split, _ = run("baseline")
-        out["baseline"] = {"name": "zero_residual", "description": "holds the next reference pose (residual 0)",
-                           "overall": b_overall, "per_clip": b_clip, **({"overall_by_split": b_split} if b_split else {})}
+        out["baseline"] = {**zero_action_control(scfg.env.action_mode), "overall": b_overall, "per_clip": b_clip, **({"overall_by_split": b_split} if b_split else {})}
     return out
 
 

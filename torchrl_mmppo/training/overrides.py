@@ -30,7 +30,7 @@ from typing import Any
 
 import yaml
 
-__all__ = ["ConfigError", "check", "check_choice", "is_config", "flatten", "set_dotted", "yaml_problem"]
+__all__ = ["ConfigError", "check", "check_choice", "is_config", "flatten", "rename_legacy_keys", "set_dotted", "yaml_problem"]
 
 
 class ConfigError(ValueError):
@@ -129,6 +129,37 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
             raise ConfigError(f"{path}={value!r}: expected a mapping")
         return dict(value)
     return value
+
+
+# keys that were renamed: old leaf name -> (new leaf name, value converter); configs and checkpoints
+# written before the rename keep loading, and the old names stay usable in overrides
+_LEGACY_KEYS = {
+    "env.residual_actions": ("env.action_mode",
+                             lambda v, key: "reference_residual" if _coerce(v, bool, key) else "absolute"),
+    "env.residual_scale": ("env.action_scale", lambda v, key: _coerce(v, float, key)),
+}
+
+
+def rename_legacy_keys(flat: dict[str, Any]) -> dict[str, Any]:
+    """A flat ``{dotted key: value}`` mapping with renamed keys under their new names (order kept).
+
+    Setting a key under both its old and its new name is refused, since one would silently win.
+
+    Example:
+        >>> rename_legacy_keys({"env.residual_actions": "false", "stage1.env.residual_scale": 0.5})
+        {'env.action_mode': 'absolute', 'stage1.env.action_scale': 0.5}
+    """
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        for old, (new, convert) in _LEGACY_KEYS.items():
+            if key == old or key.endswith("." + old):
+                renamed = key[: len(key) - len(old)] + new
+                if renamed in flat:
+                    raise ConfigError(f"{key} is the old name of {renamed}: set only {renamed}")
+                key, value = renamed, convert(value, key)
+                break
+        out[key] = value
+    return out
 
 
 def set_dotted(cfg: Any, key: str, value: Any) -> None:

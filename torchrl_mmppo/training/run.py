@@ -45,7 +45,7 @@ from torchrl_mmppo.training.config import (
     save_config,
 )
 from torchrl_mmppo.training.distributed import DistContext
-from torchrl_mmppo.training.overrides import flatten
+from torchrl_mmppo.training.overrides import flatten, rename_legacy_keys
 from torchrl_mmppo.training.report import make_plots, read_metrics, write_report
 from torchrl_mmppo.training.run_folder import (
     RunLock,
@@ -94,7 +94,8 @@ def _on_rank0(ctx: DistContext, fn):
 
 def _config_diff(old: dict, new: dict) -> dict[str, list]:
     """``{dotted key: [old, new]}`` of every leaf that differs between two ``config_to_dict`` trees."""
-    a, b = flatten(old, leaves=()), flatten(new, leaves=())  # every leaf, inside mappings too
+    # every leaf, inside mappings too; a config saved before a key was renamed reads under the new name
+    a, b = rename_legacy_keys(flatten(old, leaves=())), flatten(new, leaves=())
     return {k: [a.get(k), b.get(k)] for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
 
 

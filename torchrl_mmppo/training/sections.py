@@ -48,11 +48,15 @@ class EnvConfig:
     """Fraction of episodes without a reference (``ref_mask`` False)."""
     termination_error_threshold: float = 0.3
     """Episode terminates when the comic tracking error exceeds this (dm_control: 0.3)."""
-    residual_actions: bool = True
-    """The policy outputs a residual around the action holding the next reference pose
-    (``ReferenceResidualAction``); False: absolute joint targets, the env's raw action."""
-    residual_scale: float = 1.0
-    """Scale of the residual action."""
+    action_mode: str = "reference_residual"
+    """What the policy's action means (:mod:`torchrl_mmppo.transforms.action_modes`):
+    ``"reference_residual"``: ``s * a + pose_to_action(q_ref[t+1])``, a residual around the action holding the
+    next reference pose; ``"default_offset"``: ``s * a + pose_to_action(q_default)``, joint targets around a fixed
+    standing pose (Isaac Lab's convention); ``"absolute"``: ``a``, the env's raw action. Replaces the old
+    ``residual_actions`` (true = ``reference_residual``, false = ``absolute``), still accepted as an alias."""
+    action_scale: float = 1.0
+    """``s`` of ``reference_residual`` and ``default_offset`` (unused by ``absolute``). Replaces ``residual_scale``
+    (an alias)."""
     reward_weights: dict[str, float] = field(default_factory=dict)
     """``RewardWeights`` fields (``comic``, ``alive``, ``energy``, ``action_rate``); unset ones keep the env's defaults."""
     nthread: int = 2
@@ -74,7 +78,10 @@ class EnvConfig:
         from torchrl_mmppo.envs.physics import BACKENDS
 
         _check_choice(self.backend, BACKENDS, f"{path}.backend")
-        _check(self.residual_scale > 0, f"{path}.residual_scale", self.residual_scale, "must be > 0")
+        from torchrl_mmppo.transforms.action_modes import ACTION_MODES
+
+        _check_choice(self.action_mode, ACTION_MODES, f"{path}.action_mode")
+        _check(self.action_scale > 0, f"{path}.action_scale", self.action_scale, "must be > 0")
         if self.eval_clips is not None:
             _check(len(self.eval_clips) >= 1, f"{path}.eval_clips", self.eval_clips, "must name at least one clip or be None")
             left = [c for c in (self.clips or []) if c not in self.eval_clips]

@@ -60,7 +60,7 @@ from tensordict import TensorDictBase
 from torchrl_mmppo._quiet import quiet_storage_init
 from torchrl_mmppo.training.build import StageParts
 from torchrl_mmppo.training.checkpoint import CheckpointError, CheckpointManager, rng_state, set_rng_state
-from torchrl_mmppo.training.config import TrainConfig
+from torchrl_mmppo.training.config import TrainConfig, config_from_dict
 from torchrl_mmppo.training.distributed import DistContext
 from torchrl_mmppo.training.report import MetricsLogger
 from torchrl_mmppo.training.threads import learner_threads, torch_threads
@@ -180,6 +180,11 @@ class StageTrainer(StageParts):
             if init_state.get("stage") != 1:
                 raise RunError(f"init_from {str(init_from)!r}: {str(ckpt)!r} is a stage-{init_state.get('stage')} "
                                "checkpoint; stage 2 starts from a stage-1 checkpoint")
+            theirs = config_from_dict(init_state["config"]).stage1.env.action_mode if "config" in init_state else None
+            if theirs is not None and theirs != self.scfg.env.action_mode:
+                raise RunError(f"init_from {str(init_from)!r}: stage 1 was trained with env.action_mode={theirs!r}, "
+                               f"this stage uses {self.scfg.env.action_mode!r}: the stage-1 actor's actions mean "
+                               f"something else here; set env.action_mode={theirs} or train stage 1 in this mode")
             self.init_from = ckpt
         else:
             self.init_from = None

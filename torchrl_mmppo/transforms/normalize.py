@@ -174,21 +174,22 @@ def symmetrize_vecnorm(vecnorm: VecNormV2, mirror) -> None:
     load_normalizer_moments(vecnorm, moments)
 
 
-def normalized_mirror(mirror, residual_actions: bool = False):
+def normalized_mirror(mirror, action_mode: str = "absolute"):
     """The env's mirror operator acting on normalised observation groups (offsets dropped there).
 
     With statistics made symmetric by :func:`symmetrize_vecnorm`, the mirror of a normalised term is
     ``sign * z[perm]``: the affine offset of a raw-space term mirror (e.g. the CMU actuator mirror,
-    whose joint ranges are not centred) cancels. Actions and AMP features stay raw, so their mirrors
-    are kept as they are, unless ``residual_actions``
-    (:class:`~torchrl_mmppo.transforms.ReferenceResidualAction`): a residual mirrors with the linear
-    part of the action mirror.
+    whose joint ranges are not centred) cancels. AMP features stay raw, so their mirror is kept as it
+    is; the policy's action mirrors as its ``action_mode`` says
+    (:func:`~torchrl_mmppo.transforms.action_modes.policy_action_mirror`: the linear part of the action
+    mirror for a residual or a default-pose offset, the whole affine mirror for absolute targets).
     """
     from torchrl_mmppo.envs.mirror import MirrorOperator, TermMirror
+    from torchrl_mmppo.transforms.action_modes import policy_action_mirror
 
     def linear(group):
         return {t: TermMirror(m.perm, m.sign) for t, m in mirror.terms[group].items()}
 
-    action = TermMirror(mirror.action.perm, mirror.action.sign) if residual_actions else mirror.action
+    action = policy_action_mirror(mirror.action, action_mode)
     return MirrorOperator(linear("observation"), action, ref_observation=linear("ref_observation"),
                           privileged=linear("privileged"), amp=mirror.amp)
