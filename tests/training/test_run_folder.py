@@ -158,6 +158,24 @@ def test_network_change_on_resume_is_refused(run):
         _train(resume=run, overrides=["network.actor_kwargs={hidden_sizes: [16, 16]}"])
 
 
+def test_physics_profile_change_on_resume_is_refused(run):
+    """Even for stage 2, not started yet: a run's physics is one profile."""
+    before = _files(run)
+    with pytest.raises(RunError, match=r"stage2\.env\.physics_profile \('dm_control' -> 'fast'\) cannot change on resume"):
+        _train(resume=run, overrides=["stage2.env.physics_profile=fast"])
+    assert _files(run) == before
+
+
+def test_resume_of_a_run_from_before_physics_profiles(run):
+    """A checkpoint whose stored config has no env.physics_profile ran dm_control's physics: resumable."""
+    path = CheckpointManager(run / "stage1" / "checkpoints").latest()
+    state = CheckpointManager.load(path)
+    for stage in ("stage1", "stage2"):
+        del state["config"][stage]["env"]["physics_profile"]
+    torch.save(state, path)
+    _train(resume=run)
+
+
 def test_resume_override_is_recorded_in_history_and_takes_effect(run):
     """Before: `--resume --set run.seed=5` changed config.yaml and was recorded nowhere."""
     _train(resume=run, overrides=["run.seed=5", "iterations=3", "ppo.entropy_coeff=0.01"])

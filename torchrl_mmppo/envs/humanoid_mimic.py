@@ -75,6 +75,9 @@ class HumanoidMimicEnv(GymLikeEnv):
         seed: seed of the task's generator (``env.set_seed`` reseeds).
         backend: physics backend (``"mujoco"``; ``"warp"`` with the ``gpu`` extra).
         device: where the physics, the task and the output TensorDicts live (``"cpu"`` for ``"mujoco"``).
+        physics_profile: the solver options both backends step with (:mod:`torchrl_mmppo.envs.physics.profiles`):
+            ``"dm_control"`` (default, dm_control's), ``"fast"`` (mjlab's tracking settings), ``"fast_noself"``
+            (``"fast"`` without self-collision).
         **task_kwargs: further :class:`MimicTask` arguments (``motion_library``, ``fixed_base_lift``,
             ``min_steps``, ``nthread``, ``root_assist_gains``, ``root_assist_scale``).
 
@@ -121,6 +124,7 @@ class HumanoidMimicEnv(GymLikeEnv):
         seed: int | None = None,
         backend: str = "mujoco",
         device="cpu",
+        physics_profile: str = "dm_control",
         **task_kwargs,
     ):
         unknown = set(task_kwargs) - set(inspect.signature(MimicTask).parameters)
@@ -129,7 +133,8 @@ class HumanoidMimicEnv(GymLikeEnv):
         task = MimicTask(
             num_envs=num_envs, clips=clips, ref_steps=ref_steps, history=history, fixed_base=fixed_base,
             no_ref_fraction=no_ref_fraction, termination_error_threshold=termination_error_threshold,
-            reward_weights=reward_weights, seed=seed, backend=backend, device=device, **task_kwargs,
+            reward_weights=reward_weights, seed=seed, backend=backend, device=device,
+            physics_profile=physics_profile, **task_kwargs,
         )
         # convert_actions_to_numpy=False: _EnvWrapper's own default (True) would override the class
         # attribute, sending every action through numpy (a GPU -> host -> GPU round trip per step)

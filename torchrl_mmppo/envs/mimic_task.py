@@ -150,6 +150,8 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         backend: physics backend name (:data:`torchrl_mmppo.envs.physics.BACKENDS`).
         device: device of the backend and of every tensor of the task.
         nthread: threads of a CPU backend's thread pool.
+        physics_profile: the solver options the backend steps with (:mod:`torchrl_mmppo.envs.physics.profiles`:
+            ``"dm_control"``, the default, ``"fast"``, ``"fast_noself"``).
         seed: seed of the task's :class:`torch.Generator` (start states, reference masks).
         root_assist_gains: ``(kp, kd, kp_rot, kd_rot)`` of the floating base's root assist (``None``: the
             :mod:`~torchrl_mmppo.envs.root_assist` defaults); ``root_assist_scale``: its scale in [0, 1] (0: off).
@@ -198,6 +200,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         backend: str = "mujoco",
         device="cpu",
         nthread: int = 2,
+        physics_profile: str = "dm_control",
         seed: int | None = None,
         root_assist_gains: Sequence[float] | None = None,
         root_assist_scale: float = 0.0,
@@ -217,7 +220,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         self.walker: WalkerModel = build_walker_model(self.physics_dt)
         self.physics: PhysicsBackend = make_physics(
             backend, self.walker, self.num_envs, device=_device(device), n_substeps=self.n_substeps,
-            nthread=_positive_int("nthread", nthread),
+            nthread=_positive_int("nthread", nthread), physics_profile=physics_profile,
         )
         self.device, self.dtype = self.physics.device, self.physics.dtype
         if motion_library is None:

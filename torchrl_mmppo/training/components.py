@@ -81,6 +81,7 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
         reward_weights=RewardWeights(**e.reward_weights),
         nthread=e.nthread,
         backend=e.backend,
+        physics_profile=e.physics_profile,
         seed=seed,
         device=device,
         **e.kwargs,

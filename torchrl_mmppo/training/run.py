@@ -102,7 +102,7 @@ def _config_diff(old: dict, new: dict) -> dict[str, list]:
 # coefficients and schedules, and its networks, normaliser and episodes were built for its env: only
 # these settings take effect when changed on --resume (the trainer re-applies ppo.lr and entropy_coeff
 # over the checkpoint's); any other change to a started stage is refused. network.* is
-# shared by both stages and never changes.
+# shared by both stages and never changes, nor does env.physics_profile (a run's physics, in any stage).
 _RESUMABLE_IN_STARTED_STAGE = frozenset(
     ["iterations"] + [f"ppo.{k}" for k in ("lr", "entropy_coeff", "max_grad_norm", "num_epochs",
                                             "num_minibatches", "gamma", "lmbda", "desired_kl", "min_lr", "max_lr",
@@ -113,7 +113,7 @@ _RESUMABLE_IN_STARTED_STAGE = frozenset(
 
 def _frozen(key: str, started: list[int]) -> bool:
     head, _, rest = key.partition(".")
-    if head == "network":
+    if head == "network" or key.endswith(".env.physics_profile"):
         return True
     return head in {f"stage{s}" for s in started} and rest not in _RESUMABLE_IN_STARTED_STAGE
 
@@ -139,6 +139,18 @@ def _check_init_from(init_from) -> str:
     return str(init_from)
 
 
+def _physics_profile_of_old_runs(stored: dict | None) -> dict | None:
+    # a checkpoint written before env.physics_profile existed ran dm_control's physics
+    if stored is None:
+        return None
+    stored = copy.deepcopy(stored)
+    for stage in ("stage1", "stage2"):
+        env = stored.get(stage, {}).get("env")
+        if isinstance(env, dict):
+            env.setdefault("physics_profile", "dm_control")
+    return stored
+
+
 class _Resume:
     """Everything ``--resume`` decides before it writes anything: the config, run.json, what changed."""
 
@@ -152,7 +164,7 @@ class _Resume:
         states = {s: CheckpointManager.load(p) for s, p in ckpts.items()}
         self.progress = {f"stage{s}": int(state["iteration"]) for s, state in states.items()}
         ckpt = ckpts[self.started[-1]] if ckpts else None
-        stored = states[self.started[-1]].get("config") if ckpts else None
+        stored = _physics_profile_of_old_runs(states[self.started[-1]].get("config")) if ckpts else None
         path = root / "config.yaml"
         self.recovered = None
         try:

@@ -60,6 +60,10 @@ class EnvConfig:
     backend: str = "mujoco"
     """Physics backend: ``"mujoco"`` (``mujoco.batch``, CPU, float64) or ``"warp"`` (MuJoCo Warp, float32,
     extra ``gpu``), which runs on ``run.device`` so that physics, task, networks and buffers share it."""
+    physics_profile: str = "dm_control"
+    """Solver options of the physics (``envs/physics/profiles.py``): ``"dm_control"``, ``"fast"`` (mjlab's
+    tracking settings), ``"fast_noself"`` (``"fast"`` without self-collision). Fixed for a run: ``--resume``
+    refuses a change."""
     kwargs: dict[str, Any] = field(default_factory=dict)
     """Further keyword arguments passed verbatim to the env (e.g. ``fixed_base_lift``, ``min_steps``)."""
 
@@ -74,6 +78,9 @@ class EnvConfig:
         from torchrl_mmppo.envs.physics import BACKENDS
 
         _check_choice(self.backend, BACKENDS, f"{path}.backend")
+        from torchrl_mmppo.envs.physics.profiles import PHYSICS_PROFILES
+
+        _check_choice(self.physics_profile, PHYSICS_PROFILES, f"{path}.physics_profile")
         _check(self.residual_scale > 0, f"{path}.residual_scale", self.residual_scale, "must be > 0")
         if self.eval_clips is not None:
             _check(len(self.eval_clips) >= 1, f"{path}.eval_clips", self.eval_clips, "must name at least one clip or be None")

@@ -22,6 +22,7 @@ from typing import ClassVar
 
 import torch
 
+from torchrl_mmppo.envs.physics.profiles import DEFAULT_PROFILE, stepped_walker
 from torchrl_mmppo.envs.walker import WalkerModel
 
 __all__ = ["PhysicsBackend", "STATE_FIELDS"]
@@ -40,7 +41,11 @@ class PhysicsBackend(abc.ABC):
         device: where the state tensors live.
         n_substeps: physics steps per control step (the control is held over them).
         nthread: threads of a CPU backend's thread pool (ignored elsewhere).
+        physics_profile: the named option overrides of :mod:`~torchrl_mmppo.envs.physics.profiles`
+            (``"dm_control"``, ``"fast"``, ``"fast_noself"``).
 
+    ``self.walker`` is :func:`~torchrl_mmppo.envs.physics.profiles.stepped_walker` of ``walker``: the
+    model a backend steps, with the profile applied and sensors disabled (the same for every backend).
     Subclasses set ``name``, ``dtype`` and the state attributes listed in the module docstring.
 
     Example:
@@ -63,8 +68,10 @@ class PhysicsBackend(abc.ABC):
     subtree_com: torch.Tensor
     actuator_force: torch.Tensor
 
-    def __init__(self, walker: WalkerModel, num_envs: int, *, device, n_substeps: int = 6, nthread: int = 2):
-        self.walker = walker
+    def __init__(self, walker: WalkerModel, num_envs: int, *, device, n_substeps: int = 6, nthread: int = 2,
+                 physics_profile: str = DEFAULT_PROFILE):
+        self.walker = stepped_walker(walker, physics_profile)
+        self.physics_profile = physics_profile
         self.num_envs = int(num_envs)
         self.device = torch.device(device)
         self.n_substeps = int(n_substeps)

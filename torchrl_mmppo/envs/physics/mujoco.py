@@ -61,13 +61,16 @@ class MujocoPhysics(PhysicsBackend):
     name = "mujoco"
     dtype = torch.float64
 
-    def __init__(self, walker, num_envs: int, *, device="cpu", n_substeps: int = 6, nthread: int = 2):
+    def __init__(self, walker, num_envs: int, *, device="cpu", n_substeps: int = 6, nthread: int = 2,
+                 physics_profile: str = "dm_control"):
         if torch.device(device).type != "cpu":
             raise ValueError(
                 f"backend 'mujoco' (mujoco.batch) runs on the CPU only, got device {str(device)!r}; "
                 "use device='cpu', or backend='warp' for a GPU"
             )
-        super().__init__(walker, num_envs, device="cpu", n_substeps=n_substeps, nthread=nthread)
+        super().__init__(walker, num_envs, device="cpu", n_substeps=n_substeps, nthread=nthread,
+                         physics_profile=physics_profile)
+        walker = self.walker
         self._batch = mjbatch.Batch(walker.model, self.num_envs, nthread=self.nthread)
         b = self._batch
         for field in STATE_FIELDS:

@@ -278,6 +278,7 @@ class WarpPhysics(PhysicsBackend):
         nthread: accepted for the common backend signature; warp schedules its own threads.
         nconmax: contacts allocated per world (pooled over worlds).
         njmax: constraint rows allocated per world.
+        physics_profile: the option overrides of :mod:`~torchrl_mmppo.envs.physics.profiles`.
 
     Attributes:
         qpos, qvel, act, ctrl, actuator_force: ``[N, nq]``, ``[N, nv]``, ``[N, na]``, ``[N, nu]``, ``[N, nu]``.
@@ -313,6 +314,7 @@ class WarpPhysics(PhysicsBackend):
         nthread: int = 2,
         nconmax: int = 64,
         njmax: int = 256,
+        physics_profile: str = "dm_control",
     ):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -321,8 +323,10 @@ class WarpPhysics(PhysicsBackend):
         if int(nconmax) < 1 or int(njmax) < 1:
             raise ValueError(f"nconmax and njmax must be >= 1, got nconmax={nconmax}, njmax={njmax}")
         torch_device, self._wp_device = warp_device(device)
-        super().__init__(walker, num_envs, device=torch_device, n_substeps=n_substeps, nthread=nthread)
+        super().__init__(walker, num_envs, device=torch_device, n_substeps=n_substeps, nthread=nthread,
+                         physics_profile=physics_profile)
         self.nconmax, self.njmax = int(nconmax), int(njmax)
+        walker = self.walker
         mjm = walker.model
         self._root_qadr, self._root_dadr = int(walker.root_qposadr[0]), int(walker.root_dofadr[0])
         self._root_body, self._dt = int(walker.root_body_id), float(mjm.opt.timestep)
