@@ -1,6 +1,7 @@
 """Environment throughput: HumanoidMimicEnv against the physics ceiling and dm_control's tracking task.
 
     python benchmarks/bench_env.py [--json PATH] [--quick] [--num-envs 16 64 256] [--threads 2]
+    python benchmarks/bench_env.py --profiles dm_control fast fast_noself [--json PATH]
 
 For each ``num_envs`` it measures, in the same process and interleaved round by round (so that a
 shared, noisy CPU affects every variant alike; the best round of each is reported):
@@ -16,6 +17,12 @@ shared, noisy CPU affects every variant alike; the best round of each is reporte
   step with the control held and nothing else, stepped by ``mujoco.rollout`` (a persistent
   ``Rollout`` with ``threads`` threads) and by ``mujoco.batch.Batch``; the faster is the ceiling;
 * ``ratio`` = env / ceiling (target: >= 0.8 at 256 envs).
+
+With ``--profiles``, instead: env steps/s (``step_and_maybe_reset``, the same policy) of one env per
+physics profile (``torchrl_mmppo/envs/physics/profiles.py``) at each ``num_envs``, the profiles'
+rounds interleaved, and each profile's ratio to ``"dm_control"`` measured in the same run.
+
+Either way the JSON is written after every ``num_envs`` (a run cut short keeps the sizes it finished).
 
 Then dm_control's own ``MultiClipMocapTracking`` (comic reward, ``ref_steps`` 1..5, the V2020 walker,
 one environment: dm_control has no batching) on the same clips, whose HDF5 file is written from the
@@ -34,7 +41,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import format_table, machine_info, report, set_threads  # noqa: E402
+from benchmarks.common import format_table, machine_info, report, set_threads, write_json  # noqa: E402
 
 
 def write_dm_control_hdf5(library, path, clip_ids=None) -> list[str]:
@@ -110,7 +117,7 @@ class _Ceiling:
         from mujoco import rollout as mjrollout
 
         self.mujoco = mujoco
-        self.model = task.walker.model
+        self.model = task.physics.walker.model  # the model the backend steps (its profile, sensors off)
         self.n, self.substeps = task.num_envs, task.n_substeps
         self.actuator_ids = task.walker.actuator_ids
         self.batch = mjbatch.Batch(self.model, self.n, nthread=threads)
@@ -213,6 +220,69 @@ def bench_ours(num_envs, steps, rounds, threads, noise=0.1):
     return rates
 
 
+def bench_profiles(num_envs, profiles, steps, rounds, threads, noise=0.1) -> dict:
+    """Env steps/s of one HumanoidMimicEnv per physics profile at ``num_envs``, rounds interleaved (best round each)."""
+    import torch
+
+    from torchrl_mmppo.envs import HumanoidMimicEnv
+
+    envs = {p: HumanoidMimicEnv(num_envs=num_envs, nthread=threads, seed=0, physics_profile=p) for p in profiles}
+    tds = {p: env.reset() for p, env in envs.items()}
+    rngs = {p: np.random.default_rng(0) for p in profiles}
+    best, episodes = dict.fromkeys(profiles, 0.0), dict.fromkeys(profiles, 0)
+    for round_index in range(rounds + 1):  # round 0 warms up and is not counted
+        order = profiles if round_index % 2 == 0 else profiles[::-1]  # neither profile always runs first
+        for p in order:
+            env, td = envs[p], tds[p]
+            t0 = time.perf_counter()
+            for _step in range(steps):
+                td["action"] = torch.from_numpy(_hold_actions(env.task, rngs[p], noise))
+                out, td = env.step_and_maybe_reset(td)
+                episodes[p] += int(out["next", "done"].sum())
+            elapsed = time.perf_counter() - t0
+            tds[p] = td
+            if round_index > 0:
+                best[p] = max(best[p], num_envs * steps / elapsed)
+    for env in envs.values():
+        env.close()
+    return {p: {"env_steps_per_s": best[p], "ratio_to_dm_control": best[p] / best["dm_control"],
+                "episodes_ended": episodes[p]} for p in profiles}
+
+
+def _main_profiles(args) -> dict:
+    """``--profiles``: env steps/s per physics profile and the ratio to ``"dm_control"``, JSON after every size."""
+    profiles = list(dict.fromkeys(["dm_control", *args.profiles]))  # the reference of every ratio
+    if args.quick:
+        args.env_steps, args.rounds = 1024, 1
+    set_threads(1)
+    info = machine_info()
+    info["load_average_before"] = list(os.getloadavg())
+    payload = {
+        "benchmark": "env_profiles",
+        "machine": info,
+        "settings": {"threads": args.threads, "env_steps_per_round": args.env_steps, "rounds": args.rounds,
+                     "quick": args.quick, "profiles": profiles, "policy": "next reference pose + N(0, 0.1) noise",
+                     "free_base": True},
+        "results": [],
+        "ratio": {},
+        "target": {"fast_ratio_at_256": 1.3},
+    }
+    for n in args.num_envs:
+        steps = max(8, args.env_steps // n)
+        r = bench_profiles(n, profiles, steps, args.rounds, args.threads)
+        payload["results"].append({"num_envs": n, "steps_per_round": steps, "profiles": r})
+        payload["ratio"][str(n)] = {p: v["ratio_to_dm_control"] for p, v in r.items()}
+        payload["machine"]["load_average_1_5_15"] = list(os.getloadavg())
+        if args.json:
+            write_json(args.json, payload)
+    header = ["num_envs", *(f"{p} steps/s" for p in profiles), *(f"{p} / dm_control" for p in profiles[1:])]
+    rows = [[r["num_envs"], *(r["profiles"][p]["env_steps_per_s"] for p in profiles),
+             *(r["profiles"][p]["ratio_to_dm_control"] for p in profiles[1:])] for r in payload["results"]]
+    text = format_table(header, rows) + (f"\nload average before/after: {info['load_average_before']} / "
+                                         f"{payload['machine']['load_average_1_5_15']} on {info['cpu_count']} cores")
+    return report(payload, args.json, text)
+
+
 def bench_dm_control(clip_ids, seconds, noise=0.1):
     """Steps/s of dm_control's MultiClipMocapTracking on ``clip_ids`` (one env), or an explanation."""
     from dm_control import composer
@@ -295,19 +365,33 @@ def main(argv=None):
                         "env vs bare physics on it (benchmarks/env_backend.py)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (the warp backend)")
     parser.add_argument("--steps", type=int, default=50, help="control steps per round with --backend/--device")
+    parser.add_argument("--profiles", nargs="+", default=None, help="physics profiles to compare (env steps/s and "
+                        "the ratio to dm_control, which is always measured): e.g. dm_control fast fast_noself")
     args = parser.parse_args(argv)
+    if args.profiles is not None:
+        from torchrl_mmppo.envs.physics.profiles import PHYSICS_PROFILES
+
+        unknown = [p for p in args.profiles if p not in PHYSICS_PROFILES]
+        if unknown:
+            parser.error(f"--profiles: unknown {unknown}; valid profiles: {sorted(PHYSICS_PROFILES)}")
+        return _main_profiles(args)
     if args.backend != "mujoco" or args.device != "cpu":
         return _main_backend(parser, args)
     if args.quick:
         args.env_steps, args.rounds, args.dm_seconds = 1024, 1, 3.0
     set_threads(1)
     load_before = os.getloadavg()
+    settings = {"threads": args.threads, "env_steps_per_round": args.env_steps, "rounds": args.rounds,
+                "quick": args.quick, "physics_dt": 0.005, "control_dt": 0.03, "substeps": 6}
 
     results = []
     for n in args.num_envs:
         steps = max(8, args.env_steps // n)
         r = bench_ours(n, steps, args.rounds, args.threads)
         results.append({"num_envs": n, "steps_per_round": steps, **r})
+        if args.json:  # a run cut short keeps the sizes it finished; the complete payload replaces it below
+            write_json(args.json, {"benchmark": "env", "partial": True, "machine": machine_info(), "settings": settings,
+                                   "results": results})
 
     from torchrl_mmppo.envs.motions import MotionLibrary
 
@@ -334,8 +418,7 @@ def main(argv=None):
     payload = {
         "benchmark": "env",
         "machine": info,
-        "settings": {"threads": args.threads, "env_steps_per_round": args.env_steps, "rounds": args.rounds,
-                     "quick": args.quick, "physics_dt": 0.005, "control_dt": 0.03, "substeps": 6},
+        "settings": settings,
         "results": results,
         "ratio": {str(r["num_envs"]): r["ratio"] for r in results},
         "dm_control": dm,
