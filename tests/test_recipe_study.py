@@ -1,4 +1,6 @@
-"""benchmarks/recipe_study.py: a preset arm trains what the preset trains, the curve resumes, the table is right."""
+"""benchmarks/recipe_study.py and its arms (benchmarks/studies/recipe.yaml): a preset arm trains what the preset
+trains, the curve resumes, the tables are right."""
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -9,6 +11,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from benchmarks import recipe_study  # noqa: E402
+from benchmarks import study as runner  # noqa: E402
 from torchrl_mmppo.training import make_config  # noqa: E402
 from torchrl_mmppo.training.config import config_to_dict  # noqa: E402
 from torchrl_mmppo.training.overrides import flatten  # noqa: E402
@@ -22,21 +25,28 @@ def _flat(cfg) -> dict:
     return dict(flatten(config_to_dict(cfg)))
 
 
+def arm_config(arm: str, seed: int, iterations: int, eval_every: int):
+    study = runner.load_study("recipe")
+    study = dataclasses.replace(study, iterations=iterations, eval={**study.eval, "every": eval_every})
+    return runner.arm_config(study, arm, seed)
+
+
 def test_walk_arm_trains_the_walk_preset():
-    cfg, overrides = recipe_study.arm_config("walk", seed=3, iterations=40, eval_every=5)
+    cfg = arm_config("walk", seed=3, iterations=40, eval_every=5)
     preset = _flat(make_config("walk"))
     arm = _flat(cfg)
-    differ = {k for k in preset if preset[k] != arm[k]}
+    # stage 1's section aside: the arm never builds it (un-prefixed overrides such as env.clips also set it)
+    differ = {k for k in preset if preset[k] != arm[k] and not k.startswith("stage1.")}
     assert differ <= RUNTIME_KEYS, differ - RUNTIME_KEYS
     assert arm["run.seed"] == 3 and arm["stage2.iterations"] == 40 and arm["run.checkpoint_interval"] == 5
     assert arm["stage2.curriculum.enabled"] is True
-    no_cur, _ = recipe_study.arm_config("walk_no_curriculum", seed=0, iterations=40, eval_every=5)
+    no_cur = arm_config("walk_no_curriculum", seed=0, iterations=40, eval_every=5)
     assert _flat(no_cur)["stage2.curriculum.enabled"] is False
-    assisted, _ = recipe_study.arm_config("walk_assist", seed=0, iterations=40, eval_every=5)
+    assisted = arm_config("walk_assist", seed=0, iterations=40, eval_every=5)
     flat = _flat(assisted)
     assert flat["stage2.assist.enabled"] is True and flat["stage2.assist.decay_iterations"] == 300
-    assert {k for k in preset if preset[k] != flat[k]} - RUNTIME_KEYS == {"stage2.assist.enabled",
-                                                                           "stage2.assist.decay_iterations"}
+    assert {k for k in preset if preset[k] != flat[k] and not k.startswith("stage1.")} - RUNTIME_KEYS == {
+        "stage2.assist.enabled", "stage2.assist.decay_iterations"}
 
 
 @pytest.mark.parametrize("arm, lever", [
@@ -55,7 +65,7 @@ def test_walk_arm_trains_the_walk_preset():
     ("walk_alive0.2", {"stage2.env.reward_weights": {"alive": 0.2}}),
 ])
 def test_one_lever_arms_change_the_walk_preset_in_that_lever_only(arm, lever):
-    cfg, _ = recipe_study.arm_config(arm, seed=0, iterations=150, eval_every=25)
+    cfg = arm_config(arm, seed=0, iterations=150, eval_every=25)
     preset, flat = _flat(make_config("walk")), _flat(cfg)
     assert flat["run.stages"] == [2]  # an un-prefixed override also sets stage 1, which this preset never trains
     changed = {k for k in flat if flat[k] != preset.get(k) and not k.startswith("stage1.")}
@@ -67,7 +77,7 @@ def test_one_lever_arms_change_the_walk_preset_in_that_lever_only(arm, lever):
 
 def test_unknown_arm_names_the_known_ones():
     with pytest.raises(SystemExit, match="walk_no_curriculum"):
-        recipe_study.arm_config("no_such_arm", seed=0, iterations=1, eval_every=1)
+        arm_config("no_such_arm", seed=0, iterations=1, eval_every=1)
 
 
 def _point(frames, wall, success, steps, mpjpe):
@@ -129,12 +139,12 @@ def test_study_resumes_and_keeps_its_points(tmp_path):
     assert [p["iteration"] for p in second["points"]] == [1, 2]
     assert second["points"][0] == first["points"][0]
     assert second["points"][1]["frames"] == 64
-    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert summary["final"]["walk"]["0"]["iteration"] == 2
-    assert "walk" in summary["preset_arms"]
-    (tmp_path / "out" / "summary.json").unlink()
+    summary = json.loads((tmp_path / "out" / "study.json").read_text())
+    assert [p["iteration"] for p in summary["curves"]["walk_seed0"]] == [1, 2]
+    assert summary["arms"]["walk"]["overrides"] == []
+    (tmp_path / "out" / "study.json").unlink()
     recipe_study.main([*argv, "--iterations", "3", "--summary"])  # rewrites the summary, trains nothing
-    assert json.loads((tmp_path / "out" / "summary.json").read_text()) == summary
+    assert json.loads((tmp_path / "out" / "study.json").read_text())["curves"] == summary["curves"]
     assert [p["iteration"] for p in json.loads(curve.read_text())["points"]] == [1, 2]
 
 

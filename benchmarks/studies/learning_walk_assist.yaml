@@ -1,0 +1,15 @@
+# learning_walk with DAgger-MMPPO's stage 2 on the assisted floating base (gone after 150 iterations).
+# `python benchmarks/learning.py --protocol walk_assist` runs this study (benchmarks/study.py).
+preset: walk
+base: [ppo.schedule=fixed, ppo.lr=3e-4, curriculum.enabled=true, env.nthread=1, run.update_threads=1]
+clips: [CMU_016_22, CMU_016_31, CMU_069_01, CMU_069_20]
+seeds: [0, 1]
+budget: {iterations: 675, num_envs: 256, steps_per_env: 32}   # 5.53M frames per run
+eval: {every: 25, episodes: 1, final_episodes: 1, max_steps: null}
+arms:
+  ppo_scratch: {}   # exactly --preset walk: the recipe study's walk arm
+  dagger_mmppo:
+    stage1_iterations: 100
+    overrides:
+      - stage2.assist.enabled=true
+      - stage2.assist.decay_iterations=150

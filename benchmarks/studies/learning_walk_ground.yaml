@@ -1,0 +1,14 @@
+# learning_walk with DAgger-MMPPO's stage 1 at the reference height (the feet touch the floor).
+# `python benchmarks/learning.py --protocol walk_ground` runs this study (benchmarks/study.py).
+preset: walk
+base: [ppo.schedule=fixed, ppo.lr=3e-4, curriculum.enabled=true, env.nthread=1, run.update_threads=1]
+clips: [CMU_016_22, CMU_016_31, CMU_069_01, CMU_069_20]
+seeds: [0, 1]
+budget: {iterations: 675, num_envs: 256, steps_per_env: 32}   # 5.53M frames per run
+eval: {every: 25, episodes: 1, final_episodes: 1, max_steps: null}
+arms:
+  ppo_scratch: {}   # exactly --preset walk: the recipe study's walk arm
+  dagger_mmppo:
+    stage1_iterations: 100
+    overrides:
+      - "stage1.env.kwargs={fixed_base_lift: 0.0}"
