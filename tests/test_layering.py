@@ -5,8 +5,10 @@ Layers, top to bottom: the CLI (``__main__``) -> ``deploy`` (reads training's ch
 ``training`` -> ``schedules`` / ``rollout`` (one level) -> ``transforms`` -> ``objectives`` ->
 ``envs`` / ``modules`` (one level; neither imports the other's internals upwards) -> the private
 helpers (``_gl``, ``_lazy``, ``_quiet``). Every import counts, also the deferred ones inside
-functions. The suite enforces every rule on the real tree, strictly (no file or function is allowed
-over its limit); each check is also run on planted violations, so none is vacuous. Running this
+functions. The import-cycle rule also covers the benchmark scripts (``benchmarks/``, which import
+each other as ``benchmarks.<script>``). The suite enforces every rule on the real tree, strictly (no
+file or function is allowed over its limit); each check is also run on planted violations, so none
+is vacuous. Running this
 file as a script lists what breaks the size and duplicate rules (exit 1 on any)::
 
     .venv/bin/python tests/test_layering.py
@@ -18,6 +20,8 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "torchrl_mmppo"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+ROOTS = ("torchrl_mmppo", "benchmarks")
 LAYERS = {"__main__": 6, "deploy": 5, "training": 4, "schedules": 3, "rollout": 3, "transforms": 2, "objectives": 1,
           "envs": 0, "modules": 0}
 HELPERS = {"_gl", "_lazy", "_quiet", "__init__"}
@@ -29,8 +33,13 @@ def _modules():
     return sorted(p for p in PACKAGE.rglob("*.py"))
 
 
+def _benchmark_modules():
+    return sorted(BENCHMARKS.glob("*.py"))
+
+
 def _name(path: Path) -> str:
-    return ".".join(("torchrl_mmppo", *path.relative_to(PACKAGE).with_suffix("").parts)).removesuffix(".__init__")
+    top = PACKAGE if path.is_relative_to(PACKAGE) else BENCHMARKS
+    return ".".join((top.name, *path.relative_to(top).with_suffix("").parts)).removesuffix(".__init__")
 
 
 def _part(module: str) -> str:
@@ -38,21 +47,22 @@ def _part(module: str) -> str:
 
 
 def _imports(path: Path) -> set[str]:
-    """Every torchrl_mmppo module ``path`` imports (absolute or relative, at any depth)."""
+    """Every torchrl_mmppo or benchmarks module ``path`` imports (absolute or relative, at any depth); for
+    ``from X import y`` both ``X`` and ``X.y`` (``y`` may be a module: ``from benchmarks import study``)."""
     tree = ast.parse(path.read_text())
     package = _name(path) if path.name == "__init__.py" else _name(path).rsplit(".", 1)[0]
     found = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            found |= {a.name for a in node.names if a.name.startswith("torchrl_mmppo")}
+            found |= {a.name for a in node.names if a.name.startswith(ROOTS)}
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
                 module = f"{base}.{node.module}" if node.module else base
             else:
                 module = node.module or ""
-            if module.startswith("torchrl_mmppo"):
-                found.add(module)
+            if module.startswith(ROOTS):
+                found |= {module, *(f"{module}.{a.name}" for a in node.names)}
         elif isinstance(node, ast.Dict) and path.name == "__init__.py":  # lazy_exports tables
             for key, value in zip(node.keys, node.values):
                 if isinstance(value, ast.Constant) and isinstance(value.value, str) and value.value.startswith("."):
@@ -60,8 +70,8 @@ def _imports(path: Path) -> set[str]:
     return found
 
 
-def _graph() -> dict[str, set[str]]:
-    return {_name(p): {m for m in _imports(p) if m != _name(p)} for p in _modules()}
+def _graph(modules=None) -> dict[str, set[str]]:
+    return {_name(p): {m for m in _imports(p) if m != _name(p)} for p in (modules or _modules())}
 
 
 def _rank(module: str):
@@ -86,7 +96,7 @@ def test_no_import_goes_up_a_layer():
 
 
 def test_no_import_cycle():
-    graph = _graph()
+    graph = _graph(_modules() + _benchmark_modules())
     # package __init__ files only re-export their children lazily: not edges of a cycle (modules are)
     packages = {_name(p) for p in _modules() if p.name == "__init__.py"}
     graph = {m: {i for i in deps if i in graph and i not in packages} for m, deps in graph.items()}
@@ -190,6 +200,17 @@ def test_the_checks_find_planted_violations(tmp_path, monkeypatch):
     (fake / "envs" / "b.py").write_text("from torchrl_mmppo.envs.a import f\n")
     with pytest.raises(AssertionError, match="import cycles"):
         test_no_import_cycle()
+    (fake / "envs" / "b.py").write_text("")
+    test_no_import_cycle()
+    bench = tmp_path / "benchmarks"
+    bench.mkdir()
+    monkeypatch.setattr(sys.modules[__name__], "BENCHMARKS", bench)
+    (bench / "one.py").write_text("from benchmarks import two\n")
+    (bench / "two.py").write_text("def f():\n    from benchmarks.one import g\n")
+    with pytest.raises(AssertionError, match="benchmarks.one -> benchmarks.two -> benchmarks.one"):
+        test_no_import_cycle()
+    (bench / "two.py").write_text("from torchrl_mmppo.envs.a import f\n")
+    test_no_import_cycle()
     (fake / "envs" / "big.py").write_text("def f():\n" + "    x = 1\n" * 601)
     assert long_files() == {"envs/big.py": 602} and long_functions() == {"envs/big.py:f": 601}
     body = "".join(f"    value_number_{i} = compute_something_long(argument_{i}, other_argument_{i})\n" for i in range(6))
