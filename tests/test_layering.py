@@ -8,8 +8,8 @@ helpers (``_gl``, ``_lazy``, ``_quiet``). Every import counts, also the deferred
 functions. The import-cycle rule also covers the benchmark scripts (``benchmarks/``, which import
 each other as ``benchmarks.<script>``). The suite enforces every rule on the real tree, strictly (no
 file or function is allowed over its limit); each check is also run on planted violations, so none
-is vacuous. Running this
-file as a script lists what breaks the size and duplicate rules (exit 1 on any)::
+is vacuous. Running this file as a script lists what breaks the size and duplicate rules (exit 1 on
+any)::
 
     .venv/bin/python tests/test_layering.py
 """
