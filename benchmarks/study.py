@@ -73,6 +73,7 @@ _STUDY_KEYS = {"preset", "base", "clips", "seeds", "budget", "eval", "out", "run
 _ARM_KEYS = {"overrides", "stage1_iterations", "preset", "reuse", "label"}
 _EVAL_KEYS = {"every", "episodes", "final_episodes", "max_steps"}
 _BUDGET_KEYS = {"iterations", "num_envs", "steps_per_env"}
+EVAL_DEFAULTS = {"every": 25, "episodes": 1, "final_episodes": 1, "max_steps": None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,15 +101,17 @@ class Study:
     preset: str
     arms: dict[str, Arm]
     iterations: int
+    """The budget of every run, in iterations (stage 1 included)."""
+    out: Path
+    """Where the curves, ``study.json`` and ``study.png`` are."""
+    runs: Path
+    """Where the trainer's run folders are."""
     base: tuple[str, ...] = ()
     clips: tuple[str, ...] = ()
     seeds: tuple[int, ...] = (0,)
     num_envs: int | None = None
     steps_per_env: int | None = None
-    eval: dict = dataclasses.field(default_factory=lambda: {"every": 25, "episodes": 1, "final_episodes": 1,
-                                                            "max_steps": None})
-    out: Path = Path()
-    runs: Path = Path()
+    eval: dict = dataclasses.field(default_factory=lambda: dict(EVAL_DEFAULTS))
 
 
 def _unknown(where: str, got: dict, known: set) -> None:
@@ -137,24 +140,25 @@ def load_study(name: str | Path) -> Study:
     budget, ev = data.get("budget") or {}, data.get("eval") or {}
     _unknown(f"{path}: budget", budget, _BUDGET_KEYS)
     _unknown(f"{path}: eval", ev, _EVAL_KEYS)
-    if "iterations" not in budget or not data.get("arms"):
-        raise SystemExit(f"{path}: a study needs budget.iterations and at least one arm")
+    if "preset" not in data or "iterations" not in budget or not data.get("arms"):
+        raise SystemExit(f"{path}: a study needs a preset, budget.iterations and at least one arm")
     arms = {}
     for arm, spec in data["arms"].items():
         spec = spec or {}
         _unknown(f"{path}: arm {arm}", spec, _ARM_KEYS)
         arms[arm] = Arm(str(arm), tuple(spec.get("overrides") or ()), spec.get("stage1_iterations"),
                         spec.get("preset"), spec.get("reuse"), spec.get("label"))
-        s1 = arms[arm].stage1_iterations
+        s1, reuse = arms[arm].stage1_iterations, arms[arm].reuse
         if s1 is not None and not 0 < s1 < budget["iterations"]:
             raise SystemExit(f"{path}: arm {arm}: stage1_iterations={s1} must be in (0, {budget['iterations']})")
-    name = path.stem
-    root = repo_root()
+        if reuse is not None and reuse.count("/") != 1:
+            raise SystemExit(f"{path}: arm {arm}: reuse={reuse!r}, expected '<study>/<arm>' (e.g. recipe/walk)")
+    name, root = path.stem, repo_root()
     return Study(name=name, preset=data["preset"], arms=arms, iterations=int(budget["iterations"]),
                  base=tuple(data.get("base") or ()), clips=tuple(data.get("clips") or ()),
                  seeds=tuple(data.get("seeds") or (0,)), num_envs=budget.get("num_envs"),
                  steps_per_env=budget.get("steps_per_env"),
-                 eval={"every": 25, "episodes": 1, "final_episodes": 1, "max_steps": None, **ev},
+                 eval={**EVAL_DEFAULTS, **ev},
                  out=root / data.get("out", f"benchmarks/results/{name}"), runs=root / data.get("runs", f"runs/{name}"))
 
 

@@ -299,6 +299,12 @@ def test_bad_study_files_and_names_say_what_is_known(tmp_path):
     bad.write_text("preset: walk\nbudget: {iterations: 10}\narms: {a: {stage1_iterations: 10}}\n")
     with pytest.raises(SystemExit, match=r"stage1_iterations=10 must be in \(0, 10\)"):
         runner.load_study(bad)
+    bad.write_text("preset: walk\nbudget: {iterations: 10}\narms: {a: {reuse: walk}}\n")
+    with pytest.raises(SystemExit, match="reuse='walk', expected '<study>/<arm>'"):
+        runner.load_study(bad)
+    bad.write_text("budget: {iterations: 10}\narms: {a: {}}\n")
+    with pytest.raises(SystemExit, match="a study needs a preset"):
+        runner.load_study(bad)
     with pytest.raises(SystemExit, match="unknown arms \\['nope'\\]"):
         runner.run_study(runner.load_study("recipe"), arms=["nope"])
     with pytest.raises(SystemExit, match="reuses recipe/walk; train it there"):
