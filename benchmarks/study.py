@@ -169,7 +169,8 @@ def arm_overrides(study: Study, arm: Arm, seed: int, extra=()) -> list[str]:
     >>> arm_overrides(load_study("action_modes"), Arm("x"), 0)[-2:]
     ['stage2.teacher.enabled=false', 'stage2.iterations=675']
     """
-    head = [f"run.seed={seed}", "run.progress=false", "run.render=false", f"run.checkpoint_interval={study.eval['every']}"]
+    head = [f"run.seed={seed}", "run.progress=false", "run.render=false",
+            f"run.checkpoint_interval={study.eval['every']}"]
     if study.clips:
         head.append(f"env.clips=[{','.join(study.clips)}]")
     if study.num_envs is not None:
@@ -267,7 +268,8 @@ def same_run(record: dict, study: Study, arm: str, seed: int, extra=()) -> bool:
                                                  record["seed"])
         ev = _legacy_eval(record["protocol"])
     elif "overrides" in record:  # a recipe-study record names no preset or evaluation: the arm's, to the end
-        preset, over, ev = record.get("preset", a.preset or study.preset), record["overrides"], record.get("eval", study.eval)
+        preset, over = record.get("preset", a.preset or study.preset), record["overrides"]
+        ev = record.get("eval", study.eval)
     else:
         return False
     theirs = trained_sections(make_config(preset, overrides=list(over)), a.two_stage)
@@ -387,8 +389,8 @@ def run_arm(study: Study, arm: str, seed: int, *, extra=(), out: Path | None = N
     last = [p for p in record["points"] if p["stage"] == 2][-1]
     if record.get("final_iteration") != last["iteration"]:
         if study.eval["final_episodes"] == study.eval["episodes"]:  # deterministic: the last point is the final one
-            record["final"] = {k: v for k, v in last.items() if k not in ("stage", "iteration", "frames", "train_wall_s",
-                                                                          "per_clip")}
+            point_keys = ("stage", "iteration", "frames", "train_wall_s", "per_clip")
+            record["final"] = {k: v for k, v in last.items() if k not in point_keys}
             record["final_per_clip"] = last.get("per_clip", {})
         else:
             ev = _evaluate(CheckpointManager(folder / "stage2" / "checkpoints").latest(), study,

@@ -330,3 +330,12 @@ def test_learning_py_and_recipe_study_py_are_the_runner_with_their_old_command_l
     listed = capsys.readouterr().out
     assert "walk_lr1e-3: PPO from scratch (400), preset walk: ppo.lr=1e-3" in listed
     assert "base64: PPO from scratch (400), preset quickstart: ppo.schedule=fixed ppo.lr=3e-4 env.num_envs=64" in listed
+
+
+@pytest.mark.parametrize("module", ["study", "learning"])
+def test_the_docstring_examples_run(module):
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(f"benchmarks.{module}"))
+    assert result.attempted > 0 and result.failed == 0
