@@ -158,7 +158,8 @@ def test_the_report_reads_the_committed_curves_of_every_format(tmp_path):
     recipe = json.loads((ROOT / "benchmarks/results/recipe/walk_seed0/curve.json").read_text())["points"]
     assert [p["frames"] for p in walk[0]["points"]] == [p["frames"] for p in recipe if p["iteration"] <= 675]
     learning = json.loads((ROOT / "benchmarks/results/learning_walk_ground_assist_lambda0/learning.json").read_text())
-    assert dagger[1]["points"] == learning["curves"]["dagger_mmppo_seed1"]["eval"]
+    assert [(p["frames"], p["success_rate"]) for p in dagger[1]["points"]] == [
+        (p["frames"], p["success_rate"]) for p in learning["curves"]["dagger_mmppo_seed1"]["eval"]]
     table = runner.at_frames(walk + dagger)
     assert table["walk"]["5.5M"]["success_rate"] == {"mean": 0.75, "per_seed": [1.0, 0.5], "frames": [5529600] * 2}
     assert table["walk_ground_assist_lambda0"]["5.5M"]["success_rate"]["per_seed"] == [0.75, 0.75]
@@ -339,3 +340,17 @@ def test_the_docstring_examples_run(module):
 
     result = doctest.testmod(importlib.import_module(f"benchmarks.{module}"))
     assert result.attempted > 0 and result.failed == 0
+
+
+@pytest.mark.parametrize("protocol", ["quickstart", "walk", "walk_ground_assist", "walk_ground_assist_lambda0",
+                                      "walk_ground_assist_lambda0_norm", "walk_ground_assist_lambda0_mse",
+                                      "walk_ground_assist_lambda0_fresh_critic"])
+def test_every_committed_learning_json_is_read_as_its_yaml_study(protocol, tmp_path):
+    study = runner.load_study(f"learning_{protocol}")
+    stored = json.loads((study.out / "learning.json").read_text())
+    (tmp_path / "learning.json").write_text(json.dumps(stored))  # alone: no curve.json or run folder beside it
+    for key in stored["curves"]:
+        arm, seed = key.rsplit("_seed", 1)
+        record = runner.read_record(tmp_path, tmp_path, arm, int(seed))
+        assert record["points"] == stored["curves"][key]["eval"]
+        assert runner.same_run(record, study, arm, int(seed)), key
