@@ -1,5 +1,6 @@
 """benchmarks/study.py and benchmarks/studies/*.yaml: every protocol and arm that was a Python dict is its
 YAML arm, stored results of every format are read, and a tiny study trains, resumes, tabulates and plots."""
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -104,13 +105,13 @@ def test_every_learning_protocol_is_its_yaml_study(protocol):
 def test_every_recipe_arm_is_its_yaml_arm(arm):
     study = runner.load_study("recipe")
     for seed, iterations in ((0, 150), (1, 675)):
-        study_n = runner.Study(**{**study.__dict__, "iterations": iterations})
+        study_n = dataclasses.replace(study, iterations=iterations)
         assert trained(runner.arm_config(study_n, arm, seed), False) == trained(recipe_config(arm, seed, iterations), False)
     assert set(study.arms) == {*RECIPE_ARMS, *RECIPE_PRESET_ARMS}
 
 
 ACTION = ("env.action_mode=default_offset", "env.action_scale=0.5")
-HAS_ACTION_MODE = "action_mode" in {f.name for f in __import__("dataclasses").fields(EnvConfig)}
+HAS_ACTION_MODE = "action_mode" in {f.name for f in dataclasses.fields(EnvConfig)}
 
 
 def test_action_modes_is_the_two_by_two_of_the_runs_it_reuses():
@@ -171,7 +172,7 @@ def test_the_report_reads_the_committed_curves_of_every_format(tmp_path):
     assert (tmp_path / "study.png").stat().st_size > 0
     assert json.loads((tmp_path / "study.json").read_text())["at_frames"] == json.loads(json.dumps(payload["at_frames"]))
     # a reused run that is not the arm's (here: another learning rate) is refused, naming the arm
-    other = runner.Study(**{**study.__dict__, "arms": {"walk": runner.Arm("walk", ("ppo.lr=1e-3",), reuse="recipe/walk")}})
+    other = dataclasses.replace(study, arms={"walk": runner.Arm("walk", ("ppo.lr=1e-3",), reuse="recipe/walk")})
     with pytest.raises(SystemExit, match="arm walk reuses recipe/walk"):
         runner.arm_records(other, "walk")
 
