@@ -272,7 +272,7 @@ class HumanoidMimicEnv(GymLikeEnv):
         return self._env.reference_action(steps_ahead).float()
 
     def default_pose_action(self) -> torch.Tensor:
-        """``[56]`` float32 action holding the ``default_offset`` mode's standing pose (:meth:`MimicTask.default_pose_action`)."""
+        """``[56]`` float32 action holding the ``default_offset`` mode's standing pose (:meth:`~torchrl_mmppo.envs.mimic_episodes.TaskEpisodes.default_pose_action`)."""
         return self._env.default_pose_action().float()
 
     @property

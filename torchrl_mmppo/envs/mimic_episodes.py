@@ -134,6 +134,23 @@ class TaskEpisodes:
         qpos[:, self._joint_qpos] = f["joints"][g]
         return qpos
 
+    def default_pose_action(self) -> torch.Tensor:
+        """``[56]`` the action holding the default standing pose of the ``default_offset`` action mode.
+
+        The pose is the mean joint pose over every frame of the 36 bundled walking clips (whatever clips
+        this env tracks, so that it is one constant of the library), made left/right symmetric by
+        averaging its action with its mirror. Why this pose: it is where walking spends its time (knees
+        and elbows slightly bent, arms down), the counterpart of the default joint positions Isaac Lab
+        robots are trained around; a symmetric pose makes the policy's action mirror with the linear part
+        of the actuator mirror, as a residual does. The walker's all-zero joint pose is further from
+        every walk frame.
+        """
+        from torchrl_mmppo.envs.motions import MotionLibrary
+
+        mean = MotionLibrary().fields["joints"].double().mean(0)
+        action = self._pose_to_action(mean.to(device=self.device, dtype=self.dtype)).cpu().float()
+        return (0.5 * (action + self.mirror_operator().action(action))).to(device=self.device, dtype=self.dtype)
+
     def _pose_to_action(self, joints: torch.Tensor) -> torch.Tensor:
         """dm_control's ``cmu_pose_to_actuation`` (joints in mocap order -> actuator order), clipped to [-1, 1]."""
         action = (2.0 * joints.index_select(-1, self._actuator_to_mocap) - self._action_mid) / self._action_span
