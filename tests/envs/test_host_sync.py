@@ -175,6 +175,14 @@ def test_assisted_step_is_sync_free(library, backend):
 
 
 def test_warp_reset_masked_touches_only_the_mask(warp_env):
+    """WarpPhysics.reset_masked writes the masked worlds; the others keep their state and kinematics bit for bit.
+
+    The env is reset first so that every world's kinematics come from warp's float32 forward pass,
+    which reset_masked reruns for every world: the untouched worlds then recompute identical values.
+    A never-reset env still holds ``mujoco_warp.put_data``'s kinematics (MuJoCo C's float64
+    ``mj_kinematics`` rounded to float32), which the float32 recompute differs from by an ulp.
+    """
+    warp_env.reset()
     p = warp_env.physics
     before = {k: getattr(p, k).clone() for k in ("qpos", "qvel", "act", "xpos")}
     mask = torch.tensor([False, True, True, False])
