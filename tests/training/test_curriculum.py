@@ -34,6 +34,21 @@ def test_fall_is_counted_lead_frames_before_in_its_clip():
     assert float(w.sum()) == pytest.approx(1.0)
 
 
+def test_lead_moves_a_fall_into_an_earlier_bin():
+    """Falls whose own frame and ``frame - lead_frames`` lie in different bins count for the earlier bin."""
+    cur = FailureCurriculum([40, 30], bin_frames=10, lead_frames=5, uniform_mix=0.25, decay=1.0)
+    # clip 0 frame 12 -> start 7: bin 0 (frame 12 itself is in bin 1); clip 0 frame 7 -> start 2: bin 0;
+    # clip 1 frame 21 -> start 16: clip 1's bin 1, global bin 4 + 1 (frame 21 itself is in clip 1's bin 2)
+    cur.update(_batch([True, True, True], [0, 0, 1], [12, 7, 21]))
+    assert cur.falls.tolist() == [2, 0, 0, 0, 0, 1, 0]
+    w = cur.weights()
+    expect = torch.full((70,), 0.25 / 70, dtype=torch.float64)
+    expect[0:10] += 0.75 * (2 / 3) / 10  # clip 0's starts 0..9
+    expect[40 + 10:40 + 20] += 0.75 * (1 / 3) / 10  # clip 1's starts 10..19
+    assert torch.allclose(w, expect, rtol=0, atol=1e-15)
+    assert float(w.sum()) == pytest.approx(1.0)
+
+
 def test_lead_is_clamped_to_the_clip_and_truncations_do_not_count():
     cur = FailureCurriculum([40, 20], bin_frames=10, lead_frames=15, uniform_mix=0.5, decay=1.0)
     # frame 3 - 15 < 0 -> bin 0 of clip 0; clip 1 frame 60 -> start 45 > last start 19 -> clip 1's last bin
