@@ -191,3 +191,31 @@ def test_row_gather_storage_in_a_packed_buffer_samples_the_same_mini_batches():
     for mine, theirs in zip(*batches):
         assert set(mine.keys(True, True)) == set(theirs.keys(True, True))
         assert all(torch.equal(mine[k], theirs[k]) for k in theirs.keys(True, True))
+
+
+@pytest.mark.parametrize("blocks", [(), [["contacts", ("observation", "pose")]]])
+def test_wide_bools_integers_and_high_rank_leaves_round_trip_exactly(blocks):
+    """Bools several columns wide (rank 2 and 3), float leaves of rank 4, int32/int64 leaves (rank 1 to 3,
+    values float32 cannot hold) come back with their values, dtypes and shapes; only floats and bools are packed."""
+    g = torch.Generator().manual_seed(5)
+    big = 2**24 + 1  # not a float32: an integer leaf packed as one would come back changed
+    data = TensorDict({
+        "contacts": torch.rand(N, 4, generator=g) > 0.5,
+        ("observation", "flags"): torch.rand(N, 2, 3, generator=g) > 0.5,
+        ("observation", "pose"): torch.randn(N, 2, 3, 4, generator=g),
+        "clip_index": torch.randint(0, 50, (N,), generator=g, dtype=torch.int32),
+        "cells": big + torch.randint(0, 1000, (N, 2, 2), generator=g),
+        "step": torch.arange(N),
+    }, [N])
+    rb = buffer(pack=True, blocks=blocks)
+    rb.extend(data)
+    stored = rb.storage[:]
+    assert set(stored.keys()) == {"packed", "clip_index", "cells", "step", "index"}
+    matrices = [stored["packed"]] if not blocks else [stored["packed", "0"], stored["packed", "rest"]]
+    assert sum(m.shape[-1] for m in matrices) == 4 + 2 * 3 + 2 * 3 * 4
+    for mb in rb:
+        rows = mb["step"]
+        for key in data.keys(True, True):
+            value = mb[key]
+            assert value.dtype == data[key].dtype and value.shape == data[key][rows].shape, key
+            assert torch.equal(value, data[key][rows]), key
