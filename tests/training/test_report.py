@@ -82,3 +82,58 @@ def test_report_and_plots(tmp_path):
     assert "| CMU_016_22 | train | 0.00 | 1.44 / 3.00 (3.15) | 0.070 | 290.0 | 170.0 | 0.00 | 1.28 |" in text
     assert "| stage 1 policy | stage 1 control | stage 2 policy | stage 2 control |" in text
     assert "![lr](plots/lr.png)" in text
+
+
+def _metrics(success, episode_s, full_s, joint, mpjpe, local, clip_s=None, split=None):
+    m = {"success_rate": success, "episode_s": episode_s, "full_episode_s": full_s, "joint_error_rad": joint,
+         "mpjpe_mm": mpjpe, "mpjpe_local_mm": local, "cut_rate": 0.0}
+    return dict(m, clip_s=clip_s, split=split) if split else m
+
+
+def test_every_table_cell_is_its_own_column_s_number(tmp_path):
+    """Policy and control differ in every number (and the two stages, and the two clips, from each other),
+    so a cell that prints another column's value, stage's or clip's shows in the tables."""
+    ev1 = {"overall": _metrics(0.25, 1.44, 3.00, 0.071, 291.5, 171.5),
+           "per_clip": {"CMU_016_22": _metrics(0.50, 1.50, 3.00, 0.061, 281.0, 161.0, 3.15, "train"),
+                        "CMU_038_03": _metrics(0.00, 1.25, 2.50, 0.081, 301.0, 181.0, 2.65, "val")},
+           "overall_by_split": {"train": _metrics(0.50, 1.50, 3.00, 0.061, 281.0, 161.0),
+                                "val": _metrics(0.00, 1.25, 2.50, 0.081, 301.0, 181.0)},
+           "episodes_per_clip": 2, "max_steps": None,
+           "baseline": {"overall": _metrics(0.75, 1.28, 3.20, 0.052, 250.5, 160.5),
+                        "per_clip": {"CMU_016_22": _metrics(1.00, 2.75, 3.30, 0.041, 241.0, 151.0, 3.45, "train"),
+                                     "CMU_038_03": _metrics(0.25, 0.75, 2.60, 0.091, 311.0, 191.0, 2.75, "val")}}}
+    ev2 = {"overall": _metrics(0.40, 2.10, 3.40, 0.033, 210.5, 120.5),
+           "per_clip": {"CMU_016_22": _metrics(0.40, 2.10, 3.40, 0.033, 210.5, 120.5, 3.55, "train")},
+           "episodes_per_clip": 5, "max_steps": 90,
+           "baseline": {"overall": _metrics(0.60, 1.90, 3.60, 0.044, 220.5, 130.5),
+                        "per_clip": {"CMU_016_22": _metrics(0.60, 1.90, 3.60, 0.044, 220.5, 130.5, 3.75, "train")}}}
+    facts = stage_facts(_rows([3e-4, 2e-4]), **FACTS)
+    stages = [StageReport("stage 1 (fixed base, PPO)", facts, ev1), StageReport("stage 2 (floating base)", facts, ev2)]
+    lines = write_report(tmp_path / "report.md", title="t", summary={}, stages=stages, plots={},
+                         media={}).read_text().split("\n")
+    evaluation = [
+        "| | stage 1 policy | stage 1 control | stage 2 policy | stage 2 control |",
+        "|---|---|---|---|---|",
+        "| success (clip end reached) | 0.25 | 0.75 | 0.40 | 0.60 |",
+        "| episode s | 1.44 | 1.28 | 2.10 | 1.90 |",
+        "| possible episode s | 3.00 | 3.20 | 3.40 | 3.60 |",
+        "| joint error (rad) | 0.071 | 0.052 | 0.033 | 0.044 |",
+        "| MPJPE global (mm) | 291.5 | 250.5 | 210.5 | 220.5 |",
+        "| MPJPE root-relative (mm) | 171.5 | 160.5 | 120.5 | 130.5 |",
+    ]
+    start = lines.index(evaluation[0])
+    assert lines[start:start + len(evaluation)] == evaluation
+    header = ("| clip | split | success | episode s / possible s (clip s) | joint error (rad) | MPJPE (mm) | "
+              "root-rel. MPJPE (mm) | control success | control episode s |")
+    per_clip_1 = [
+        "| CMU_016_22 | train | 0.50 | 1.50 / 3.00 (3.15) | 0.061 | 281.0 | 161.0 | 1.00 | 2.75 |",
+        "| CMU_038_03 | val | 0.00 | 1.25 / 2.50 (2.65) | 0.081 | 301.0 | 181.0 | 0.25 | 0.75 |",
+        "| **all train** | | 0.50 | 1.50 / 3.00 | 0.061 | 281.0 | 161.0 | | |",
+        "| **all val** | | 0.00 | 1.25 / 2.50 | 0.081 | 301.0 | 181.0 | | |",
+    ]
+    per_clip_2 = ["| CMU_016_22 | train | 0.40 | 2.10 / 3.40 (3.55) | 0.033 | 210.5 | 120.5 | 0.60 | 1.90 |"]
+    for title, rows in (("### stage 1 (fixed base, PPO): per clip (2 episode(s) per clip, to each clip's end)", per_clip_1),
+                        ("### stage 2 (floating base): per clip (5 episode(s) per clip, at most 90 steps)", per_clip_2)):
+        at = lines.index(title)
+        assert lines[at + 2:at + 4 + len(rows)] == [header, "|---|---|---|---|---|---|---|---|---|", *rows]
+        assert lines[at + 4 + len(rows)] == ""  # the table ends there
