@@ -86,6 +86,26 @@ def test_a_next_observation_that_differs_is_evaluated_not_reused():
     assert math.isclose(float(ours["next", "state_value"][1, 5]), float(expected), abs_tol=1e-6)
 
 
+def test_a_next_observation_differing_only_in_a_second_key_is_evaluated():
+    """Every in_key is compared: next obs equal to the following step's, only the next mask flipped."""
+    critic = critic_module()
+    rollout = make_rollout()
+    for e, t in ((1, 5), (3, 8)):  # no done there: the next obs is obs[t + 1]
+        assert torch.equal(rollout["next", "obs"][e, t], rollout["obs"][e, t + 1])
+        rollout["next", "mask"][e, t] = ~rollout["mask"][e, t + 1]
+    ours = ReuseValueGAE(gamma=0.95, lmbda=0.9, value_network=critic)(rollout.clone())
+    rows, critic.module.rows = critic.module.rows, 0
+    theirs = GAE(gamma=0.95, lmbda=0.9, value_network=critic)(rollout.clone())
+    for key in KEYS:
+        torch.testing.assert_close(ours[key], theirs[key], rtol=0, atol=1e-6, msg=lambda m, key=key: f"{key}: {m}")
+    assert rows == E * T + E + 4 + 2  # the two are evaluated
+    for e, t in ((1, 5), (3, 8)):
+        with torch.no_grad():
+            expected = critic.module.net(torch.cat([rollout["next", "obs"][e, t], rollout["next", "mask"][e, t, None].float()]))
+        assert math.isclose(float(ours["next", "state_value"][e, t]), float(expected), abs_tol=1e-6)
+        assert abs(float(expected) - float(ours["state_value"][e, t + 1])) > 1e-3  # reusing it would show
+
+
 def test_skip_existing_reads_stored_values_and_evaluates_only_differing_next_obs():
     critic = critic_module()
     rollout = make_rollout()
