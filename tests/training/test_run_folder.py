@@ -127,6 +127,32 @@ def test_new_run_refuses_a_folder_that_holds_one(run, half_finished):
     assert _files(run) == before and (run / "stage1" / "metrics.csv").read_bytes() == csv
 
 
+def test_a_folder_that_becomes_a_run_before_the_lock_is_refused_under_it(tmp_path, monkeypatch):
+    """The race the check under the lock exists for: ``--out`` is empty when the arguments are checked,
+    then another process writes its run there and releases the lock before this one takes it."""
+    from torchrl_mmppo.training import run as run_module
+
+    root = tmp_path / "out"
+    other = {"config.yaml": b"seed: 1\n", "run.json": b'{"stages": [1]}'}
+    original = run_module.RunLock.acquire
+    taken = []
+
+    def the_other_run_finishes_first(self):
+        if not taken:
+            root.mkdir(parents=True, exist_ok=True)
+            for name, content in other.items():
+                (root / name).write_bytes(content)
+        taken.append(self.root)
+        return original(self)
+
+    monkeypatch.setattr(run_module.RunLock, "acquire", the_other_run_finishes_first)
+    with pytest.raises(RunError, match="already holds a run") as err:
+        _train(preset="smoke", stage=1, out=root, overrides=FAST)
+    assert taken == [root]  # refused under the lock, after the first check let it through
+    assert f"--resume {root}" in str(err.value)
+    assert _files(root) == other and sorted(p.name for p in root.iterdir()) == sorted(other)  # lock released
+
+
 def test_overwrite_clears_the_old_run_and_nothing_else(run):
     (run / "notes.txt").write_text("mine")
     old_ckpt = CheckpointManager.load(CheckpointManager(run / "stage1" / "checkpoints").latest())
