@@ -82,3 +82,22 @@ def test_invalid_parts(parts, make_actor, make_critic):
         DAggerMMPPOLoss(ppo, ppo)
     with pytest.raises(TypeError, match="MMPPOLoss"):
         DAggerMMPPOLoss(dagger, dagger)
+
+
+def test_kl_imitation_gradient_reaches_the_student_loc(make_actor, make_critic, make_dagger_network, make_batch):
+    """``kl`` mode through the composed loss: ``loss_imitation`` = c * mean_rows(-log pi_S(a_D | s)) back-propagates
+    into the student's mean layer as c * mean_rows((mu_S - a_D) / sigma_S^2) x^T, by hand (mu_S = W x + b)."""
+    actor = make_actor()
+    ppo = MMPPOLoss(actor, make_critic(), teacher_coef_mode="kl", teacher_loss_coef=0.5, return_student_loc=True)
+    loss = DAggerMMPPOLoss(ppo, DAggerLoRALoss(make_dagger_network(), actor, teacher_coef=0.3))
+    batch = make_batch(actor=actor)
+    loss(batch)["loss_imitation"].backward()
+    params = dict(loss.named_parameters())
+    prefix = "ppo_loss.actor_network_params.module.0.module."
+    weight, bias, log_scale = (params[prefix + name] for name in ("0.weight", "0.bias", "1.state_independent_scale"))
+    x, a_d = batch["observation", "x"], batch["dagger", "action"]
+    with torch.no_grad():
+        g_loc = 0.5 * (x @ weight.T + bias - a_d) / log_scale.exp() ** 2 / len(x)  # d loss / d mu_S, [B, A]
+    assert bool(g_loc.abs().min() > 1e-4)  # every row and action dim pulls on the mean
+    torch.testing.assert_close(weight.grad, g_loc.T @ x, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(bias.grad, g_loc.sum(0), rtol=1e-5, atol=1e-7)
