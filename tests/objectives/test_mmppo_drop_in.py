@@ -21,6 +21,9 @@ from torchrl.objectives.utils import ValueEstimators
 from torchrl_mmppo.objectives import MMPPOLoss
 
 OBS, ACT, B, T = 3, 4, 6, 5
+# the mock batches' next observations are random, not the following step's: MMPPOLoss warns (once) when its
+# value estimator runs on them, where ClipPPOLoss says nothing; the outputs are still compared bit for bit
+NOT_A_TRAJECTORY = pytest.mark.filterwarnings("ignore:MMPPOLoss. the batch has no 'advantage'")
 
 
 def _actor(composite=False, seed=0):
@@ -233,6 +236,7 @@ def test_composite_action_distribution(separate_losses):
 
 @pytest.mark.parametrize("estimator", [ValueEstimators.GAE, ValueEstimators.TD0, ValueEstimators.TD1,
                                        ValueEstimators.TDLambda, ValueEstimators.VTrace])
+@NOT_A_TRAJECTORY
 def test_advantage_computed_inside(estimator):
     """No stored advantage: the loss's own value estimator computes it, as in ClipPPOLoss."""
     ref, ours = _assert_same_construction(lambda: (_actor(), _critic()), clip_value=0.2)
@@ -296,6 +300,7 @@ def test_flat_advantage_raises_the_same():
     _assert_same_call(ref, ours, data)
 
 
+@NOT_A_TRAJECTORY
 def test_keyword_call():
     """TorchRL's ``notensordict`` pattern: keyword tensors in, a tuple of the out_keys' values out."""
     ref, ours = _assert_same_construction(lambda: (_actor(), _critic()))

@@ -5,6 +5,9 @@ import warnings
 import pytest
 import torch
 
+from tensordict import TensorDict
+from torchrl.objectives import ClipPPOLoss
+
 from torchrl_mmppo.objectives import DAggerLoRALoss, MMPPOLoss
 
 
@@ -15,8 +18,9 @@ def nets(make_actor, make_critic, make_batch):
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    (dict(clip_epsilon=-0.2), r"clip_epsilon must be in \(0, 1\), got -0.2"),
-    (dict(clip_epsilon=0.0), r"clip_epsilon must be in \(0, 1\)"),
+    (dict(clip_epsilon=-0.2), r"clip_epsilon values must be non-negative, got \(-0.2, -0.2\)"),
+    (dict(clip_epsilon=1.5), r"clip_epsilon low must be < 1"),
+    (dict(clip_epsilon=float("nan")), "clip_epsilon must be a finite number, got nan"),
     (dict(critic_coeff=-1.0), "critic_coeff must be a finite number >= 0, got -1.0"),
     (dict(entropy_coeff=-0.01), "entropy_coeff must be a finite number >= 0, got -0.01"),
     (dict(entropy_coeff=float("nan")), "entropy_coeff must be a finite number >= 0, got nan"),
@@ -92,3 +96,67 @@ def test_finite_batch_warns_nothing(nets):
         warnings.simplefilter("error", RuntimeWarning)
         out = MMPPOLoss(actor, critic)(batch)
     assert torch.isfinite(out["loss_objective"])
+
+
+@pytest.mark.parametrize("clip_epsilon", [(-0.1, 0.2), (0.2, -0.1), (1.2, 0.3), (0.1, 0.2, 0.3)])
+def test_asymmetric_clip_epsilon_errors_are_clip_ppo_losss(nets, clip_epsilon):
+    """Before: MMPPOLoss said "must be in (0, 1)" where TorchRL's own suite expects ClipPPOLoss's
+    "non-negative" (test_ppo_asymmetric_clip_epsilon_validation): same type, same message."""
+    actor, critic, _ = nets
+    with pytest.raises(ValueError) as theirs:
+        ClipPPOLoss(actor, critic, clip_epsilon=clip_epsilon)
+    with pytest.raises(ValueError) as ours:
+        MMPPOLoss(actor, critic, clip_epsilon=clip_epsilon)
+    assert str(ours.value) == str(theirs.value)
+    if min(clip_epsilon) < 0:
+        assert "non-negative" in str(ours.value)
+
+
+@pytest.mark.parametrize("clip_epsilon", [(0.0, 0.2), (0.2, 1.5), 0.0])
+def test_what_clip_ppo_loss_accepts_is_accepted(nets, clip_epsilon):
+    """Before: refused by MMPPOLoss's (0, 1) rule though ClipPPOLoss takes them (a zero lower bound,
+    a DAPO-style upper bound above 1); the losses then agree."""
+    actor, critic, batch = nets
+    theirs, ours = ClipPPOLoss(actor, critic, clip_epsilon=clip_epsilon), MMPPOLoss(actor, critic, clip_epsilon=clip_epsilon)
+    torch.testing.assert_close(ours(batch.clone())["loss_objective"], theirs(batch.clone())["loss_objective"], rtol=0, atol=0)
+
+
+def _rollout(actor, steps=6, seed=0):
+    """One env's trajectory in a collector's layout (next observation = the following one), no advantage."""
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.randn(steps + 1, 3, generator=gen)
+    done = torch.zeros(steps, 1, dtype=torch.bool)
+    td = TensorDict({("observation", "x"): obs[:-1],
+                     "next": {("observation", "x"): obs[1:], "reward": torch.randn(steps, 1, generator=gen),
+                              "done": done, "terminated": done.clone()}}, [steps])
+    with torch.no_grad():
+        actor(td)
+    return td
+
+
+@pytest.mark.parametrize("drop", ["next", ("next", "reward"), ("next", "done"), ("next", "observation", "x")])
+def test_a_batch_without_its_next_entries_is_named(nets, drop):
+    """Before: AttributeError: 'NoneType' object has no attribute 'device', from inside TorchRL's GAE."""
+    actor, critic, _ = nets
+    batch = _rollout(actor).exclude(drop)
+    with pytest.raises(KeyError, match=re.escape(repr(drop if isinstance(drop, tuple) else ("next", "reward")))) as err:
+        MMPPOLoss(actor, critic)(batch)
+    assert "value estimator (GAE)" in str(err.value) and "'advantage'" in str(err.value)
+    stored = _rollout(actor).exclude(drop).set("advantage", torch.ones(6, 1)).set("value_target", torch.ones(6, 1))
+    MMPPOLoss(actor, critic)(stored)  # with a stored advantage nothing under 'next' is read, as in ClipPPOLoss
+
+
+def test_the_estimator_on_a_shuffled_batch_warns_once(nets):
+    """Before: GAE ran silently over a shuffled mini-batch as if it were one trajectory."""
+    actor, critic, _ = nets
+    rollout = _rollout(actor)
+    loss = MMPPOLoss(actor, critic)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        loss(rollout.clone())  # a trajectory: no warning
+    shuffled = rollout[torch.tensor([3, 0, 5, 1, 4, 2])]
+    with pytest.warns(RuntimeWarning, match=r"at 5 of 5 steps that did not end an episode the next observation"):
+        loss(shuffled.clone())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        loss(shuffled.clone())  # once

@@ -1,5 +1,6 @@
 """ReuseValueGAE gives TorchRL's GAE results while running the critic once per distinct observation."""
 import math
+import re
 
 import pytest
 import torch
@@ -9,6 +10,7 @@ from torch import nn
 from torchrl.objectives.value import GAE
 
 from torchrl_mmppo.objectives import ReuseValueGAE
+from torchrl_mmppo.objectives.value import time_breaks
 
 E, T, D = 6, 12, 4
 KEYS = ["advantage", "value_target", "state_value", ("next", "state_value")]
@@ -130,3 +132,25 @@ def test_shifted_falls_back_to_torchrl():
     ours = ReuseValueGAE(gamma=0.95, lmbda=0.9, value_network=critic, shifted=True)(rollout.clone())
     theirs = GAE(gamma=0.95, lmbda=0.9, value_network=critic, shifted=True)(rollout.clone())
     torch.testing.assert_close(ours["advantage"], theirs["advantage"], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("drop", ["next", ("next", "reward"), ("next", "done"), ("next", "obs"), ("next", "mask")])
+def test_a_rollout_without_its_next_entries_is_named(drop):
+    """Before: AttributeError: 'NoneType' object has no attribute 'device' (or 'shape'), from TorchRL's GAE."""
+    rollout = make_rollout().exclude(drop)
+    expected = ("next", "reward") if drop == "next" else drop
+    with pytest.raises(KeyError, match=r"ReuseValueGAE: the batch lacks \[.*" + re.escape(repr(expected))):
+        ReuseValueGAE(gamma=0.95, lmbda=0.9, value_network=critic_module())(rollout)
+
+
+def test_time_breaks_tells_a_rollout_from_a_shuffled_batch():
+    gae = ReuseValueGAE(gamma=0.95, lmbda=0.9, value_network=critic_module())
+    rollout = make_rollout()
+    not_done = int((~rollout["next", "done"][:, :-1]).sum())
+    assert time_breaks(gae, rollout) == (0, not_done)
+    flat = rollout.reshape(-1)  # the envs' rows end to end: each env's last step runs into the next env
+    breaks, steps = time_breaks(gae, flat)
+    assert breaks == E - 1 - int(rollout["next", "done"][:-1, -1].sum()) and steps == int((~flat["next", "done"][:-1]).sum())
+    backwards = flat.flip(0)  # no step is followed by its successor
+    breaks, steps = time_breaks(gae, backwards)
+    assert breaks == steps > 0

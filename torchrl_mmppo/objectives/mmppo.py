@@ -17,10 +17,13 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torch import distributions as D, nn
 from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.utils import _validate_clip_epsilon
+from torchrl.objectives.value import TD0Estimator
 
 from torchrl_mmppo.envs.mirror import MirrorOperator
 from torchrl_mmppo.objectives.mirror import mirror_loss
 from torchrl_mmppo.objectives.utils import batch_mask, eval_mode, gaussian_kl, gaussian_loc_scale, masked_mean
+from torchrl_mmppo.objectives.value import missing_next_entries, time_breaks
 
 __all__ = ["MMPPOLoss", "SmoothL2Loss", "L2Loss", "TEACHER_COEF_MODES"]
 
@@ -39,6 +42,18 @@ _MODE_KEYS = {
 
 # coefficients that must be finite and >= 0, in the constructor and when assigned later
 _NON_NEGATIVE = ("teacher_loss_coef", "mirror_loss_coeff", "entropy_coeff", "critic_coeff")
+
+
+def _check_clip_epsilon(clip_epsilon) -> None:
+    """ClipPPOLoss validates an asymmetric ``(low, high)`` itself; a symmetric float it takes unchecked, for
+    backward compatibility. Here it gets the same check and messages (TorchRL's own validator), because
+    a negative or >= 1 threshold inverts or empties the ratio's clip range, and NaN or inf is never one."""
+    if isinstance(clip_epsilon, (tuple, list)):
+        return
+    value = float(clip_epsilon)
+    if not math.isfinite(value):
+        raise ValueError(f"MMPPOLoss clip_epsilon must be a finite number, got {clip_epsilon}")
+    _validate_clip_epsilon(value)
 
 
 def _check_non_negative(name: str, value) -> None:
@@ -86,8 +101,8 @@ class MMPPOLoss(ClipPPOLoss):
     A drop-in :class:`~torchrl.objectives.ClipPPOLoss`: every ClipPPOLoss argument passes through
     with ClipPPOLoss's own default, and with ``teacher_loss_coef=None`` (the default) the loss is
     exactly ClipPPOLoss built with the same arguments: the same outputs, gradients, keys, state and
-    errors, whatever else the input holds (``tests/objectives/test_mmppo_drop_in.py``). Otherwise
-    the output also holds
+    errors, whatever else the input holds (``tests/objectives/test_mmppo_drop_in.py``; the three
+    exceptions are below). Otherwise the output also holds
 
     * ``loss_imitation = teacher_loss_coef * L_imit`` (0 when the coefficient is 0), and
     * ``imitation``: ``L_imit`` detached, a diagnostic,
@@ -121,6 +136,14 @@ class MMPPOLoss(ClipPPOLoss):
     With ``mirror`` (a :class:`~torchrl_mmppo.envs.mirror.MirrorOperator`) and ``mirror_loss_coeff``
     the output holds ``loss_mirror = mirror_loss_coeff * mirror_loss(actor, rows, mirror)`` (spec
     section 8, always a scalar batch mean), computed on the original (not mirrored) rows only.
+
+    Where ClipPPOLoss would go on to a silently wrong loss or a traceback from inside TorchRL,
+    MMPPOLoss says so instead: a symmetric ``clip_epsilon`` is checked as ClipPPOLoss checks an
+    asymmetric one, with the same messages (``non-negative``, ``< 1``; ClipPPOLoss leaves a float
+    unchecked), and must be finite; a batch without an ``advantage`` that lacks the ``("next", ...)``
+    entries the value estimator reads raises ``KeyError`` naming them; and when the estimator runs on a
+    batch whose time dimension is not a trajectory (a shuffled mini-batch, see
+    :func:`~torchrl_mmppo.objectives.value.time_breaks`) a ``RuntimeWarning`` says so, once.
 
     Args:
         actor_network: probabilistic actor with a Gaussian distribution (IndependentNormal, Normal,
@@ -224,10 +247,7 @@ class MMPPOLoss(ClipPPOLoss):
         for name, value in (("teacher_loss_coef", teacher_loss_coef), ("mirror_loss_coeff", mirror_loss_coeff),
                             ("entropy_coeff", kwargs.get("entropy_coeff")), ("critic_coeff", kwargs.get("critic_coeff"))):
             _check_non_negative(name, value)
-        clip_epsilon = kwargs.get("clip_epsilon", 0.2)
-        for eps in clip_epsilon if isinstance(clip_epsilon, (tuple, list)) else (clip_epsilon,):
-            if not (isinstance(eps, numbers.Real) and 0 < eps < 1):
-                raise ValueError(f"MMPPOLoss clip_epsilon must be in (0, 1), got {clip_epsilon}")
+        _check_clip_epsilon(kwargs.get("clip_epsilon", 0.2))
         if (mirror_loss_coeff is None) != (mirror is None):
             raise ValueError(
                 "mirror_loss_coeff and mirror must be given together (got "
@@ -261,6 +281,7 @@ class MMPPOLoss(ClipPPOLoss):
         self._in_keys = None
         self._out_keys = None
         self._warned_nonfinite: set = set()
+        self._warned_time_breaks = False
 
     def __setattr__(self, name: str, value) -> None:
         # ``loss.teacher_loss_coef = 5.0`` after construction is checked like the constructor's argument
@@ -335,6 +356,7 @@ class MMPPOLoss(ClipPPOLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._student_dist = None
         self._check_advantage(tensordict)
+        self._check_estimator_input(tensordict)
         try:
             td_out = super().forward(tensordict)
             dist = self._student_dist
@@ -373,6 +395,33 @@ class MMPPOLoss(ClipPPOLoss):
                 f"{key!r} has shape {tuple(adv.shape)}; expected the batch shape + (1,) = {expected} (one "
                 "advantage per sample), which the PPO ratio would otherwise broadcast against"
             )
+
+    def _check_estimator_input(self, tensordict: TensorDictBase) -> None:
+        """Without an advantage in the batch ClipPPOLoss runs the value estimator on it: name the ``next``
+        entries it would miss (TorchRL fails on a ``None`` there) and warn once when the batch's time
+        dimension is not a trajectory (a shuffled mini-batch), where GAE's recursion mixes unrelated steps."""
+        if self.critic_network is None or tensordict.get(self.tensor_keys.advantage, None) is not None:
+            return  # a stored advantage is used as is; without a critic ClipPPOLoss raises its own error
+        estimator = self.value_estimator
+        missing = missing_next_entries(estimator, tensordict)
+        if missing:
+            raise KeyError(
+                f"MMPPOLoss: the batch has no {self.tensor_keys.advantage!r}, so its value estimator "
+                f"({type(estimator).__name__}) computes it, and that needs {missing}, which the batch lacks: pass the "
+                "rollout with its 'next' entries, or set the advantage first (loss.value_estimator(rollout))"
+            )
+        if self._warned_time_breaks or isinstance(estimator, TD0Estimator):  # TD(0) reads one step at a time
+            return
+        breaks, steps = time_breaks(estimator, tensordict)
+        if breaks:
+            self._warned_time_breaks = True
+            warnings.warn(
+                f"MMPPOLoss: the batch has no {self.tensor_keys.advantage!r}, so its value estimator "
+                f"({type(estimator).__name__}) computes it along the batch's time dim, but at {breaks} of "
+                f"{steps} steps that did not end an episode the next observation is not the following step's (a "
+                "shuffled or concatenated mini-batch?): the advantage mixes unrelated steps. Compute it on the whole "
+                "rollout before splitting it (loss.value_estimator(rollout)), as the trainer does",
+                RuntimeWarning, stacklevel=3)
 
     def _warn_nonfinite(self, tensordict: TensorDictBase, td_out: TensorDictBase) -> None:
         """One check of the loss terms; when one is not finite, warn once per input key that holds NaN/inf."""

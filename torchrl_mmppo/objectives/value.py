@@ -1,4 +1,5 @@
-"""ReuseValueGAE: TorchRL's GAE with the critic run once per distinct observation."""
+"""ReuseValueGAE: TorchRL's GAE with the critic run once per distinct observation; checks of what a
+value estimator is given (:func:`missing_next_entries`, :func:`time_breaks`)."""
 from __future__ import annotations
 
 import torch
@@ -7,7 +8,72 @@ from tensordict.nn import skip_existing
 from tensordict.utils import NestedKey
 from torchrl.objectives.value import GAE
 
-__all__ = ["ReuseValueGAE"]
+__all__ = ["ReuseValueGAE", "missing_next_entries", "time_breaks"]
+
+
+def _under_next(key: NestedKey) -> tuple:
+    return ("next", *key) if isinstance(key, tuple) else ("next", key)
+
+
+def missing_next_entries(estimator, tensordict: TensorDictBase) -> list[tuple]:
+    """The ``("next", ...)`` entries a TorchRL value estimator reads that ``tensordict`` lacks.
+
+    Those are the next reward and done flag (``estimator.tensor_keys``) and the next inputs of its value
+    network; TorchRL reads them without checking and fails with ``AttributeError: 'NoneType' object has
+    no attribute ...`` when one is absent. (``terminated`` is not listed: TorchRL falls back to ``done``.)
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> critic = TensorDictModule(torch.nn.Linear(3, 1), in_keys=["obs"], out_keys=["state_value"])
+        >>> gae = GAE(gamma=0.9, lmbda=0.95, value_network=critic)
+        >>> missing_next_entries(gae, TensorDict({"obs": torch.zeros(4, 3)}, [4]))
+        [('next', 'reward'), ('next', 'done'), ('next', 'obs')]
+    """
+    keys = estimator.tensor_keys
+    needed = [_under_next(keys.reward), _under_next(keys.done)]
+    needed += [_under_next(k) for k in getattr(estimator.value_network, "in_keys", None) or []]
+    return [k for k in needed if tensordict.get(k, None) is None]
+
+
+def time_breaks(estimator, tensordict: TensorDictBase) -> tuple[int, int]:
+    """``(breaks, steps)``: of the ``steps`` not-done steps ``t`` before the last one along the estimator's
+    time dimension, how many have a next observation that is not the observation of step ``t + 1``.
+
+    In a rollout (a collector's ``[N, T]`` batch) ``("next", obs)[t]`` *is* ``obs[t + 1]`` unless step
+    ``t`` ended its episode, so ``breaks`` is 0; a shuffled mini-batch, or rollouts of several envs
+    concatenated along time, break that, and a recursive estimator (GAE, TD(lambda)) then mixes steps of
+    unrelated trajectories. Compares the value network's inputs exactly; ``(0, 0)`` when they are missing.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> critic = TensorDictModule(torch.nn.Linear(1, 1), in_keys=["obs"], out_keys=["state_value"])
+        >>> gae = GAE(gamma=0.9, lmbda=0.95, value_network=critic)
+        >>> obs = torch.arange(5.0).reshape(5, 1)
+        >>> td = TensorDict({"obs": obs[:4], "next": {"obs": obs[1:], "done": torch.zeros(4, 1, dtype=torch.bool)}}, [4])
+        >>> time_breaks(gae, td), time_breaks(gae, td[torch.tensor([2, 0, 3, 1])])
+        ((0, 3), (3, 3))
+    """
+    in_keys = list(getattr(estimator.value_network, "in_keys", None) or [])
+    done = tensordict.get(_under_next(estimator.tensor_keys.done), None)
+    if not in_keys or done is None or tensordict.batch_dims == 0:
+        return 0, 0
+    time_dim = estimator._get_time_dim(None, tensordict)
+    steps = tensordict.shape[time_dim]
+    if steps < 2:
+        return 0, 0
+    same = torch.ones(tensordict.narrow(time_dim, 0, steps - 1).shape, dtype=torch.bool, device=tensordict.device)
+    for key in in_keys:
+        now, nxt = tensordict.get(key, None), tensordict.get(_under_next(key), None)
+        if now is None or nxt is None or now.shape != nxt.shape:
+            return 0, 0
+        eq = nxt.narrow(time_dim, 0, steps - 1) == now.narrow(time_dim, 1, steps - 1)
+        same &= eq.flatten(tensordict.batch_dims).all(-1) if eq.ndim > tensordict.batch_dims else eq
+    going_on = ~done.reshape(tensordict.shape).narrow(time_dim, 0, steps - 1)
+    return int((going_on & ~same).sum()), int(going_on.sum())
 
 
 def _reads_stored_value(value_key: NestedKey) -> bool:
@@ -31,8 +97,9 @@ class ReuseValueGAE(GAE):
     with the values stored at collection. The stored values must come from the current critic.
 
     Any case this shortcut does not cover (functional ``params``, ``shifted=True``, value chunking,
-    recurrent ``is_init`` inputs, missing next inputs) runs GAE's own evaluation. Arguments and
-    keys are GAE's.
+    recurrent ``is_init`` inputs) runs GAE's own evaluation. Arguments and keys are GAE's. A batch
+    without the ``("next", ...)`` entries GAE reads raises ``KeyError`` naming them
+    (:func:`missing_next_entries`), where TorchRL's GAE fails on a ``None``.
 
     Example:
         >>> import torch
@@ -50,6 +117,16 @@ class ReuseValueGAE(GAE):
         >>> torch.allclose(ours["advantage"], theirs["advantage"], atol=1e-6)
         True
     """
+
+    def forward(self, tensordict=None, **kwargs):
+        if tensordict is not None:
+            missing = missing_next_entries(self, tensordict)
+            if missing:
+                raise KeyError(
+                    f"ReuseValueGAE: the batch lacks {missing}: GAE needs each step's next reward, done flag and "
+                    "next observation; pass a rollout as a collector returns it (with its 'next' entries)"
+                )
+        return super().forward(tensordict, **kwargs)
 
     def _call_value_nets(self, data: TensorDictBase, params, next_params, single_call: bool,
                          value_key: NestedKey, detach_next: bool, vmap_randomness: str = "error", *,
