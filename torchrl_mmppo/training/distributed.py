@@ -34,7 +34,8 @@ def _resolve_device(device: str, local_rank: int) -> torch.device:
     dev = torch.device(device)
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise RuntimeError("run.device='cuda' but CUDA is not available")
+            raise RuntimeError("run.device='cuda' but CUDA is not available: set run.device=cpu, or run.device=auto "
+                               "to use a GPU only where there is one")
         dev = torch.device("cuda", local_rank)
         torch.cuda.set_device(dev)
     return dev

@@ -16,7 +16,9 @@ that already holds a run (``--resume`` continues it, ``--overwrite`` clears it).
 ``config.yaml`` against the configuration stored in the latest checkpoint (an unreadable
 ``config.yaml`` is recovered from it, an unexplained difference is refused), refuses changes to what
 the checkpoint was built for (``network.*``, a started stage's ``env.*``, ...) and records every
-other change in ``run.json``'s ``history``. Nothing is written before all of this is checked.
+other change in ``run.json``'s ``history``. Nothing is written before all of this is checked, nor
+before what the config needs from the data and the machine (clip ids, clip lengths, ``run.device``,
+the physics backend: :mod:`~torchrl_mmppo.training.preflight`).
 
 Example:
     >>> report = train_run(preset="smoke", out="runs/smoke")   # doctest: +SKIP
@@ -46,6 +48,7 @@ from torchrl_mmppo.training.config import (
 )
 from torchrl_mmppo.training.distributed import DistContext
 from torchrl_mmppo.training.overrides import flatten
+from torchrl_mmppo.training.preflight import check_run_inputs
 from torchrl_mmppo.training.report import make_plots, read_metrics, write_report
 from torchrl_mmppo.training.run_folder import (
     RunLock,
@@ -57,8 +60,6 @@ from torchrl_mmppo.training.run_folder import (
 from torchrl_mmppo.training.trainer import RunError, StageTrainer, find_stage_checkpoint
 
 __all__ = ["train_run", "evaluate_run", "render_run", "RunError", "describe_stage"]
-
-logger = logging.getLogger(__name__)
 
 logger = logging.getLogger(__name__)
 
@@ -185,6 +186,7 @@ class _Resume:
         if precision is not None:
             new.run.precision = precision
         new.validate()
+        check_run_inputs(new, self.info["stages"])
         self.changes = _config_diff(config_to_dict(cfg), config_to_dict(new))
         refused = [k for k in self.changes if _frozen(k, self.started)]
         if refused:
@@ -304,6 +306,7 @@ def _new_run(preset, yaml_path, overrides: list[str], precision, stage, init_fro
         raise RunError(f"--out {str(out)!r} is a file, not a folder")
     if out is not None and is_run_folder(out) and not overwrite:
         raise RunError(_EXISTING.format(root=str(out)))
+    check_run_inputs(cfg, stages)
     return cfg, stages, init_from
 
 
