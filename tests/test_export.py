@@ -320,3 +320,83 @@ def test_bad_input_gives_one_line_errors(runs, exports, tmp_path, capsys, monkey
         monkeypatch.undo()
     assert "NOT_A_CLIP" in _cli_error(capsys, "play", str(exports("mlp", "torchscript")), "--clips", "NOT_A_CLIP")
     assert ">= 1" in _cli_error(capsys, "play", str(exports("mlp", "torchscript")), "--episodes", "-2")
+
+
+class _TwoTerms(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.linear = torch.nn.Linear(5, 2)
+
+    def forward(self, q, v):
+        return self.linear(torch.cat([q, v], -1))
+
+
+def _tiny_export(out, fmt):
+    """A two-term export written by write_export (no run needed)."""
+    from torchrl_mmppo.deploy import DeployedPolicy, InputLayout
+    from torchrl_mmppo.deploy.export import write_export
+
+    layout = InputLayout(observation=[(("observation", "q"), (3,)), (("observation", "v"), (2,))], action_dim=2)
+    write_export(DeployedPolicy(_TwoTerms(), layout, None).eval(), [torch.zeros(2, 5)], out, format=fmt)
+    return out
+
+
+@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+@pytest.mark.parametrize("old_export", [False, True], ids=["embedded_inputs", "older_export"])
+def test_consistently_edited_policy_json_is_refused_on_load(tmp_path, capsys, fmt, old_export):
+    """Before: `play` on an export whose policy.json had a term's size changed (and the total with it) went
+    on to a raw traceback from deep in the policy. An older export without the embedded inputs is checked
+    against the module's input widths."""
+    _needs(fmt)
+    from torchrl_mmppo.deploy import ExportedPolicy
+    from torchrl_mmppo.deploy.runtime import ExportError
+
+    out = _tiny_export(tmp_path / "export", fmt)
+    if old_export:
+        module = out / ("policy.pt" if fmt == "torchscript" else "policy.onnx")
+        if fmt == "torchscript":
+            torch.jit.load(str(module)).save(str(module))  # saved again without the extra file
+        else:
+            import onnx
+
+            model = onnx.load(str(module))
+            del model.metadata_props[:]
+            onnx.save(model, str(module))
+    ExportedPolicy.load(out)  # untouched: loads
+    meta_path = out / "policy.json"
+    meta = json.loads(meta_path.read_text())
+    q = meta["inputs"][0]["terms"][0]
+    q["shape"], q["size"] = [4], 4
+    meta["inputs"][0]["terms"][1]["offset"] = 4
+    meta["inputs"][0]["shape"] = ["B", 6]
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ExportError) as err:
+        ExportedPolicy.load(out)
+    assert str(meta_path) in str(err.value) and "export the run again" in str(err.value)
+    if old_export:
+        assert "input 'observation' has shape ['B', 6] but" in str(err.value) and "takes 5 values" in str(err.value)
+    else:
+        assert "term ('observation', 'q') of input 'observation' has shape [4]" in str(err.value)
+        assert "exported for shape [3]" in str(err.value)
+    from torchrl_mmppo.__main__ import main
+
+    assert main(["play", str(out), "--no-render"]) == 2
+    line = capsys.readouterr().err.strip()
+    assert len(line.splitlines()) == 1 and line.startswith("error: ") and str(meta_path) in line
+
+
+def test_inconsistent_policy_json_terms_are_named(tmp_path):
+    from torchrl_mmppo.deploy import ExportedPolicy
+    from torchrl_mmppo.deploy.runtime import ExportError
+
+    out = _tiny_export(tmp_path / "export", "torchscript")
+    meta_path = out / "policy.json"
+    meta = json.loads(meta_path.read_text())
+    meta["inputs"][0]["terms"][1]["size"] = 7
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ExportError, match=r"term \('observation', 'v'\) of input 'observation' has shape \[2\] \(size 2\) "
+                                          r"at offset 3, but says size 7 at offset 3"):
+        ExportedPolicy.load(out)
+    meta_path.write_text("{not json")
+    with pytest.raises(ExportError, match="is not valid JSON"):
+        ExportedPolicy.load(out)

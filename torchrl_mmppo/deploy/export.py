@@ -6,7 +6,9 @@ folds the frozen observation normaliser and the reference-residual action transf
 network (:class:`~torchrl_mmppo.deploy.policy.DeployedPolicy`) and writes into ``out``:
 
 - ``policy.pt`` (``torch.jit.trace``; load with ``torch.jit.load``, also from C++ libtorch) or
-  ``policy.onnx`` (``torch.onnx.export``, opset 18; any ONNX runtime);
+  ``policy.onnx`` (``torch.onnx.export``, opset 18; any ONNX runtime), each holding a copy of
+  ``policy.json``'s inputs (a TorchScript extra file / an ONNX metadata entry, ``policy_inputs.json``)
+  against which :meth:`~torchrl_mmppo.deploy.runtime.ExportedPolicy.load` checks ``policy.json``;
 - ``policy.json``: the inputs in order with dtype and shape (``"B"``: any batch size), every
   observation term with its key, offset, size and per-sample shape, the ``ref_mask`` rule, how to
   compute ``reference_action``, the output, the source checkpoint, the env settings ``play`` uses,
@@ -32,7 +34,7 @@ import torch
 from torch import nn
 
 from torchrl_mmppo.deploy.policy import DeployedPolicy, InputLayout
-from torchrl_mmppo.deploy.runtime import FORMATS, METADATA, ExportedPolicy, ExportError
+from torchrl_mmppo.deploy.runtime import EMBEDDED_INPUTS, FORMATS, METADATA, ExportedPolicy, ExportError
 
 __all__ = ["export_policy", "write_export", "find_checkpoint", "NETWORKS", "EVAL_SEED"]
 
@@ -210,15 +212,17 @@ def _stack_inputs(samples: list, layout: InputLayout) -> list[torch.Tensor]:
 
 
 def _save_module(policy: DeployedPolicy, example: list[torch.Tensor], path: Path, fmt: str) -> None:
+    """Trace / export ``policy`` to ``path``, with its inputs (``InputLayout.describe``) stored in the file."""
     names = policy.layout.input_names
+    inputs = json.dumps(policy.layout.describe())
     if fmt == "torchscript":
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is deprecated upstream; libtorch still loads it
             traced = torch.jit.trace(policy, tuple(example), check_trace=False)
-        traced.save(str(path))
+        traced.save(str(path), _extra_files={EMBEDDED_INPUTS: inputs})
         return
     try:
-        import onnx  # noqa: F401
+        import onnx
         import onnxscript  # noqa: F401
     except ImportError as err:
         raise ExportError(f"--format onnx needs the onnx and onnxscript packages ({err.name} is missing): "
@@ -229,6 +233,9 @@ def _save_module(policy: DeployedPolicy, example: list[torch.Tensor], path: Path
         torch.onnx.export(policy, tuple(example), str(path), input_names=names, output_names=["action"],
                           dynamic_shapes=(tuple({0: batch} for _ in names),), opset_version=18, dynamo=True,
                           external_data=False, verbose=False)
+    model = onnx.load(str(path))
+    onnx.helper.set_model_props(model, {EMBEDDED_INPUTS: inputs})
+    onnx.save(model, str(path))
 
 
 def write_export(policy: DeployedPolicy, example: list[torch.Tensor], out: str | Path, *, format: str = "torchscript",
