@@ -174,6 +174,24 @@ def test_resume_override_is_recorded_in_history_and_takes_effect(run):
     assert len(json.loads((run / "run.json").read_text())["history"]) == 1
 
 
+def test_changes_on_resume_are_in_the_report(run):
+    """Before: after `--resume --set run.seed=5` report.md said `seed | 5` for a run whose first two
+    iterations (and weights) were seed 0's, and never mentioned the change."""
+    _train(resume=run, overrides=["run.seed=5", "iterations=3"])
+    _train(resume=run, overrides=["run.seed=6", "iterations=4"])
+    report = (run / "report.md").read_text()
+    assert ("| seed | 0 until stage 1, iteration 2; 5 from stage 1, iteration 2; 6 from stage 1, iteration 3 "
+            "(changed on --resume) |") in report
+    assert "## Changes on --resume" in report
+    for row in ("| stage 1, iteration 2 | run.seed | 0 -> 5 |", "| stage 1, iteration 2 | stage1.iterations | 2 -> 3 |",
+                "| stage 1, iteration 3 | run.seed | 5 -> 6 |", "| stage 1, iteration 3 | stage1.iterations | 3 -> 4 |"):
+        assert row in report, row
+    plain = (run.parent / "plain")
+    _train(preset="smoke", stage=1, out=plain, overrides=FAST)
+    text = (plain / "report.md").read_text()
+    assert "| seed | 0 |" in text and "Changes on --resume" not in text
+
+
 def test_lr_change_on_resume_replaces_the_checkpoints_lr(run):
     """The optimiser state in the checkpoint restores the old learning rate: a changed ppo.lr must win,
     an unchanged one must not (the adaptive schedule's own lr is part of the exact resume)."""

@@ -479,10 +479,12 @@ def _facts_table(stages: Sequence[StageReport]) -> list[str]:
 
 
 def write_report(path: str | Path, *, title: str, summary: Mapping[str, Any], stages: Sequence[StageReport],
-                 plots: Mapping[str, Path], media: Mapping[str, Path | str | None], notes: Sequence[str] = ()) -> Path:
+                 plots: Mapping[str, Path], media: Mapping[str, Path | str | None], notes: Sequence[str] = (),
+                 changes: Sequence[tuple[str, str, str]] = ()) -> Path:
     """Write ``report.md`` (see the module docstring); returns its path.
 
-    ``summary`` is the setup table; ``media`` maps a caption to an image path (``None``: missing, with
+    ``summary`` is the setup table; ``changes`` the settings changed on ``--resume``, ``(where it took
+    effect, key, "old -> new")`` each; ``media`` maps a caption to an image path (``None``: missing, with
     the reason in ``notes``).
     """
     path = Path(path)
@@ -495,6 +497,12 @@ def write_report(path: str | Path, *, title: str, summary: Mapping[str, Any], st
             lines += [f"**{st.label}.** Not evaluated (run.eval_episodes=0).", ""]
     lines += [SUCCESS_MEANING, "", "## Setup", "", "| setting | value |", "|---|---|"]
     lines += [f"| {k} | {_fmt(v)} |" for k, v in summary.items()]
+    if changes:
+        lines += ["", "## Changes on --resume", "",
+                  "Settings changed when the run was resumed (`run.json`'s history); each applies from where the run "
+                  "resumed (iterations numbered from 0, as in `metrics.csv`).", "",
+                  "| from | setting | old -> new |", "|---|---|---|"]
+        lines += [f"| {where} | {key} | {change} |" for where, key, change in changes]
     lines += ["", "## Training, per stage", ""] + _facts_table(stages) + [""]
     table = _eval_table(stages)
     if table:

@@ -52,7 +52,9 @@ from torchrl_mmppo.training.preflight import check_run_inputs
 from torchrl_mmppo.training.report import make_plots, read_metrics, write_report
 from torchrl_mmppo.training.run_folder import (
     RunLock,
+    as_trained,
     clear_run_folder,
+    history_rows,
     is_run_folder,
     read_run_json,
     write_run_json,
@@ -385,16 +387,20 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
     plots = make_plots({f"stage {s}": root / f"stage{s}" for s in stages}, root / "plots", bounds=bounds)
     media = _render_stages(root, cfg, stages, reports, notes) if cfg.run.render else {}
     asked = read_run_json(root)
+    history, iterations = asked.get("history", []), {s: cfg.stage(s).iterations for s in stages}
     e = cfg.stage(stages[-1]).env
-    summary = {"preset": cfg.preset, "stages": ", ".join(str(s) for s in stages), "seed": cfg.run.seed,
+    summary = {"preset": cfg.preset, "stages": ", ".join(str(s) for s in stages),
+               "seed": as_trained(history, "run.seed", cfg.run.seed, iterations),
                "processes": asked.get("world_size", 1),
-               "precision": cfg.run.precision, "backbone": cfg.network.backbone,
+               "precision": as_trained(history, "run.precision", cfg.run.precision, iterations),
+               "backbone": cfg.network.backbone,
                "clips trained on": "every bundled clip" + (" but the held-out ones" if e.eval_clips else "")
                if e.clips is None else ", ".join(c for c in e.clips if c not in (e.eval_clips or [])),
                "held-out clips (env.eval_clips)": ", ".join(e.eval_clips) if e.eval_clips else "none",
                "training wall time (s)": round(sum((wall for _, wall in evaluated), 0.0), 1)}
     return write_report(root / "report.md", title="DAgger-MMPPO run report", summary=summary,
-                        stages=reports, plots=plots, media=media, notes=notes)
+                        stages=reports, plots=plots, media=media, notes=notes,
+                        changes=history_rows(history, iterations))
 
 
 def _evaluate_stage(root: Path, cfg: TrainConfig, s: int):

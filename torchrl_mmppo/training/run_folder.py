@@ -37,7 +37,8 @@ from typing import Any
 from torchrl_mmppo.training.atomic import atomic_write
 from torchrl_mmppo.training.trainer import RunError
 
-__all__ = ["RUN_ENTRIES", "RunLock", "read_run_json", "write_run_json", "is_run_folder", "clear_run_folder"]
+__all__ = ["RUN_ENTRIES", "RunLock", "read_run_json", "write_run_json", "is_run_folder", "clear_run_folder",
+           "resumed_at", "history_rows", "as_trained"]
 
 logger = logging.getLogger(__name__)
 
@@ -219,3 +220,64 @@ class RunLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def resumed_at(progress: dict[str, int], iterations: dict[int, int]) -> str:
+    """Where a ``--resume`` recorded with ``progress`` (``{"stage1": iterations done, ...}``) took effect, in words.
+
+    ``iterations`` is each stage's iteration count; iterations are numbered from 0, as in ``metrics.csv``.
+
+    Example:
+        >>> resumed_at({"stage1": 2}, {1: 3, 2: 3}), resumed_at({"stage1": 3}, {1: 3, 2: 3}), resumed_at({}, {1: 3})
+        ('stage 1, iteration 2', "stage 2's start", "stage 1's start")
+    """
+    stages = sorted(iterations)
+    started = sorted(int(k.removeprefix("stage")) for k in progress)
+    if not started:
+        return f"stage {stages[0]}'s start"
+    s = started[-1]
+    done = int(progress[f"stage{s}"])
+    later = [t for t in stages if t > s]
+    if done >= iterations.get(s, done + 1):
+        return f"stage {later[0]}'s start" if later else f"the end of stage {s} (nothing trained after it)"
+    return f"stage {s}, iteration {done}"
+
+
+def history_rows(history: list[dict], iterations: dict[int, int]) -> list[tuple[str, str, str]]:
+    """``(where it took effect, key, "old -> new")`` for every change recorded in ``run.json``'s ``history``
+    (and every configuration recovered from a checkpoint), oldest first.
+
+    Example:
+        >>> history_rows([{"progress": {"stage1": 2}, "changes": {"run.seed": [0, 5]}}], {1: 3})
+        [('stage 1, iteration 2', 'run.seed', '0 -> 5')]
+    """
+    rows = []
+    for entry in history:
+        where = resumed_at(entry.get("progress", {}), iterations)
+        rows += [(where, key, f"{old!r} -> {new!r}" if isinstance(old, str) or isinstance(new, str) else f"{old} -> {new}")
+                 for key, (old, new) in entry.get("changes", {}).items()]
+        if entry.get("recovered_config"):
+            rows.append((where, "config.yaml", f"recovered: {entry['recovered_config']}"))
+    return rows
+
+
+def as_trained(history: list[dict], key: str, final: Any, iterations: dict[int, int]) -> str:
+    """The value of ``key`` as the run trained with it: ``final`` when never changed on ``--resume``, else
+    each value with where it took effect.
+
+    Example:
+        >>> as_trained([{"progress": {"stage1": 2}, "changes": {"run.seed": [0, 5]}}], "run.seed", 5, {1: 3, 2: 3})
+        '0 until stage 1, iteration 2; 5 from stage 1, iteration 2 (changed on --resume)'
+    """
+    values, wheres = [], []
+    for entry in history:
+        change = entry.get("changes", {}).get(key)
+        if change is not None:
+            if not values:
+                values.append(change[0])
+            values.append(change[1])
+            wheres.append(resumed_at(entry.get("progress", {}), iterations))
+    if not values:
+        return str(final)
+    parts = [f"{values[0]} until {wheres[0]}"] + [f"{v} from {w}" for v, w in zip(values[1:], wheres)]
+    return "; ".join(parts) + " (changed on --resume)"
