@@ -527,6 +527,96 @@ def library_cases(tmp: Path) -> list[Case]:
     ]
 
 
+def later_cases(tmp: Path, base_run: Path) -> list[Case]:
+    """Issue 33: data- and machine-dependent config values, a change on --resume in report.md, an edited
+    policy.json, a batch without its next entries, ClipPPOLoss's clip_epsilon messages."""
+    import torch
+    from tensordict import TensorDict
+    from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
+    from torch import nn
+    from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
+
+    from torchrl_mmppo.envs import MotionLibrary
+    from torchrl_mmppo.objectives import MMPPOLoss, ReuseValueGAE
+    from torchrl_mmppo.training import train_run
+
+    t = ["train", "--preset", "smoke", "--stage", "1"] + [a for kv in TINY for a in ("--set", kv)]
+    bad_clip = tmp / "bad_clip"
+
+    def bad_clip_then_retry():
+        try:
+            cli(*t, "--out", str(bad_clip), "--set", "env.eval_clips=[CMU_999_99]")
+        except CLIError:
+            pass
+        cli(*t, "--out", str(bad_clip), "--set", "env.eval_clips=[CMU_016_22]")
+        return (bad_clip / "report.md").is_file()
+
+    def cuda_without_gpu():
+        real = torch.cuda.is_available
+        torch.cuda.is_available = lambda: False
+        try:
+            cli(*t, "--out", str(tmp / "cuda"), "--set", "run.device=cuda", "--set", "env.backend=warp")
+        finally:
+            torch.cuda.is_available = real
+
+    def seed_change_in_report():
+        root = _copy(base_run, tmp, "seed_report")
+        train_run(resume=root, overrides=["run.seed=5", "iterations=3"])
+        report = (root / "report.md").read_text()
+        return "| seed | 0 until stage 1, iteration 2; 5 from" in report and "| run.seed | 0 -> 5 |" in report
+
+    def edited_policy_json():
+        from torchrl_mmppo.deploy import DeployedPolicy, InputLayout
+        from torchrl_mmppo.deploy.export import write_export
+
+        layout = InputLayout(observation=[(("observation", "q"), (3,))], action_dim=3)
+        out = tmp / "export"
+        meta = json.loads(write_export(DeployedPolicy(nn.Identity(), layout, None).eval(), [torch.zeros(1, 3)], out).read_text())
+        meta["inputs"][0]["shape"], meta["inputs"][0]["terms"][0]["shape"], meta["inputs"][0]["terms"][0]["size"] = ["B", 4], [4], 4
+        (out / "policy.json").write_text(json.dumps(meta))
+        cli("play", str(out), "--no-render")
+
+    critic = ValueOperator(nn.Linear(3, 1), in_keys=["x"])
+    net = nn.Sequential(nn.Linear(3, 2), AddStateIndependentNormalScale(2))
+    actor = ProbabilisticActor(TensorDictModule(net, ["x"], ["loc", "scale"]), in_keys=["loc", "scale"],
+                               distribution_class=IndependentNormal, return_log_prob=True)
+    obs = torch.randn(7, 3)
+    done = torch.zeros(6, 1, dtype=torch.bool)
+    rollout = TensorDict({"x": obs[:-1], "next": {"x": obs[1:], "reward": torch.randn(6, 1), "done": done,
+                                                  "terminated": done}}, [6])
+    with torch.no_grad():
+        actor(rollout)
+    every = ",".join(MotionLibrary().clip_ids)
+    return [
+        Case("run folder", "unknown clip id in env.eval_clips", lambda: cli(*t, "--out", str(tmp / "clip0"), "--set",
+             "env.eval_clips=[CMU_999_99]"), ("env.eval_clips", "CMU_999_99", "clips lists")),
+        Case("run folder", "unknown clip id, then the corrected retry on the same --out", bad_clip_then_retry, works=True),
+        Case("run folder", "every clip held out (env.eval_clips = all 36)",
+             lambda: cli(*t, "--out", str(tmp / "clip36"), "--set", f"env.eval_clips=[{every}]"),
+             ("env.eval_clips", "none to train on")),
+        Case("run folder", "env.ref_steps longer than every clip", lambda: cli(*t, "--out", str(tmp / "ref"), "--set",
+             "env.ref_steps=5000"), ("env.ref_steps=5000",)),
+        Case("run folder", "env.kwargs with an argument the env does not take", lambda: cli(*t, "--out", str(tmp / "kw"),
+             "--set", "env.kwargs={bogus: 1}"), ("env.kwargs", "bogus")),
+        Case("run folder", "env.backend=warp, run.device=cuda without CUDA", cuda_without_gpu,
+             ("run.device=cpu", "run.device=auto")),
+        Case("run folder", "--resume --set run.seed=5 shown in report.md", seed_change_in_report, works=True),
+        Case("deploy", "play: policy.json edited consistently (a term's size and the total)", edited_policy_json,
+             ("policy.json", "('observation', 'q')", "export the run again")),
+        Case("library", "MMPPOLoss on a batch without ('next', ...)", lambda: MMPPOLoss(actor, critic)(rollout.exclude("next")),
+             ("('next', 'reward')", "('next', 'done')", "('next', 'x')")),
+        Case("library", "ReuseValueGAE on a batch without ('next', ...)",
+             lambda: ReuseValueGAE(gamma=0.9, lmbda=0.95, value_network=critic)(rollout.exclude("next")),
+             ("('next', 'reward')",)),
+        Case("library", "MMPPOLoss's own GAE on a shuffled mini-batch",
+             lambda: MMPPOLoss(actor, critic)(rollout[torch.tensor([3, 0, 5, 1, 4, 2])]), ("not the following step's",)),
+        Case("library", "MMPPOLoss(clip_epsilon=(-0.1, 0.2))", lambda: MMPPOLoss(actor, critic, clip_epsilon=(-0.1, 0.2)),
+             ("non-negative",)),
+        Case("library", "MMPPOLoss(clip_epsilon=(0.2, 1.5)), as ClipPPOLoss accepts",
+             lambda: MMPPOLoss(actor, critic, clip_epsilon=(0.2, 1.5)), works=True),
+    ]
+
+
 def _write_epmocap(path, clips):
     out = [b"EPMOCAP1", struct.pack("<I", len(clips))]
     for name, dt, fields in clips:
@@ -557,7 +647,8 @@ def main(argv=None) -> dict:
         tmp = Path(tmp_name)
         base_run = tmp / "base"
         train_run(preset="smoke", stage=1, out=base_run, overrides=TINY)
-        cases = config_cases() + cli_cases(tmp, base_run) + run_folder_cases(tmp, base_run) + library_cases(tmp)
+        cases = (config_cases() + cli_cases(tmp, base_run) + run_folder_cases(tmp, base_run) + library_cases(tmp)
+                 + later_cases(tmp, base_run))
         rows, results = [], []
         for case in cases:
             try:
