@@ -74,31 +74,37 @@ def _check_backend(backend: str, device: str, key: str) -> None:
         return
     from torchrl_mmppo.envs.physics import backend_class
 
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     try:
         backend_class(backend)
         from torchrl_mmppo.envs.physics.warp import warp_device
 
-        warp_device("cuda" if device == "auto" and torch.cuda.is_available() else
-                    "cpu" if device == "auto" else device)
+        warp_device(device)
     except (ImportError, ValueError) as err:
-        raise ConfigError(f"{key}='warp' with run.device={device!r}: {err}") from None
+        raise ConfigError(f"{key}='warp' on device {device!r}: {err}") from None
 
 
 def _check_clips(env, path: str) -> None:
     for name in ("clips", "eval_clips"):
         ids = getattr(env, name)
-        if ids is None:
-            continue
-        if not ids:
+        if ids is not None and not ids:
             raise ConfigError(f"{path}.{name}=[]: name at least one clip, or leave it unset ({_CLIPS_HELP})")
-        repeated = sorted({c for c in ids if list(ids).count(c) > 1})
+        repeated = sorted({c for c in ids or [] if list(ids).count(c) > 1})
         if repeated:
             raise ConfigError(f"{path}.{name}={ids}: {repeated} appear more than once; name each clip once")
-        try:  # this key's ids alone, through the same lookup the env uses
-            split_clips(dataclasses.replace(env, clips=list(ids), eval_clips=None))
-        except KeyError as err:
-            raise ConfigError(f"{path}.{name}={ids}: {err.args[0]} ({_CLIPS_HELP})") from None
-    train, held_out = split_clips(env)
+    try:
+        train, held_out = split_clips(env)  # the lookup the env uses
+    except KeyError:
+        for name in ("clips", "eval_clips"):  # which key: each one's ids alone
+            ids = getattr(env, name)
+            if not ids:
+                continue
+            try:
+                split_clips(dataclasses.replace(env, clips=list(ids), eval_clips=None))
+            except KeyError as err:
+                raise ConfigError(f"{path}.{name}={ids}: {err.args[0]} ({_CLIPS_HELP})") from None
+        raise
     if not train:
         source = "every bundled clip" if env.clips is None else f"every clip of {path}.clips"
         raise ConfigError(
