@@ -9,9 +9,9 @@ On resume, rows after the checkpoint's iteration (written by the interrupted run
 :func:`make_plots` draws reward, return, tracking error, success, losses (one linear panel per loss),
 the learning rate between its bounds, the KL against its target, rho and lambda_I for both stages on
 one iteration axis; :func:`write_report` writes ``report.md``: what happened in words (tracked or not,
-for how long, against the zero-residual control), per-stage facts (frames, wall time, the learning
-rate the schedule really used, KL against its target, teacher coefficients), the evaluation per clip,
-the plots and the film strips.
+for how long, against the zero-residual control), the setup, the settings changed on ``--resume``,
+per-stage facts (frames, wall time, the learning rate the schedule really used, KL against its target,
+teacher coefficients), the evaluation per clip, the plots and the film strips.
 
 Example:
     >>> import tempfile
