@@ -16,7 +16,9 @@ that already holds a run (``--resume`` continues it, ``--overwrite`` clears it).
 ``config.yaml`` against the configuration stored in the latest checkpoint (an unreadable
 ``config.yaml`` is recovered from it, an unexplained difference is refused), refuses changes to what
 the checkpoint was built for (``network.*``, a started stage's ``env.*``, ...) and records every
-other change in ``run.json``'s ``history``. Nothing is written before all of this is checked.
+other change in ``run.json``'s ``history``. Nothing is written before all of this is checked, nor
+before what the config needs from the data and the machine (clip ids, clip lengths, ``run.device``,
+the physics backend: :mod:`~torchrl_mmppo.training.preflight`).
 
 Example:
     >>> report = train_run(preset="smoke", out="runs/smoke")   # doctest: +SKIP
@@ -46,10 +48,13 @@ from torchrl_mmppo.training.config import (
 )
 from torchrl_mmppo.training.distributed import DistContext
 from torchrl_mmppo.training.overrides import flatten, rename_legacy_keys
+from torchrl_mmppo.training.preflight import check_run_inputs
 from torchrl_mmppo.training.report import make_plots, read_metrics, write_report
 from torchrl_mmppo.training.run_folder import (
     RunLock,
+    as_trained,
     clear_run_folder,
+    history_rows,
     is_run_folder,
     read_run_json,
     write_run_json,
@@ -57,8 +62,6 @@ from torchrl_mmppo.training.run_folder import (
 from torchrl_mmppo.training.trainer import RunError, StageTrainer, find_stage_checkpoint
 
 __all__ = ["train_run", "evaluate_run", "render_run", "RunError", "describe_stage"]
-
-logger = logging.getLogger(__name__)
 
 logger = logging.getLogger(__name__)
 
@@ -198,6 +201,7 @@ class _Resume:
         if precision is not None:
             new.run.precision = precision
         new.validate()
+        check_run_inputs(new, self.info["stages"])
         self.changes = _config_diff(config_to_dict(cfg), config_to_dict(new))
         refused = [k for k in self.changes if _frozen(k, self.started)]
         if refused:
@@ -317,6 +321,7 @@ def _new_run(preset, yaml_path, overrides: list[str], precision, stage, init_fro
         raise RunError(f"--out {str(out)!r} is a file, not a folder")
     if out is not None and is_run_folder(out) and not overwrite:
         raise RunError(_EXISTING.format(root=str(out)))
+    check_run_inputs(cfg, stages)
     return cfg, stages, init_from
 
 
@@ -395,16 +400,20 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
     plots = make_plots({f"stage {s}": root / f"stage{s}" for s in stages}, root / "plots", bounds=bounds)
     media = _render_stages(root, cfg, stages, reports, notes) if cfg.run.render else {}
     asked = read_run_json(root)
+    history, iterations = asked.get("history", []), {s: cfg.stage(s).iterations for s in stages}
     e = cfg.stage(stages[-1]).env
-    summary = {"preset": cfg.preset, "stages": ", ".join(str(s) for s in stages), "seed": cfg.run.seed,
+    summary = {"preset": cfg.preset, "stages": ", ".join(str(s) for s in stages),
+               "seed": as_trained(history, "run.seed", cfg.run.seed, iterations),
                "processes": asked.get("world_size", 1),
-               "precision": cfg.run.precision, "backbone": cfg.network.backbone,
+               "precision": as_trained(history, "run.precision", cfg.run.precision, iterations),
+               "backbone": cfg.network.backbone,
                "clips trained on": "every bundled clip" + (" but the held-out ones" if e.eval_clips else "")
                if e.clips is None else ", ".join(c for c in e.clips if c not in (e.eval_clips or [])),
                "held-out clips (env.eval_clips)": ", ".join(e.eval_clips) if e.eval_clips else "none",
                "training wall time (s)": round(sum((wall for _, wall in evaluated), 0.0), 1)}
     return write_report(root / "report.md", title="DAgger-MMPPO run report", summary=summary,
-                        stages=reports, plots=plots, media=media, notes=notes)
+                        stages=reports, plots=plots, media=media, notes=notes,
+                        changes=history_rows(history, iterations))
 
 
 def _evaluate_stage(root: Path, cfg: TrainConfig, s: int):
