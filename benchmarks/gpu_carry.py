@@ -320,28 +320,40 @@ def prepare(dest: Path, wheel_dir: Path, part_mib: float, python_version: str, e
                              "is built from its two mocap files)")
         envpool_source = Path(spec.origin).parent
     paths["envpool-assets==0.4.1"] = build_envpool_standin(envpool_source, built)
-    part_bytes = int(part_mib * MIB)
-    tree = tree_bytes() if tree is None else tree
+    entries = [{"requirement": r, "module": m, "why": why, "path": paths[r]} for r, m, why in WHEELS]
+    manifest = pack(entries, dest, int(part_mib * MIB), tree_bytes() if tree is None else tree)
+    manifest["python_version"] = python_version
+    _write_manifests(manifest, dest)
+    return manifest
+
+
+def pack(wheels: list[dict], dest: Path, part_bytes: int, tree: int) -> dict:
+    """Bundle ``wheels`` (entries with ``requirement``, ``module``, ``why``, ``path``) into one tar, split it into
+    ``dest/callK/`` parts of ``part_bytes`` and write the manifest beside each part; return the manifest."""
     if tree + part_bytes > CALL_LIMIT:
-        raise CarryError(f"the working tree ({tree / MIB:.1f} MiB) plus a {part_mib} MiB part exceeds a call's "
-                         f"{CALL_LIMIT // MIB} MiB: pass --part-mib {max(1, int((CALL_LIMIT - tree) / MIB) - 1)} or less")
+        raise CarryError(f"the working tree ({tree / MIB:.1f} MiB) plus a {part_bytes / MIB:.1f} MiB part exceeds a "
+                         f"call's {CALL_LIMIT // MIB} MiB: pass --part-mib {max(1, int((CALL_LIMIT - tree) / MIB) - 1)} "
+                         "or less")
     shutil.rmtree(dest, ignore_errors=True)
     dest.mkdir(parents=True)
-    tar = bundle(list(paths.values()), dest / BUNDLE)
+    tar = bundle([w["path"] for w in wheels], dest / BUNDLE)
     manifest = {
-        "python_version": python_version,
         "bundle": {"name": BUNDLE, "size": tar.stat().st_size, "sha256": sha256_file(tar)},
         "part_bytes": part_bytes,
         "tree_bytes": tree,
-        "wheels": [{"requirement": r, "module": m, "why": why, "file": paths[r].name,
-                    "size": paths[r].stat().st_size, "sha256": sha256_file(paths[r])} for r, m, why in WHEELS],
+        "wheels": [{"requirement": w["requirement"], "module": w["module"], "why": w["why"], "file": w["path"].name,
+                    "size": w["path"].stat().st_size, "sha256": sha256_file(w["path"])} for w in wheels],
     }
     manifest["parts"] = split_file(tar, part_bytes, dest)
     tar.unlink()
+    _write_manifests(manifest, dest)
+    return manifest
+
+
+def _write_manifests(manifest: dict, dest: Path) -> None:
     text = json.dumps(manifest, indent=2) + "\n"
     for part in manifest["parts"]:
         (dest / f"call{part['call']}" / MANIFEST).write_text(text)
-    return manifest
 
 
 # ------------------------------------------------------------------------------------------------
