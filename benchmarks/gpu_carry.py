@@ -63,8 +63,8 @@ WHEELS = [
     ("envpool-assets==0.4.1", "envpool_assets", "the reference motions (stand-in: 0.4.1+mocap)"),
 ]
 #: Imported on the GPU path and already in the image (``docs/gpu.md``); the preflight checks them too.
-IMAGE_MODULES = ["torch", "numpy", "scipy", "lxml", "yaml", "tqdm", "absl", "etils", "cloudpickle", "packaging",
-                 "google.protobuf", "tensorboard", "wrapt", "typing_extensions", "h5py", "matplotlib"]
+IMAGE_MODULES = ["torch", "numpy", "scipy", "lxml", "yaml", "tqdm", "absl", "cloudpickle", "packaging", "wrapt",
+                 "typing_extensions", "google.protobuf", "tensorboard"]
 #: Data files of dm_control that the library never reads (walkers and tasks it does not build); modules are kept.
 DM_CONTROL_PRUNE = (
     "dm_control/locomotion/soccer/assets/", "dm_control/locomotion/walkers/assets/build_fruitfly/",
