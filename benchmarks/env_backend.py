@@ -155,14 +155,16 @@ def bench_backend(backend: str, device: str, num_envs: list[int], *, steps: int 
 
 
 def warm_kernels(backend: str, device: str, num_envs: int = 64, steps: int = 3) -> dict:
-    """Build the task in both base modes and step it (masked resets included) so every kernel the env
-    benchmark and the trainer launch is compiled and cached (warp: ``~/.cache/warp``) before timing."""
+    """Build the task in each base mode (free, fixed, assisted) and step it, masked resets included, so every
+    kernel the env benchmark and the trainer launch is compiled and cached (warp: ``~/.cache/warp``) before
+    anything is timed; returns the seconds each mode took (the first holds the compile)."""
     from torchrl_mmppo.envs.mimic_task import MimicTask
 
+    modes = {"free_base": {}, "fixed_base": {"fixed_base": True}, "assisted_base": {"root_assist_scale": 0.5}}
     seconds = {}
-    for fixed_base in (False, True):
+    for name, kwargs in modes.items():
         start = time.perf_counter()
-        task = MimicTask(num_envs=num_envs, seed=0, backend=backend, device=device, fixed_base=fixed_base)
+        task = MimicTask(num_envs=num_envs, seed=0, backend=backend, device=device, **kwargs)
         task.reset()
         step = _collector_step(task, num_envs, 0.1, torch.Generator(device=task.device).manual_seed(0))
         for _ in range(steps):
@@ -170,7 +172,7 @@ def warm_kernels(backend: str, device: str, num_envs: int = 64, steps: int = 3) 
         task.physics.step(task.physics.ctrl.clone())
         _sync(task.device)
         task.close()
-        seconds["fixed_base" if fixed_base else "free_base"] = time.perf_counter() - start
+        seconds[name] = time.perf_counter() - start
     return {"backend": backend, "device": str(torch.device(device)), "num_envs": num_envs, "steps": steps,
             "seconds": seconds}
 
@@ -197,8 +199,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=5, help="untimed steps per size")
     parser.add_argument("--threads", type=int, default=2, help="physics threads of a CPU backend")
-    parser.add_argument("--warm-only", action="store_true", help="compile and cache the kernels (64 envs, both base "
-                        "modes), time nothing else")
+    parser.add_argument("--warm-only", action="store_true", help="compile and cache the kernels (64 envs, each base "
+                        "mode), time nothing else")
     parser.add_argument("--json", default=None, help="write the results here (after every size)")
     args = parser.parse_args(argv)
     if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():

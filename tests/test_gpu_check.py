@@ -198,3 +198,11 @@ def test_env_backend_on_the_trainer_path_reads_nothing_back():
     size = result["sizes"]["2"]
     assert size["sync_free"] is True
     assert size["host_syncs_per_step"] == 0, size["host_sync_calls"]
+
+
+def test_warm_up_steps_every_base_mode():
+    from benchmarks.env_backend import warm_kernels
+
+    result = warm_kernels("mujoco", "cpu", num_envs=2, steps=1)
+    assert list(result["seconds"]) == ["free_base", "fixed_base", "assisted_base"]
+    assert all(s > 0 for s in result["seconds"].values())
