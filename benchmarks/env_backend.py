@@ -27,6 +27,7 @@ size, so a run stopped by a timeout keeps the sizes it finished.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections.abc import Callable
@@ -201,8 +202,19 @@ def main(argv=None) -> dict:
     parser.add_argument("--threads", type=int, default=2, help="physics threads of a CPU backend")
     parser.add_argument("--warm-only", action="store_true", help="compile and cache the kernels (64 envs, each base "
                         "mode), time nothing else")
+    parser.add_argument("--task-kwarg", action="append", default=[], metavar="KEY=VALUE",
+                        help="a MimicTask argument (VALUE read as JSON, else a string), e.g. fixed_base=true")
     parser.add_argument("--json", default=None, help="write the results here (after every size)")
     args = parser.parse_args(argv)
+    task_kwargs = {}
+    for item in args.task_kwarg:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            parser.error(f"--task-kwarg {item!r}: expected KEY=VALUE")
+        try:
+            task_kwargs[key] = json.loads(value)
+        except json.JSONDecodeError:
+            task_kwargs[key] = value
     if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
         parser.error(f"--device {args.device}: torch {torch.__version__} sees no CUDA GPU")
     if args.warm_only:
@@ -218,7 +230,7 @@ def main(argv=None) -> dict:
             write_json(args.json, {**payload, "machine": machine})
 
     result = bench_backend(args.backend, args.device, args.num_envs, steps=args.steps, warmup=args.warmup,
-                           rounds=args.rounds, nthread=args.threads, on_size=on_size)
+                           rounds=args.rounds, nthread=args.threads, task_kwargs=task_kwargs, on_size=on_size)
     print(format_table(HEADER, format_backend_result(result, host_syncs=True)))
     result["machine"] = machine
     print(f"\n{result['backend']} on {result['device']}: {machine.get('gpu') or machine['cpu']}")
