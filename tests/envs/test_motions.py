@@ -45,6 +45,7 @@ def synthetic_fields(T, rng, **override):
         q = fields[k].reshape(T, -1, 4) + np.array([1, 0, 0, 0], np.float32)
         fields[k] = (q / np.linalg.norm(q, axis=-1, keepdims=True)).reshape(T, -1).astype(np.float32)
     fields["position"][:, 2] += 1.0
+    fields["center_of_mass"] = fields["position"] + 0.1 * fields["center_of_mass"]
     fields.update(override)
     return fields
 
@@ -150,6 +151,30 @@ def test_implausible_values_name_clip_field_and_frame(tmp_path, real_clip, field
     pattern = (rf"field '{field}' of clip 0 \('{real_clip.name}'\), frame {frame}, column {col}: .* is {message}")
     with pytest.raises(ValueError, match=pattern):
         MotionLibrary.from_file(tmp_path / "bad.bin")
+
+
+@pytest.mark.parametrize("field, frame, column, value, message", [
+    ("position", 5, 0, 1e30, r"beyond the plausible 100 m \(world bound"),
+    ("position", 5, 1, -250.0, r"beyond the plausible 100 m \(world bound"),
+    ("center_of_mass", 5, 2, 1e30, "beyond the plausible 1 m from the root"),
+    ("center_of_mass", 0, 0, 1e30, r"beyond the plausible 100 m from the origin"),
+    ("body_positions", 5, 40, 1e30, "beyond the plausible 3 m from the root"),
+    ("body_positions", 7, 3, 4.0, "beyond the plausible 3 m from the root"),
+])
+def test_implausible_positions_com_and_bodies_are_refused(tmp_path, real_clip, field, frame, column, value, message):
+    """Issue 33, case 5. Before: 1e30 in position x/y, center_of_mass or body_positions was accepted (rewards of -9e27)."""
+    fields = {k: v.copy() for k, v in real_clip.fields.items()}
+    fields[field][frame, column] = value if abs(value) > 100 else fields["position"][frame, column % 3] + value
+    write_epmocap(tmp_path / "bad.bin", [(real_clip.name, real_clip.dt, fields)])
+    pattern = rf"field '{field}' of clip 0 \('{real_clip.name}'\), frame {frame}, column {column - column % 3}: .* is {message}"
+    with pytest.raises(ValueError, match=pattern):
+        MotionLibrary.from_file(tmp_path / "bad.bin")
+
+
+def test_every_bundled_clip_passes_the_range_checks():
+    """The bounds leave the shipped data inside (both files), so they can only refuse damaged input."""
+    for fname in KNOWN_FILES:
+        assert read_epmocap(os.path.join(assets_dir(), fname))
 
 
 def test_joint_range_is_checked_when_given(tmp_path, real_clip, walker):
