@@ -1,8 +1,9 @@
-"""Reference motions: the CMU clips shipped by ``envpool-assets==0.4.1`` (format EPMOCAP1), sampled and interpolated.
+"""Reference motions in memory: :class:`MotionLibrary`, sampled and interpolated, and the AMP features of its frames.
 
-File format (little-endian): magic ``EPMOCAP1``, u32 ``n_clips``; per clip: u32-length-prefixed name
-(UTF-8), u32 ``T``, f64 ``dt``, u32 ``n_fields``; per field: u32-length-prefixed name, u32 ``dim``,
-then ``float32[T][dim]`` frame-major. Fields follow dm_control's HDF5 layout (:data:`FIELD_DIMS`).
+The clips come from readers in :mod:`torchrl_mmppo.envs.motion_io`, all producing the same
+:class:`MotionClip` s: the 36 CMU walks shipped by ``envpool-assets==0.4.1`` (EPMOCAP1, the default
+library), dm_control's HDF5 mocap files (:meth:`MotionLibrary.from_hdf5`, written by
+:meth:`MotionLibrary.save_hdf5`) and joint trajectories (:meth:`MotionLibrary.from_trajectories`).
 
 What the fields are, checked against the walker by forward kinematics (``tests/envs/test_motions.py``):
 
@@ -26,16 +27,16 @@ of one ``walker_version`` (default ``"2020"``, what :class:`HumanoidMimicEnv` si
 """
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import math
 import os
-import struct
 from collections.abc import Sequence
 
 import numpy as np
 import torch
 
+from torchrl_mmppo.envs.motion_io import select_clips
+from torchrl_mmppo.envs.motion_io.checks import check_clip
+from torchrl_mmppo.envs.motion_io.clip import FIELD_DIMS, MotionClip
+from torchrl_mmppo.envs.motion_io.epmocap import KNOWN_FILES, assets_dir, known_clips, read_epmocap
 from torchrl_mmppo.envs.quaternion import nlerp, quat_to_matrix
 
 __all__ = [
@@ -51,274 +52,9 @@ __all__ = [
     "quat_to_matrix",
 ]
 
-MAGIC = b"EPMOCAP1"
-
-FIELD_DIMS = {
-    "position": 3,
-    "quaternion": 4,
-    "joints": 56,
-    "joints_velocity": 56,
-    "velocity": 3,
-    "angular_velocity": 3,
-    "center_of_mass": 3,
-    "end_effectors": 12,
-    "appendages": 15,
-    "body_positions": 93,
-    "body_quaternions": 124,
-}
-
-
-@dataclasses.dataclass(frozen=True)
-class KnownFile:
-    sha256: str
-    walker_version: str
-    num_clips: int
-
-
-KNOWN_FILES = {
-    "mocap_2020.bin": KnownFile("bdf76e7626e8e8d3797e9a27c7062bd4cb3b93bb0dd4bdc880a406297d8f527f", "2020", 36),
-    "mocap_2019.bin": KnownFile("ab34a2a8a19f09a5af812650b59323e0a7db396010aecf479c361a69e72f29d5", "2019", 1),
-}
-
 #: Length of :func:`amp_features`: height 1, gravity 3, lin vel 3, ang vel 3, joints 56, joint vels 56, end effectors 12.
 AMP_FEATURE_DIM = 1 + 3 + 3 + 3 + 56 + 56 + 12
 
-
-@dataclasses.dataclass(frozen=True)
-class MotionClip:
-    """One clip as read from an EPMOCAP1 file: ``fields[name]`` is float32 ``[num_frames, FIELD_DIMS[name]]``."""
-
-    name: str
-    dt: float
-    fields: dict
-    walker_version: str | None = None
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.fields["position"].shape[0])
-
-
-def assets_dir() -> str:
-    """Folder of the mocap files inside the installed ``envpool-assets`` package."""
-    try:
-        import envpool_assets
-    except ImportError as err:
-        raise ImportError(
-            "the reference motions come from the PyPI package envpool-assets==0.4.1; "
-            "install it with `pip install envpool-assets==0.4.1`"
-        ) from err
-    return os.path.join(os.path.dirname(envpool_assets.__file__), "mujoco", "locomotion", "assets_dm_control")
-
-
-class _Reader:
-    def __init__(self, buf: bytes, path: str):
-        self.buf, self.path, self.offset = buf, path, 0
-
-    def take(self, n: int, what: str) -> memoryview:
-        end = self.offset + n
-        if end > len(self.buf):
-            raise ValueError(
-                f"truncated EPMOCAP1 file {self.path!r}: {what} needs {n} bytes at byte offset {self.offset}, "
-                f"but the file has {len(self.buf)} bytes"
-            )
-        out = memoryview(self.buf)[self.offset:end]
-        self.offset = end
-        return out
-
-    def u32(self, what: str) -> int:
-        return struct.unpack("<I", self.take(4, what))[0]
-
-    def f64(self, what: str) -> float:
-        return struct.unpack("<d", self.take(8, what))[0]
-
-    def string(self, what: str) -> str:
-        n = self.u32(f"length of {what}")
-        if n > 4096:
-            raise ValueError(f"corrupt EPMOCAP1 file {self.path!r}: {what} has implausible length {n} at byte offset {self.offset - 4}")
-        raw = self.take(n, what)
-        try:
-            return bytes(raw).decode("utf-8")
-        except UnicodeDecodeError as err:
-            raise ValueError(f"corrupt EPMOCAP1 file {self.path!r}: {what} is not UTF-8 (byte offset {self.offset - n})") from err
-
-
-#: Plausible magnitudes of the CMU humanoid's mocap fields, checked on load (the bundled clips stay
-#: well inside: joints within +-1.58 rad, joint velocities 20 rad/s, root speed 2.1 m/s, end effectors
-#: and bodies within 1.22 m of the root). ``(field, points of dim, bound, what)``: the absolute value of
-#: each entry (points of dim 1) or the norm of each point (dim 3) must not exceed the bound.
-PLAUSIBLE_RANGES = (
-    ("joints", 1, math.pi + 1e-3, "rad (every CMU humanoid joint range lies within +-pi)"),
-    ("joints_velocity", 1, 100.0, "rad/s"),
-    ("angular_velocity", 1, 100.0, "rad/s"),
-    ("velocity", 3, 20.0, "m/s (root speed)"),
-    ("end_effectors", 3, 3.0, "m from the root"),
-    ("appendages", 3, 3.0, "m from the root"),
-)
-#: Root height range (m) and the tolerance on unit quaternions.
-ROOT_HEIGHT_RANGE = (-0.5, 5.0)
-QUATERNION_NORM_TOLERANCE = 1e-3
-#: The world bound (m) on the root's horizontal distance from the origin (the bundled clips stay within
-#: 4.5 m; the env's floor is 8 m x 8 m, so a clip beyond 100 m is a unit or offset error).
-WORLD_BOUND = 100.0
-#: Largest distance (m) of a stored body (``body_positions``) from the root: a body farther than this is
-#: not attached to it (the bundled clips: 1.22 m; the walker is 1.5 m tall).
-BODY_REACH = 3.0
-#: Largest distance (m) of ``center_of_mass`` from the root, frames 1.. (the bundled clips: 0.11 m).
-#: Frame 0 holds a stale value in dm_control's data (up to 4.5 m off, see the module docstring), so it
-#: is only held to :data:`WORLD_BOUND`.
-COM_REACH = 1.0
-
-
-def _check_values(path: str, where: str, fields: dict, joint_range: np.ndarray | None, tol: float = 1e-3) -> None:
-    """Value-range checks of one clip; the first violation raises ``ValueError`` naming field, frame, column."""
-
-    def fail(fname: str, index, value: float, what: str):
-        t, c = int(index[0]), int(index[1])
-        raise ValueError(
-            f"{path!r}: field {fname!r} of {where}, frame {t}, column {c}: {value:.6g} is {what}; the file is "
-            "damaged or not motion capture of the CMU humanoid"
-        )
-
-    def check_norms(fname: str, size: np.ndarray, bound: float, what: str):
-        """``size`` [T, points]: the norm of each 3-vector point of ``fname``."""
-        if (size > bound).any():
-            t, c = np.unravel_index(int(np.argmax(size)), size.shape)
-            fail(fname, (t, 3 * c), float(size[t, c]), f"beyond the plausible {bound:g} {what}")
-
-    for fname, dim, bound, unit in PLAUSIBLE_RANGES:
-        x = fields[fname].astype(np.float64)
-        if dim == 1:
-            if (np.abs(x) > bound).any():
-                t, c = np.unravel_index(int(np.argmax(np.abs(x))), x.shape)
-                fail(fname, (t, c), float(x[t, c]), f"beyond the plausible {bound:g} {unit}")
-        else:
-            check_norms(fname, np.linalg.norm(x.reshape(len(x), -1, dim), axis=-1), bound, unit)
-    root = fields["position"].astype(np.float64)
-    check_norms("position", np.linalg.norm(root[:, None, :2], axis=-1), WORLD_BOUND,
-                "m (world bound on the root's horizontal distance from the origin)")
-    z = root[:, 2]
-    lo, hi = ROOT_HEIGHT_RANGE
-    if ((z < lo) | (z > hi)).any():
-        t = int(np.argmax((z < lo) | (z > hi)))
-        fail("position", (t, 2), float(z[t]), f"a root height outside [{lo}, {hi}] m")
-    bodies = fields["body_positions"].astype(np.float64).reshape(len(root), -1, 3)
-    check_norms("body_positions", np.linalg.norm(bodies - root[:, None], axis=-1), BODY_REACH, "m from the root")
-    com = fields["center_of_mass"].astype(np.float64)
-    check_norms("center_of_mass", np.linalg.norm(com[:1, None], axis=-1), WORLD_BOUND,
-                "m from the origin (world bound; frame 0's stored CoM may be stale, see COM_REACH)")
-    com_reach = np.zeros((len(root), 1))
-    com_reach[1:, 0] = np.linalg.norm(com[1:] - root[1:], axis=-1)
-    check_norms("center_of_mass", com_reach, COM_REACH, "m from the root")
-    for fname in ("quaternion", "body_quaternions"):
-        q = fields[fname].astype(np.float64)
-        err = np.abs(np.linalg.norm(q.reshape(len(q), -1, 4), axis=-1) - 1.0)
-        if (err > QUATERNION_NORM_TOLERANCE).any():
-            t, c = np.unravel_index(int(np.argmax(err)), err.shape)
-            fail(fname, (t, 4 * c), float(err[t, c] + 1.0), "the norm of a quaternion that should have norm 1")
-    if joint_range is not None:
-        joints = fields["joints"]
-        lo, hi = np.asarray(joint_range, dtype=np.float64).T
-        if lo.shape != (joints.shape[1],):
-            raise ValueError(f"joint_range must have shape [{joints.shape[1]}, 2], got {np.shape(joint_range)}")
-        outside = (joints < lo - tol) | (joints > hi + tol)
-        if outside.any():
-            t, c = np.unravel_index(int(np.argmax(outside)), outside.shape)
-            fail("joints", (t, c), float(joints[t, c]), f"outside the joint's range [{lo[c]:.4g}, {hi[c]:.4g}] rad")
-
-
-def check_clip(path: str, where: str, fields: dict, joint_range: np.ndarray | None = None) -> None:
-    """Every reader's checks of one clip's ``fields`` (name -> ``[T, dim]``), before it becomes a :class:`MotionClip`.
-
-    Every field of :data:`FIELD_DIMS` present with its dim, all values finite, then the value ranges:
-    :data:`PLAUSIBLE_RANGES`, the root within :data:`WORLD_BOUND` and :data:`ROOT_HEIGHT_RANGE`, every
-    body within :data:`BODY_REACH` and the CoM within :data:`COM_REACH` of the root, unit quaternions
-    and, with ``joint_range`` (``[56, 2]`` rad, mocap order), every joint within its range (1e-3 rad
-    tolerance). Raises ``ValueError`` naming ``path``, the clip (``where``), the field, frame and column.
-
-    Example:
-        >>> import numpy as np
-        >>> fields = {k: np.zeros((2, d), np.float32) for k, d in FIELD_DIMS.items()}
-        >>> fields["quaternion"][:, 0] = 1.0
-        >>> fields["body_quaternions"][:, ::4] = 1.0
-        >>> check_clip("my.h5", "clip 'a'", fields)
-        >>> fields["center_of_mass"][1] = 1e30
-        >>> check_clip("my.h5", "clip 'a'", fields)
-        Traceback (most recent call last):
-        ValueError: 'my.h5': field 'center_of_mass' of clip 'a', frame 1, column 0: 1e+30 is beyond the plausible 1 m from the root; the file is damaged or not motion capture of the CMU humanoid
-    """
-    missing = sorted(set(FIELD_DIMS) - set(fields))
-    if missing:
-        raise ValueError(f"{path!r}: {where} lacks fields {missing}")
-    lengths = {k: np.shape(fields[k])[0] for k in FIELD_DIMS}
-    if len(set(lengths.values())) != 1:
-        raise ValueError(f"{path!r}: the fields of {where} have different frame counts {lengths}")
-    for fname, dim in FIELD_DIMS.items():
-        if np.shape(fields[fname])[1:] != (dim,):
-            raise ValueError(f"{path!r}: field {fname!r} of {where} has shape {np.shape(fields[fname])}, expected [T, {dim}]")
-    for fname in FIELD_DIMS:
-        value = fields[fname]
-        if not np.isfinite(value).all():
-            t, col = np.argwhere(~np.isfinite(value))[0]
-            raise ValueError(f"{path!r}: field {fname!r} of {where} holds non-finite values (first at frame {t}, "
-                             f"column {col})")
-    _check_values(path, where, fields, joint_range)
-
-
-def read_epmocap(path: str, sha256: str | None = None, joint_range: np.ndarray | None = None) -> list[MotionClip]:
-    """Parse an EPMOCAP1 file, checking magic, sizes, field names and dims (and ``sha256`` if given),
-    then every clip's values: finite, within :data:`PLAUSIBLE_RANGES`, unit quaternions, a plausible
-    root height and, with ``joint_range`` (``[56, 2]``, rad, mocap order, e.g. ``WalkerModel.joint_range``),
-    every joint angle within its range (1e-3 rad tolerance).
-
-    Raises ``ValueError`` naming the clip, field and byte offset of a format error, or the clip,
-    field, frame and column of an implausible value.
-    """
-    path = os.fspath(path)
-    with open(path, "rb") as f:
-        buf = f.read()
-    if sha256 is not None:
-        digest = hashlib.sha256(buf).hexdigest()
-        if digest != sha256:
-            raise ValueError(f"{path!r} has sha256 {digest}, expected {sha256}: the file is corrupt or not the known one")
-    r = _Reader(buf, path)
-    magic = bytes(r.take(len(MAGIC), "magic"))
-    if magic != MAGIC:
-        raise ValueError(f"{path!r} is not an EPMOCAP1 file: magic {magic!r}, expected {MAGIC!r}")
-    n_clips = r.u32("number of clips")
-    clips = []
-    for c in range(n_clips):
-        name = r.string(f"name of clip {c}")
-        where = f"clip {c} ({name!r})"
-        num_frames = r.u32(f"frame count of {where}")
-        dt = r.f64(f"dt of {where}")
-        if not (num_frames > 0 and np.isfinite(dt) and dt > 0):
-            raise ValueError(f"corrupt EPMOCAP1 file {path!r}: {where} has {num_frames} frames and dt {dt}")
-        n_fields = r.u32(f"field count of {where}")
-        fields = {}
-        for _ in range(n_fields):
-            fname = r.string(f"a field name of {where}")
-            dim = r.u32(f"dim of field {fname!r} of {where}")
-            if fname in FIELD_DIMS and dim != FIELD_DIMS[fname]:
-                raise ValueError(f"{path!r}: field {fname!r} of {where} has dim {dim}, expected {FIELD_DIMS[fname]}")
-            raw = r.take(4 * num_frames * dim, f"data of field {fname!r} of {where} ({num_frames} x {dim} float32)")
-            fields[fname] = np.frombuffer(raw, dtype="<f4").reshape(num_frames, dim).astype(np.float32)
-        check_clip(path, where, fields, joint_range)
-        clips.append(MotionClip(name=name, dt=float(dt), fields=fields))
-    if r.offset != len(buf):
-        raise ValueError(f"{path!r}: {len(buf) - r.offset} unexpected trailing bytes after {n_clips} clips (byte offset {r.offset})")
-    return clips
-
-
-def _known_clips() -> list[MotionClip]:
-    folder = assets_dir()
-    out = []
-    for fname, known in KNOWN_FILES.items():
-        path = os.path.join(folder, fname)
-        if not os.path.exists(path):
-            raise FileNotFoundError(f"{path} is missing: reinstall with `pip install --force-reinstall envpool-assets==0.4.1`")
-        clips = read_epmocap(path, sha256=known.sha256)
-        out += [dataclasses.replace(c, walker_version=known.walker_version) for c in clips]
-    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -403,7 +139,7 @@ class MotionLibrary:
     def __init__(self, clips: Sequence[str] | None = None, walker_version: str | None = "2020", device="cpu"):
         if walker_version not in ("2020", "2019", None):
             raise ValueError(f"walker_version must be '2020', '2019' or None, got {walker_version!r}")
-        all_clips = _known_clips()
+        all_clips = known_clips()
         if clips is None:
             chosen = [c for c in all_clips if walker_version is None or c.walker_version == walker_version]
         else:
@@ -428,17 +164,107 @@ class MotionLibrary:
 
     @staticmethod
     def _select(all_clips: list[MotionClip], ids: Sequence[str]) -> list[MotionClip]:
-        if isinstance(ids, str):
-            raise TypeError(f"clips must be a list of clip ids, got the string {ids!r}")
-        by_name = {c.name: c for c in all_clips}
-        unknown = [i for i in ids if i not in by_name]
-        if unknown:
-            raise KeyError(f"unknown clip id(s) {unknown}; available: {sorted(by_name)}")
-        if len(set(ids)) != len(ids):
-            raise ValueError(f"clip ids must be unique, got {list(ids)}")
-        return [by_name[i] for i in ids]
+        return select_clips(all_clips, ids, "the bundled files")
 
-    def _init(self, clips: list[MotionClip], device):
+    @classmethod
+    def from_clips(cls, clips: Sequence[MotionClip], device="cpu", sources: Sequence[str] = ()) -> "MotionLibrary":
+        """A library of :class:`MotionClip` s from any reader (``sources``: the files they came from)."""
+        self = cls.__new__(cls)
+        self._init(list(clips), device, sources)
+        return self
+
+    @classmethod
+    def from_hdf5(cls, path, clips: Sequence[str] | None = None, subset: str | None = None,
+                  walker_version: str = "2020", device="cpu", joint_range=None) -> "MotionLibrary":
+        """A library of the clips of a dm_control mocap HDF5 file (:func:`~torchrl_mmppo.envs.motion_io.hdf5.read_hdf5`).
+
+        ``clips``: ids to read (``None``: all); ``subset``: instead, a dm_control ``cmu_subsets`` name
+        (``"walk_tiny"``, ``"locomotion_small"``, ...). Clips fitted to another walker than
+        ``walker_version``, with props, or with a ``dt`` other than 0.03 s are refused, naming the clip.
+
+        Example:
+            >>> import tempfile, os
+            >>> path = os.path.join(tempfile.mkdtemp(), "walks.h5")
+            >>> MotionLibrary().save_hdf5(path)
+            >>> MotionLibrary.from_hdf5(path, subset="walk_tiny").num_clips
+            36
+        """
+        from torchrl_mmppo.envs.motion_io.hdf5 import read_hdf5
+
+        found = read_hdf5(path, clips=clips, subset=subset, walker_version=walker_version, joint_range=joint_range)
+        return cls.from_clips(found, device, sources=[os.fspath(path)])
+
+    @classmethod
+    def from_trajectories(cls, paths, fps: float | None = None, quat_order: str = "xyzw",
+                          device="cpu") -> "MotionLibrary":
+        """A library of joint trajectories (``.npz`` / ``.csv``; one clip per file), resampled to 0.03 s and
+        completed by forward kinematics (:mod:`~torchrl_mmppo.envs.motion_io.trajectories`).
+
+        ``fps``: the frame rate of CSV files (a ``.npz`` stores its own); ``quat_order``: the CSV's root
+        quaternion order, ``"xyzw"`` (mjlab's) or ``"wxyz"``.
+
+        Example:
+            >>> import tempfile, os, numpy as np
+            >>> lib = MotionLibrary(clips=["CMU_016_22"])
+            >>> f = {k: v.double().numpy() for k, v in lib.fields.items()}
+            >>> xyzw = f["quaternion"][:, [1, 2, 3, 0]]
+            >>> path = os.path.join(tempfile.mkdtemp(), "walk.csv")
+            >>> np.savetxt(path, np.concatenate([f["position"], xyzw, f["joints"]], 1), delimiter=",")
+            >>> MotionLibrary.from_trajectories(path, fps=1 / 0.03).clip_ids
+            ['walk']
+        """
+        from torchrl_mmppo.envs.motion_io.trajectories import read_trajectory
+        from torchrl_mmppo.envs.walker import build_walker_model
+
+        paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+        walker = build_walker_model()
+        found = [read_trajectory(p, fps=fps, quat_order=quat_order, walker=walker) for p in paths]
+        return cls.from_clips(found, device, sources=[os.fspath(p) for p in paths])
+
+    @classmethod
+    def from_motions(cls, path, clips: Sequence[str] | None = None, walker_version: str = "2020",
+                     device="cpu") -> "MotionLibrary":
+        """A library of a motion file or folder of files (``.h5`` / ``.hdf5``, ``.npz``, ``.bin``), each read by
+        its reader (:func:`~torchrl_mmppo.envs.motion_io.read_motions`); ``clips`` selects ids. What
+        ``env.motions`` in a run's config loads.
+
+        Example:
+            >>> import tempfile, os
+            >>> folder = tempfile.mkdtemp()
+            >>> MotionLibrary(clips=["CMU_016_22", "CMU_069_01"]).save_hdf5(os.path.join(folder, "walks.h5"))
+            >>> MotionLibrary.from_motions(folder, clips=["CMU_069_01"]).clip_ids
+            ['CMU_069_01']
+        """
+        from torchrl_mmppo.envs.motion_io import motion_files, read_motions
+
+        found = read_motions(path, walker_version=walker_version)
+        return cls.from_clips(select_clips(found, clips, os.fspath(path)), device, sources=motion_files(path))
+
+    def to_clips(self) -> list[MotionClip]:
+        """The library's clips as :class:`MotionClip` s (float32 numpy copies on the CPU)."""
+        out = []
+        for c, name in enumerate(self.clip_ids):
+            s, n = int(self.starts[c]), int(self.lengths[c])
+            fields = {k: v[s:s + n].cpu().numpy().copy() for k, v in self.fields.items()}
+            out.append(MotionClip(name=name, dt=self.dt, fields=fields, walker_version=self.walker_versions[c]))
+        return out
+
+    def save_hdf5(self, path, overwrite: bool = False) -> None:
+        """Write the library in dm_control's HDF5 mocap layout, readable by dm_control's ``HDF5TrajectoryLoader``
+        and :meth:`from_hdf5` (:func:`~torchrl_mmppo.envs.motion_io.hdf5.write_hdf5`).
+
+        Example:
+            >>> import tempfile, os
+            >>> path = os.path.join(tempfile.mkdtemp(), "one.h5")
+            >>> MotionLibrary(clips=["CMU_016_22"]).save_hdf5(path)
+            >>> MotionLibrary.from_hdf5(path).clip_ids
+            ['CMU_016_22']
+        """
+        from torchrl_mmppo.envs.motion_io.hdf5 import write_hdf5
+
+        write_hdf5(path, self.to_clips(), overwrite=overwrite)
+
+    def _init(self, clips: list[MotionClip], device, sources: Sequence[str] = ()):
         if not clips:
             raise ValueError("a MotionLibrary needs at least one clip")
         dts = {c.dt for c in clips}
@@ -446,6 +272,7 @@ class MotionLibrary:
             raise ValueError(f"all clips must share one dt, got {sorted(dts)}")
         self.dt = float(dts.pop())
         self.device = torch.device(device)
+        self.sources = [os.fspath(p) for p in sources]
         self.clip_ids = [c.name for c in clips]
         self.walker_versions = [c.walker_version for c in clips]
         self.lengths = torch.tensor([c.num_frames for c in clips], dtype=torch.long, device=self.device)

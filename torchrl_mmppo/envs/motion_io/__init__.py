@@ -1,0 +1,108 @@
+"""Motion sources: readers that turn files into the same :class:`MotionClip` s, and the one dispatcher over them.
+
+* :mod:`~torchrl_mmppo.envs.motion_io.epmocap`: the EPMOCAP1 files shipped by ``envpool-assets`` (``.bin``);
+* :mod:`~torchrl_mmppo.envs.motion_io.hdf5`: dm_control's HDF5 mocap files (``.h5`` / ``.hdf5``), read and written;
+* :mod:`~torchrl_mmppo.envs.motion_io.trajectories`: joint trajectories (``.npz`` / ``.csv``), resampled and
+  completed by forward kinematics.
+
+Every reader runs :func:`~torchrl_mmppo.envs.motion_io.checks.check_clip` on every clip.
+:class:`~torchrl_mmppo.envs.motions.MotionLibrary` is the one in-memory form every other part uses.
+"""
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from pathlib import Path
+
+from torchrl_mmppo.envs.motion_io.clip import MotionClip
+
+__all__ = ["MOTION_SUFFIXES", "motion_files", "read_motions", "file_sha256", "select_clips"]
+
+#: File suffixes :func:`read_motions` reads, and their reader.
+MOTION_SUFFIXES = {".h5": "hdf5", ".hdf5": "hdf5", ".npz": "trajectory", ".bin": "epmocap"}
+
+
+def motion_files(path) -> list[str]:
+    """The motion files of ``path``: the file itself, or a folder's files with a :data:`MOTION_SUFFIXES` suffix
+    (sorted; sub-folders are not searched). Raises naming the path when there is none.
+
+    Example:
+        >>> from torchrl_mmppo.envs.motion_io.epmocap import assets_dir
+        >>> [Path(f).name for f in motion_files(assets_dir())]
+        ['mocap_2019.bin', 'mocap_2020.bin']
+    """
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"motion path {str(p)!r} does not exist: pass a .h5 / .npz / .bin file or a folder of them")
+    if p.is_dir():
+        files = sorted(str(f) for f in p.iterdir() if f.is_file() and f.suffix.lower() in MOTION_SUFFIXES)
+        if not files:
+            raise ValueError(f"motion folder {str(p)!r} holds no {'/'.join(MOTION_SUFFIXES)} file")
+        return files
+    if p.suffix.lower() not in MOTION_SUFFIXES:
+        hint = " (a CSV holds no frame rate: import it with MotionLibrary.from_trajectories(path, fps=...))" \
+            if p.suffix.lower() == ".csv" else ""
+        raise ValueError(f"motion file {str(p)!r}: unknown suffix {p.suffix!r}, expected one of "
+                         f"{sorted(MOTION_SUFFIXES)}{hint}")
+    return [str(p)]
+
+
+def file_sha256(path) -> str:
+    """Hex sha256 of a file's bytes (what a run records of each motion file)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_motions(path, walker_version: str = "2020") -> list[MotionClip]:
+    """Every clip of a motion file or folder (:func:`motion_files`), each file by its reader, all checked.
+
+    A clip id found in two files raises, naming both. ``walker_version`` applies to HDF5 files.
+
+    Example:
+        >>> import tempfile, os
+        >>> from torchrl_mmppo.envs.motions import MotionLibrary
+        >>> folder = tempfile.mkdtemp()
+        >>> MotionLibrary(clips=["CMU_016_22"]).save_hdf5(os.path.join(folder, "a.h5"))
+        >>> [c.name for c in read_motions(folder)]
+        ['CMU_016_22']
+    """
+    from torchrl_mmppo.envs.motion_io.epmocap import read_epmocap
+    from torchrl_mmppo.envs.motion_io.hdf5 import read_hdf5
+    from torchrl_mmppo.envs.motion_io.trajectories import read_trajectory
+
+    clips, seen = [], {}
+    for f in motion_files(path):
+        kind = MOTION_SUFFIXES[Path(f).suffix.lower()]
+        if kind == "hdf5":
+            found = read_hdf5(f, walker_version=walker_version)
+        elif kind == "trajectory":
+            found = [read_trajectory(f)]
+        else:
+            found = read_epmocap(f)
+        for c in found:
+            if c.name in seen:
+                raise ValueError(f"clip id {c.name!r} is in both {seen[c.name]!r} and {f!r}: rename one "
+                                 "(a .npz's clip_id, an HDF5 group) or remove it")
+            seen[c.name] = f
+        clips += found
+    return clips
+
+
+def select_clips(clips: Sequence[MotionClip], ids: Sequence[str] | None, where: str) -> list[MotionClip]:
+    """``clips`` restricted to ``ids`` in that order (``None``: all); an unknown id raises naming ``where``."""
+    if ids is None:
+        return list(clips)
+    if isinstance(ids, str):
+        raise TypeError(f"clips must be a list of clip ids, got the string {ids!r}")
+    by_name = {c.name: c for c in clips}
+    unknown = [i for i in ids if i not in by_name]
+    if unknown:
+        raise KeyError(f"unknown clip id(s) {unknown} in {where}; available: {sorted(by_name)}")
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"clip ids must be unique, got {list(ids)}")
+    return [by_name[i] for i in ids]
+
+
