@@ -53,14 +53,6 @@ def _check_values(path: str, where: str, fields: dict, joint_range: np.ndarray |
             t, c = np.unravel_index(int(np.argmax(size)), size.shape)
             fail(fname, (t, 3 * c), float(size[t, c]), f"beyond the plausible {bound:g} {what}")
 
-    for fname, dim, bound, unit in PLAUSIBLE_RANGES:
-        x = fields[fname].astype(np.float64)
-        if dim == 1:
-            if (np.abs(x) > bound).any():
-                t, c = np.unravel_index(int(np.argmax(np.abs(x))), x.shape)
-                fail(fname, (t, c), float(x[t, c]), f"beyond the plausible {bound:g} {unit}")
-        else:
-            check_norms(fname, np.linalg.norm(x.reshape(len(x), -1, dim), axis=-1), bound, unit)
     root = fields["position"].astype(np.float64)
     check_norms("position", np.linalg.norm(root[:, None, :2], axis=-1), WORLD_BOUND,
                 "m (world bound on the root's horizontal distance from the origin)")
@@ -69,6 +61,14 @@ def _check_values(path: str, where: str, fields: dict, joint_range: np.ndarray |
     if ((z < lo) | (z > hi)).any():
         t = int(np.argmax((z < lo) | (z > hi)))
         fail("position", (t, 2), float(z[t]), f"a root height outside [{lo}, {hi}] m")
+    for fname, dim, bound, unit in PLAUSIBLE_RANGES:
+        x = fields[fname].astype(np.float64)
+        if dim == 1:
+            if (np.abs(x) > bound).any():
+                t, c = np.unravel_index(int(np.argmax(np.abs(x))), x.shape)
+                fail(fname, (t, c), float(x[t, c]), f"beyond the plausible {bound:g} {unit}")
+        else:
+            check_norms(fname, np.linalg.norm(x.reshape(len(x), -1, dim), axis=-1), bound, unit)
     bodies = fields["body_positions"].astype(np.float64).reshape(len(root), -1, 3)
     check_norms("body_positions", np.linalg.norm(bodies - root[:, None], axis=-1), BODY_REACH, "m from the root")
     com = fields["center_of_mass"].astype(np.float64)

@@ -16,9 +16,10 @@ interpolation of positions and joints, slerp of the root quaternion; at exactly 
 are taken as they are). Then every other field is derived as the shipped clips hold it:
 
 * ``velocity`` (world), ``joints_velocity`` and ``angular_velocity`` (root frame, ``mju_subQuat``):
-  forward differences ``(x[t+1] - x[t]) / dt``, the convention of the shipped clips
-  (``tests/envs/test_motions.py::test_velocities_are_forward_differences``); the last frame repeats
-  the one before it (a clip holds no frame after its last).
+  forward differences ``(x[t+1] - x[t]) / dt``, joint speeds clipped to :data:`JOINT_SPEED_LIMIT`
+  (+-20 rad/s): the convention of the shipped clips, which hold exactly that to 1.2e-5
+  (``tests/envs/test_motion_io.py::test_shipped_velocity_convention``); the last frame repeats the one
+  before it (a clip holds no frame after its last).
 * ``body_positions`` / ``body_quaternions`` (world ``xpos`` / ``xquat`` of the 31 tracking bodies),
   ``end_effectors`` / ``appendages`` (relative to the root, in the root frame) by forward kinematics
   on the V2020 walker the env simulates (:func:`~torchrl_mmppo.envs.walker.build_walker_model`).
@@ -38,8 +39,11 @@ import numpy as np
 from torchrl_mmppo.envs.motion_io.checks import check_clip
 from torchrl_mmppo.envs.motion_io.clip import CONTROL_DT, MotionClip
 
-__all__ = ["QPOS_WIDTH", "QUAT_ORDERS", "read_trajectory", "resample_qpos", "clip_from_qpos", "write_npz"]
+__all__ = ["JOINT_SPEED_LIMIT", "QPOS_WIDTH", "QUAT_ORDERS", "read_trajectory", "resample_qpos", "clip_from_qpos",
+           "write_npz"]
 
+#: The shipped clips' joint speeds are forward differences clipped to this (rad/s).
+JOINT_SPEED_LIMIT = 20.0
 #: Columns of a trajectory frame: root position 3, root quaternion 4, 56 joints.
 QPOS_WIDTH = 63
 QUAT_ORDERS = ("xyzw", "wxyz")
@@ -155,8 +159,9 @@ def clip_from_qpos(name: str, qpos: np.ndarray, walker=None, dt: float = CONTROL
         mujoco.mju_subQuat(angular[t], qpos[t + 1, 3:7], qpos[t, 3:7])
     angular[:-1] /= dt
     angular[-1] = angular[-2]
+    joints_velocity = np.clip(_forward_difference(qpos[:, 7:], dt), -JOINT_SPEED_LIMIT, JOINT_SPEED_LIMIT)
     out.update(position=qpos[:, :3], quaternion=qpos[:, 3:7], joints=qpos[:, 7:], angular_velocity=angular,
-               velocity=_forward_difference(qpos[:, :3], dt), joints_velocity=_forward_difference(qpos[:, 7:], dt))
+               velocity=_forward_difference(qpos[:, :3], dt), joints_velocity=joints_velocity)
     fields = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in out.items()}
     return MotionClip(name=name, dt=float(dt), fields=fields, walker_version="2020")
 
