@@ -109,7 +109,7 @@ def check_clip(path: str, where: str, fields: dict, joint_range: np.ndarray | No
         >>> fields["quaternion"][:, 0] = 1.0
         >>> fields["body_quaternions"][:, ::4] = 1.0
         >>> check_clip("my.h5", "clip 'a'", fields)
-        >>> fields["center_of_mass"][1] = 1e30
+        >>> fields["center_of_mass"][1, 2] = 1e30
         >>> check_clip("my.h5", "clip 'a'", fields)
         Traceback (most recent call last):
         ValueError: 'my.h5': field 'center_of_mass' of clip 'a', frame 1, column 0: 1e+30 is beyond the plausible 1 m from the root; the file is damaged or not motion capture of the CMU humanoid
