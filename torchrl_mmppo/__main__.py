@@ -70,7 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--steps", type=int, default=None, help="control steps at most, >= 1 (default: run.render_steps)")
     rd.add_argument("--out", type=Path, default=None, metavar="DIR", help="folder (default: RUN/renders)")
 
-    sub.add_parser("clips", help="list the clip ids of the bundled library with their lengths")
+    cl = sub.add_parser("clips", help="list the clip ids of the bundled library (or of --motions) with their lengths")
+    cl.add_argument("--motions", default=None, metavar="PATH",
+                    help="a motion file (.h5, .npz, .bin) or folder of them, as env.motions takes")
 
     ex = sub.add_parser("export", help="export a run's policy for deployment: TorchScript or ONNX + policy.json")
     ex.add_argument("run", type=Path, help="a run folder, one of its stage folders, or a checkpoint file")
@@ -161,12 +163,18 @@ def _render(args) -> int:
 def _clips(args) -> int:
     from torchrl_mmppo.envs import MotionLibrary
 
-    library = MotionLibrary()
-    print(f"{'clip id':<12} {'frames':>6} {'seconds':>7}")
+    try:
+        library = MotionLibrary() if args.motions is None else MotionLibrary.from_motions(args.motions)
+    except (OSError, ValueError, KeyError) as err:
+        print(f"error: {err.args[0] if isinstance(err, KeyError) else err}", file=sys.stderr)
+        return 2
+    width = max(12, *(len(c) for c in library.clip_ids))
+    print(f"{'clip id':<{width}} {'frames':>6} {'seconds':>7}")
     for i, clip in enumerate(library.clip_ids):
-        print(f"{clip:<12} {int(library.lengths[i]):>6} {float(library.duration(i)):>7.2f}")
-    print(f"{library.num_clips} clips, {library.total_frames} frames. Train on some: --set env.clips=[ID,...]; "
-          "hold some out: --set env.eval_clips=[ID,...]")
+        print(f"{clip:<{width}} {int(library.lengths[i]):>6} {float(library.duration(i)):>7.2f}")
+    train_on = "" if args.motions is None else f"--set env.motions={args.motions}; "
+    print(f"{library.num_clips} clips, {library.total_frames} frames. Train on them: {train_on}on some: "
+          "--set env.clips=[ID,...]; hold some out: --set env.eval_clips=[ID,...]")
     return 0
 
 
@@ -214,7 +222,9 @@ def _deploy(args) -> int:
     """``export`` / ``play``; ``play`` imports no training code (nor does its error handling)."""
     from torchrl_mmppo.deploy.runtime import ExportError
 
-    errors: tuple[type[Exception], ...] = (ExportError,)
+    from torchrl_mmppo.envs.motion_io import MotionFileError
+
+    errors: tuple[type[Exception], ...] = (ExportError, MotionFileError)
     if args.command == "export":
         from torchrl_mmppo.training.checkpoint import CheckpointError
         from torchrl_mmppo.training.config import ConfigError
@@ -240,9 +250,11 @@ def main(argv: list[str] | None = None) -> int:
     from torchrl_mmppo.training.config import ConfigError
     from torchrl_mmppo.training.run import RunError
 
+    from torchrl_mmppo.envs.motion_io import MotionFileError
+
     try:
         return {"train": _train, "eval": _eval, "render": _render}[args.command](args)
-    except (ConfigError, CheckpointError, RunError) as err:
+    except (ConfigError, CheckpointError, RunError, MotionFileError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

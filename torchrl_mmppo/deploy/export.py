@@ -314,6 +314,9 @@ def export_policy(run: str | Path, out: str | Path, *, stage: int | None = None,
     found = int(CheckpointManager.load(ckpt)["stage"])
     if stage is not None and found != stage:
         raise ExportError(f"{str(ckpt)!r} is a stage-{found} checkpoint, not stage {stage}: pass --stage {found}")
+    from torchrl_mmppo.training.motion_data import check_checkpoint_motions, motion_record
+
+    check_checkpoint_motions(ckpt)
     policy, eager, env, state = _deployed_policy(ckpt, network=network)
     layout = policy.layout
     samples = _env_samples(env, PARITY_SAMPLES)
@@ -334,7 +337,8 @@ def export_policy(run: str | Path, out: str | Path, *, stage: int | None = None,
         "reference_action": _reference_action_doc(env) if layout.residual else None,
         "source": {"checkpoint": str(Path(ckpt).resolve()), "stage": int(state["stage"]),
                    "iteration": int(state["iteration"]), "frames": int(state["frames"])},
-        "env": {"clips": e.clips, "ref_steps": e.ref_steps, "history": e.history, "fixed_base": scfg.fixed_base,
+        "motions": motion_record([e]),
+        "env": {"clips": e.clips, "motions": e.motions, "ref_steps": e.ref_steps, "history": e.history, "fixed_base": scfg.fixed_base,
                 "no_ref_fraction": e.no_ref_fraction, "termination_error_threshold": e.termination_error_threshold,
                 "reward_weights": dict(e.reward_weights), "nthread": e.nthread, **dict(e.kwargs)},
         "eval": _eval_settings(cfg, scfg),

@@ -35,13 +35,16 @@ def make_play_env(metadata: dict[str, Any], *, num_envs: int, clips: Sequence[st
         >>> env.batch_size, env.core.clip_ids
         (torch.Size([2]), ('CMU_016_22',))
     """
-    from torchrl_mmppo.envs import HumanoidMimicEnv
+    from torchrl_mmppo.envs import HumanoidMimicEnv, MotionLibrary
     from torchrl_mmppo.envs.humanoid_mimic import RewardWeights
 
     kwargs = dict(metadata["env"])
     kwargs["reward_weights"] = RewardWeights(**kwargs.get("reward_weights") or {})
     if clips is not None:
         kwargs["clips"] = list(clips)
+    motions = kwargs.pop("motions", None)
+    if motions is not None:
+        kwargs["motion_library"] = MotionLibrary.from_motions(motions, clips=kwargs.pop("clips"))
     return HumanoidMimicEnv(num_envs=num_envs, seed=seed, **kwargs)
 
 
@@ -93,6 +96,7 @@ def play(export_dir: str | Path, *, clips: Sequence[str] | None = None, episodes
     rendering was skipped or fell back to GIF.
     """
     from torchrl_mmppo.envs import MotionLibrary
+    from torchrl_mmppo.envs.motion_io import check_files
 
     export_dir = Path(export_dir)
     policy = ExportedPolicy.load(export_dir)
@@ -104,7 +108,9 @@ def play(export_dir: str | Path, *, clips: Sequence[str] | None = None, episodes
     seed = ev["seed"] if seed is None else seed
     out = export_dir / "play" if out is None else Path(out)
     ids = list(dict.fromkeys(clips)) if clips is not None else list(ev["clips"])
-    every = MotionLibrary().clip_ids
+    check_files(meta.get("motions"), str(export_dir / "policy.json"))
+    motions = meta["env"].get("motions")
+    every = (MotionLibrary.from_motions(motions) if motions is not None else MotionLibrary()).clip_ids
     unknown = [c for c in ids if c not in every]
     if unknown or not ids:
         raise ExportError(f"--clips: unknown clip id(s) {unknown or ids} (python -m torchrl_mmppo clips lists them)")

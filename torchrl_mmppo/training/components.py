@@ -32,7 +32,8 @@ __all__ = ["make_env", "split_clips", "make_networks", "weigh_normalizer_state"]
 def split_clips(env_config) -> tuple[list[str], list[str]]:
     """``(training clip ids, held-out clip ids)`` of an :class:`~torchrl_mmppo.training.config.EnvConfig`.
 
-    The training clips are ``env.clips`` (``None``: every bundled clip) minus ``env.eval_clips``.
+    The training clips are ``env.clips`` (``None``: every clip of the library, ``env.motions``' or the
+    bundled one) minus ``env.eval_clips``.
     Unknown ids raise ``KeyError`` listing the available ones.
 
     Example:
@@ -41,9 +42,9 @@ def split_clips(env_config) -> tuple[list[str], list[str]]:
         >>> len(train), held_out
         (35, ['CMU_016_22'])
     """
-    from torchrl_mmppo.envs import MotionLibrary
+    from torchrl_mmppo.training.motion_data import run_library
 
-    every = list(MotionLibrary().clip_ids)
+    every = list(run_library(env_config.motions).clip_ids)
     held_out = list(env_config.eval_clips or [])
     unknown = [c for c in [*(env_config.clips or []), *held_out] if c not in every]
     if unknown:
@@ -67,12 +68,13 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
     """
     from torchrl_mmppo.envs import HumanoidMimicEnv
     from torchrl_mmppo.envs.humanoid_mimic import RewardWeights
+    from torchrl_mmppo.training.motion_data import run_library
 
     e, a = stage.env, stage.assist
     assist = {"root_assist_gains": tuple(a.gains)} if a.enabled and a.gains is not None else {}  # its scale starts at 0
     base = HumanoidMimicEnv(
         num_envs=num_envs or e.num_envs,
-        clips=e.clips if not e.eval_clips else split_clips(e)[0],
+        motion_library=run_library(e.motions, clips=e.clips if not e.eval_clips else split_clips(e)[0]),
         ref_steps=e.ref_steps,
         history=e.history,
         fixed_base=stage.fixed_base,

@@ -52,6 +52,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_mmppo.rollout import METRICS, evaluate_episodes, record_episode, write_media
 from torchrl_mmppo.training.checkpoint import CheckpointManager
 from torchrl_mmppo.training.components import make_env, make_networks, split_clips
+from torchrl_mmppo.training.motion_data import check_checkpoint_motions
 from torchrl_mmppo.training.config import config_from_dict
 
 __all__ = ["evaluate_checkpoint", "render_checkpoint", "load_policy", "check_positive_int", "METRICS",
@@ -86,9 +87,9 @@ def _resolve_clips(scfg, clips: Sequence[str] | None) -> tuple[list[str], dict[s
         ids = list(dict.fromkeys(clips))
         if not ids:
             raise ValueError("clips is empty: name at least one clip id (or None for the run's own clips)")
-        from torchrl_mmppo.envs import MotionLibrary
+        from torchrl_mmppo.training.motion_data import run_library
 
-        every = MotionLibrary().clip_ids
+        every = run_library(scfg.env.motions).clip_ids
         unknown = [c for c in ids if c not in every]
         if unknown:
             raise ValueError(f"unknown clip id(s) {unknown}; available: {list(every)}")
@@ -157,6 +158,7 @@ def evaluate_checkpoint(ckpt: str | Path, *, clips: Sequence[str] | None = None,
     episodes = check_positive_int(episodes, "episodes")
     max_steps = check_positive_int(max_steps, "max_steps", allow_none=True)
     state = CheckpointManager.load(ckpt)
+    check_checkpoint_motions(ckpt)
     scfg = config_from_dict(state["config"]).stage(int(state["stage"]))
     ids, split = _resolve_clips(scfg, clips)
     clip_index = np.repeat(np.arange(len(ids)), episodes)
@@ -205,6 +207,7 @@ def render_checkpoint(ckpt: str | Path, out_dir: str | Path, *, steps: int | Non
     if reason is not None:
         return [], f"rendering skipped: {reason}"
     state = CheckpointManager.load(ckpt)
+    check_checkpoint_motions(ckpt)
     scfg = config_from_dict(state["config"]).stage(int(state["stage"]))
     clip_id = _resolve_clips(scfg, None if clip is None else [clip])[0][0]
     env, actor, state, _ = load_policy(ckpt, num_envs=1, clips=[clip_id])

@@ -55,6 +55,8 @@ from torchrl_mmppo.training.run_folder import (
     write_run_json,
 )
 from torchrl_mmppo.training.trainer import RunError, StageTrainer, find_stage_checkpoint
+from torchrl_mmppo.training.motion_data import check_run_data
+from torchrl_mmppo.envs.motion_io import MotionFileError, check_files
 
 __all__ = ["train_run", "evaluate_run", "render_run", "RunError", "describe_stage"]
 
@@ -147,6 +149,10 @@ class _Resume:
             raise RunError(f"--resume {str(root)!r}: " + ("is not a folder" if root.exists() else "does not exist"))
         RunLock(root).check()
         self.info = read_run_json(root)
+        try:
+            check_files(self.info.get("motions"), str(root / "run.json"))
+        except MotionFileError as err:
+            raise RunError(f"--resume {str(root)!r}: {err}") from None
         ckpts = _stage_checkpoints(root, self.info["stages"])
         self.started = sorted(ckpts)
         states = {s: CheckpointManager.load(p) for s, p in ckpts.items()}
@@ -264,7 +270,8 @@ def train_run(*, preset: str | None = None, yaml_path=None, overrides=(), precis
     try:
         if plan is None:
             root = Path(out) if out is not None else _timestamp_dir(ctx)
-            info = {"stages": stages, "init_from": init_from, "world_size": ctx.world_size, "history": []}
+            info = {"stages": stages, "init_from": init_from, "world_size": ctx.world_size, "history": [],
+                    "motions": check_run_data(cfg, stages)}  # reads and checks the data before anything is written
             ctx.barrier()  # every rank has checked the folder before rank 0 writes into it
             lock = _on_rank0(ctx, lambda: _start_folder(root, overwrite, cfg, info))
         else:

@@ -40,6 +40,10 @@ class EnvConfig:
     eval_clips: Optional[list[str]] = None
     """Held-out clips: removed from the training clips and evaluated separately at the end of the
     stage (``None``: no held-out split). E.g. ``--set env.eval_clips=[CMU_016_22]``."""
+    motions: Optional[str] = None
+    """Motion data instead of the bundled clips: a dm_control HDF5 file (``.h5``), a joint trajectory
+    (``.npz``), an EPMOCAP1 file (``.bin``) or a folder of them (docs/data.md, "Your own clips");
+    ``env.clips`` / ``env.eval_clips`` then name its clips. The run records each file's sha256."""
     ref_steps: int = 5
     """Future reference frames K in the reference observation."""
     history: int = 1
@@ -75,6 +79,8 @@ class EnvConfig:
 
         _check_choice(self.backend, BACKENDS, f"{path}.backend")
         _check(self.residual_scale > 0, f"{path}.residual_scale", self.residual_scale, "must be > 0")
+        _check(self.motions is None or (isinstance(self.motions, str) and bool(self.motions)), f"{path}.motions",
+               self.motions, "must be the path of a motion file or folder, or None (the bundled clips)")
         if self.eval_clips is not None:
             _check(len(self.eval_clips) >= 1, f"{path}.eval_clips", self.eval_clips, "must name at least one clip or be None")
             left = [c for c in (self.clips or []) if c not in self.eval_clips]

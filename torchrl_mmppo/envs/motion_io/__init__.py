@@ -11,12 +11,14 @@ Every reader runs :func:`~torchrl_mmppo.envs.motion_io.checks.check_clip` on eve
 from __future__ import annotations
 
 import hashlib
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
 from torchrl_mmppo.envs.motion_io.clip import MotionClip
 
-__all__ = ["MOTION_SUFFIXES", "motion_files", "read_motions", "file_sha256", "select_clips"]
+__all__ = ["MOTION_SUFFIXES", "MotionFileError", "check_files", "motion_files", "read_motions", "file_sha256",
+           "select_clips"]
 
 #: File suffixes :func:`read_motions` reads, and their reader.
 MOTION_SUFFIXES = {".h5": "hdf5", ".hdf5": "hdf5", ".npz": "trajectory", ".bin": "epmocap"}
@@ -106,3 +108,31 @@ def select_clips(clips: Sequence[MotionClip], ids: Sequence[str] | None, where: 
     return [by_name[i] for i in ids]
 
 
+
+
+class MotionFileError(ValueError):
+    """A recorded motion file is missing or differs from the one recorded (:func:`check_files`)."""
+
+
+def check_files(record: Sequence[dict] | None, where: str) -> None:
+    """Refuse, naming the file, when a file of ``record`` (``[{"path", "sha256"}]``) is missing or changed.
+
+    ``where`` names the record (``"run.json"``, ``"policy.json"``) in the message.
+
+    Example:
+        >>> check_files([], "run.json")
+        >>> try:
+        ...     check_files([{"path": "/nowhere/walks.h5", "sha256": "0" * 64}], "run.json")
+        ... except MotionFileError as err:
+        ...     print(str(err)[:67])
+        motion file '/nowhere/walks.h5' (recorded in run.json) is missing
+    """
+    for entry in record or ():
+        path, want = entry["path"], entry["sha256"]
+        if not os.path.isfile(path):
+            raise MotionFileError(f"motion file {path!r} (recorded in {where}) is missing: restore it (sha256 {want}); "
+                                  "the run was trained on it")
+        got = file_sha256(path)
+        if got != want:
+            raise MotionFileError(f"motion file {path!r} changed since the run was trained (sha256 {got}, {where} "
+                                  f"records {want}): restore the original, or train a new run on the new data")
