@@ -23,34 +23,11 @@ import torch
 from torchrl.envs import RewardSum, TransformedEnv
 
 from torchrl_mmppo.training.config import NetworkConfig, StageConfig
+from torchrl_mmppo.training.motion_data import run_library, split_clips
 from torchrl_mmppo.transforms.normalize import ObservationNormalizer, normalized_keys
 from torchrl_mmppo.transforms.residual_action import ReferenceResidualAction
 
 __all__ = ["make_env", "split_clips", "make_networks", "weigh_normalizer_state"]
-
-
-def split_clips(env_config) -> tuple[list[str], list[str]]:
-    """``(training clip ids, held-out clip ids)`` of an :class:`~torchrl_mmppo.training.config.EnvConfig`.
-
-    The training clips are ``env.clips`` (``None``: every clip of the library, ``env.motions``' or the
-    bundled one) minus ``env.eval_clips``.
-    Unknown ids raise ``KeyError`` listing the available ones.
-
-    Example:
-        >>> from torchrl_mmppo.training.config import EnvConfig
-        >>> train, held_out = split_clips(EnvConfig(eval_clips=["CMU_016_22"]))
-        >>> len(train), held_out
-        (35, ['CMU_016_22'])
-    """
-    from torchrl_mmppo.training.motion_data import run_library
-
-    every = list(run_library(env_config.motions).clip_ids)
-    held_out = list(env_config.eval_clips or [])
-    unknown = [c for c in [*(env_config.clips or []), *held_out] if c not in every]
-    if unknown:
-        raise KeyError(f"unknown clip id(s) {unknown}; available: {every}")
-    train = [c for c in (env_config.clips or every) if c not in held_out]
-    return train, held_out
 
 
 def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, device: str | torch.device = "cpu",
@@ -68,7 +45,6 @@ def make_env(stage: StageConfig, *, seed: int, num_envs: int | None = None, devi
     """
     from torchrl_mmppo.envs import HumanoidMimicEnv
     from torchrl_mmppo.envs.humanoid_mimic import RewardWeights
-    from torchrl_mmppo.training.motion_data import run_library
 
     e, a = stage.env, stage.assist
     assist = {"root_assist_gains": tuple(a.gains)} if a.enabled and a.gains is not None else {}  # its scale starts at 0

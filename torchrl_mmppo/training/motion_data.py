@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["run_library", "motion_record", "check_run_data", "check_checkpoint_motions"]
+__all__ = ["run_library", "split_clips", "motion_record", "check_run_data", "check_checkpoint_motions"]
 
 _CACHE: dict[tuple, tuple[list, list[str]]] = {}
 
@@ -49,6 +49,28 @@ def run_library(motions: str | None, clips: Sequence[str] | None = None, device=
     return MotionLibrary.from_clips(select_clips(found, clips, f"env.motions={motions!r}"), device, sources=files)
 
 
+def split_clips(env_config) -> tuple[list[str], list[str]]:
+    """``(training clip ids, held-out clip ids)`` of an :class:`~torchrl_mmppo.training.config.EnvConfig`.
+
+    The training clips are ``env.clips`` (``None``: every clip of the library, ``env.motions``' or the
+    bundled one) minus ``env.eval_clips``.
+    Unknown ids raise ``KeyError`` listing the available ones.
+
+    Example:
+        >>> from torchrl_mmppo.training.config import EnvConfig
+        >>> train, held_out = split_clips(EnvConfig(eval_clips=["CMU_016_22"]))
+        >>> len(train), held_out
+        (35, ['CMU_016_22'])
+    """
+    every = list(run_library(env_config.motions).clip_ids)
+    held_out = list(env_config.eval_clips or [])
+    unknown = [c for c in [*(env_config.clips or []), *held_out] if c not in every]
+    if unknown:
+        raise KeyError(f"unknown clip id(s) {unknown}; available: {every}")
+    train = [c for c in (env_config.clips or every) if c not in held_out]
+    return train, held_out
+
+
 def motion_record(env_configs) -> list[dict[str, Any]]:
     """``[{"path": absolute path, "sha256": hex}]`` of every motion file the env configs name (``[]``: bundled data).
 
@@ -75,7 +97,6 @@ def check_run_data(cfg, stages: Sequence[int]) -> list[dict[str, Any]]:
     an unknown clip id raises :class:`~torchrl_mmppo.training.config.ConfigError` naming the key and the
     reader's message.
     """
-    from torchrl_mmppo.training.components import split_clips
     from torchrl_mmppo.training.config import ConfigError
 
     envs = []
