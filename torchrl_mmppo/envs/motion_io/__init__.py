@@ -124,7 +124,7 @@ def check_files(record: Sequence[dict] | None, where: str) -> None:
         >>> try:
         ...     check_files([{"path": "/nowhere/walks.h5", "sha256": "0" * 64}], "run.json")
         ... except MotionFileError as err:
-        ...     print(str(err)[:66])
+        ...     print(str(err).split(": restore")[0])
         motion file '/nowhere/walks.h5' (recorded in run.json) is missing
     """
     for entry in record or ():
