@@ -26,7 +26,7 @@ class FailureCurriculum:
 
     Args:
         num_start_frames: valid start frames per clip (``HumanoidMimicEnv.num_start_frames``).
-        bin_frames: start frames per bin (30 = 1 s at the clips' 30 Hz).
+        bin_frames: start frames per bin (30 = 0.9 s at the clips' 0.03 s step).
         lead_frames: a fall at frame ``f`` counts for the bin of start frame ``f - lead_frames``
             (clamped to the clip's valid starts): episodes start a little before the fall.
         uniform_mix: share of the start probability kept uniform over all valid starts, in ``(0, 1]``
