@@ -321,3 +321,7 @@ def test_folder_of_motion_files_and_duplicate_ids(native_import, shipped_h5, tmp
     with pytest.raises(ValueError, match="a CSV holds no frame rate: import it with MotionLibrary.from_trajectories"):
         read_motions(tmp_path / "x.csv")
     assert read_hdf5(shipped_h5, clips=["CMU_069_01"])[0].num_frames == 128
+    from torchrl_mmppo.envs.motions import assets_dir
+
+    with pytest.raises(ValueError, match="mocap_2019.bin' holds clips fitted to the 2019 CMU walker, not 2020"):
+        read_motions(os.path.join(assets_dir(), "mocap_2019.bin"))

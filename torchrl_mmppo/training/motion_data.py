@@ -99,11 +99,13 @@ def check_run_data(cfg, stages: Sequence[int]) -> list[dict[str, Any]]:
     """
     from torchrl_mmppo.training.config import ConfigError
 
+    for s in (1, 2):
+        e = cfg.stage(s).env
+        if e.motions is not None:
+            e.motions = str(Path(e.motions).expanduser().resolve())
     envs = []
     for s in stages:
         e = cfg.stage(s).env
-        if e.motions is not None:
-            e.motions = str(Path(e.motions).resolve())
         try:
             split_clips(e)
         except (OSError, ValueError, KeyError) as err:

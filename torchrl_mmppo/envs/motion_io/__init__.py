@@ -33,7 +33,7 @@ def motion_files(path) -> list[str]:
         >>> [Path(f).name for f in motion_files(assets_dir())]
         ['mocap_2019.bin', 'mocap_2020.bin']
     """
-    p = Path(path)
+    p = Path(path).expanduser()
     if not p.exists():
         raise FileNotFoundError(f"motion path {str(p)!r} does not exist: pass a .h5 / .npz / .bin file or a folder of them")
     if p.is_dir():
@@ -61,7 +61,8 @@ def file_sha256(path) -> str:
 def read_motions(path, walker_version: str = "2020") -> list[MotionClip]:
     """Every clip of a motion file or folder (:func:`motion_files`), each file by its reader, all checked.
 
-    A clip id found in two files raises, naming both. ``walker_version`` applies to HDF5 files.
+    A clip id found in two files raises, naming both. ``walker_version`` is the walker the clips must be
+    fitted to (HDF5 files state it; of EPMOCAP1 files, the two known ones).
 
     Example:
         >>> import tempfile, os
@@ -71,7 +72,7 @@ def read_motions(path, walker_version: str = "2020") -> list[MotionClip]:
         >>> [c.name for c in read_motions(folder)]
         ['CMU_016_22']
     """
-    from torchrl_mmppo.envs.motion_io.epmocap import read_epmocap
+    from torchrl_mmppo.envs.motion_io.epmocap import KNOWN_FILES, read_epmocap
     from torchrl_mmppo.envs.motion_io.hdf5 import read_hdf5
     from torchrl_mmppo.envs.motion_io.trajectories import read_trajectory
 
@@ -84,6 +85,10 @@ def read_motions(path, walker_version: str = "2020") -> list[MotionClip]:
             found = [read_trajectory(f)]
         else:
             found = read_epmocap(f)
+            fitted = {k.sha256: k.walker_version for k in KNOWN_FILES.values()}.get(file_sha256(f), walker_version)
+            if fitted != walker_version:
+                raise ValueError(f"{f!r} holds clips fitted to the {fitted} CMU walker, not {walker_version}: the env "
+                                 "simulates the V2020 walker; use mocap_2020.bin or an HDF5 file of CMU_2020 clips")
         for c in found:
             if c.name in seen:
                 raise ValueError(f"clip id {c.name!r} is in both {seen[c.name]!r} and {f!r}: rename one "
