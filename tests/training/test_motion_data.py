@@ -60,10 +60,12 @@ def test_bad_motion_data_is_refused_before_anything_is_written(imported, tmp_pat
 
 
 def test_a_run_trains_on_imported_trajectories_and_refuses_changed_files(imported, tmp_path, capsys):
-    """Both smoke stages on three imported clips (one held out); run.json records every file's sha256;
-    eval, export and --resume refuse once a file changed or went missing, naming it."""
+    """Both smoke stages on three imported clips (one held out); run.json records every file's sha256, the
+    export copies the record and play runs on the same clips; eval, export, play and --resume refuse once a
+    file changed or went missing, naming it."""
     from torchrl_mmppo.__main__ import main
     from torchrl_mmppo.deploy.export import export_policy
+    from torchrl_mmppo.deploy.playback import play
     from torchrl_mmppo.envs.motion_io import MotionFileError, file_sha256
     from torchrl_mmppo.training import train_run
     from torchrl_mmppo.training.run import RunError, evaluate_run
@@ -80,6 +82,12 @@ def test_a_run_trains_on_imported_trajectories_and_refuses_changed_files(importe
     ev = json.loads((root / "stage2" / "eval.json").read_text())
     assert {k: v["split"] for k, v in ev["per_clip"].items()} == {"walk_a": "train", "walk_b": "train", "walk_c": "held_out"}
 
+    export = tmp_path / "export"
+    meta = json.loads(export_policy(root, export).read_text())
+    assert meta["motions"] == record and meta["env"]["motions"] == str(folder)
+    played, _, _ = play(export, episodes=1, max_steps=3, render=False, baseline=False, out=tmp_path / "play")
+    assert sorted(played["per_clip"]) == ["walk_a", "walk_b", "walk_c"]
+
     changed = folder / "walk_b.npz"
     data = dict(np.load(changed))
     data["qpos"][:, 0] += 0.01
@@ -87,7 +95,9 @@ def test_a_run_trains_on_imported_trajectories_and_refuses_changed_files(importe
     with pytest.raises(RunError, match=rf"eval: motion file '{changed}' changed since the run was trained \(sha256 "):
         evaluate_run(root)
     with pytest.raises(MotionFileError, match=rf"'{changed}' changed"):
-        export_policy(root, tmp_path / "export")
+        export_policy(root, tmp_path / "export2")
+    with pytest.raises(MotionFileError, match=rf"'{changed}' changed .*{export / 'policy.json'} records"):
+        play(export, episodes=1, max_steps=3, render=False, baseline=False, out=tmp_path / "play2")
     with pytest.raises(RunError, match=rf"--resume '{root}': motion file '{changed}' changed"):
         train_run(resume=root, overrides=["stage2.iterations=3"])
     changed.unlink()

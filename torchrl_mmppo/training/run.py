@@ -363,7 +363,8 @@ def describe_stage(cfg: TrainConfig, s: int) -> str:
             else "full physics, " + ("PPO + DAgger teacher (LoRA copy of the stage-1 actor)" if scfg.teacher.enabled
                                      else "plain PPO"))
     held_out = e.eval_clips or []
-    clips = ("every bundled clip" if e.clips is None else
+    every = "every bundled clip" if e.motions is None else f"every clip of {e.motions}"
+    clips = (every if e.clips is None else
              f"{sum(c not in held_out for c in e.clips)} clip(s)") + (" trained on" if held_out else "")
     held = f", {len(held_out)} held out for evaluation" if held_out else ""
     return (f"{_stage_label(cfg, s)}: {what}; {scfg.iterations} iterations x {frames} frames "
@@ -393,7 +394,8 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
     summary = {"preset": cfg.preset, "stages": ", ".join(str(s) for s in stages), "seed": cfg.run.seed,
                "processes": asked.get("world_size", 1),
                "precision": cfg.run.precision, "backbone": cfg.network.backbone,
-               "clips trained on": "every bundled clip" + (" but the held-out ones" if e.eval_clips else "")
+               "motion data (env.motions)": "the bundled clips" if e.motions is None else e.motions,
+               "clips trained on": "every clip" + (" but the held-out ones" if e.eval_clips else "")
                if e.clips is None else ", ".join(c for c in e.clips if c not in (e.eval_clips or [])),
                "held-out clips (env.eval_clips)": ", ".join(e.eval_clips) if e.eval_clips else "none",
                "training wall time (s)": round(sum((wall for _, wall in evaluated), 0.0), 1)}
