@@ -72,7 +72,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     cl = sub.add_parser("clips", help="list the clip ids of the bundled library (or of --motions) with their lengths")
     cl.add_argument("--motions", default=None, metavar="PATH",
-                    help="a motion file (.h5, .npz, .bin) or folder of them, as env.motions takes")
+                    help="a motion file (.h5, .npz, .bin) or folder of them, as env.motions takes, or a .csv (with --fps)")
+    cl.add_argument("--fps", type=float, default=None, help="frame rate of a --motions .csv joint trajectory")
+    cl.add_argument("--quat-order", default="xyzw", help="root quaternion order of a .csv: xyzw (mjlab's) or wxyz")
+    cl.add_argument("--save", default=None, metavar="FILE.h5",
+                    help="also write the clips as a dm_control HDF5 file (what env.motions and dm_control read)")
 
     ex = sub.add_parser("export", help="export a run's policy for deployment: TorchScript or ONNX + policy.json")
     ex.add_argument("run", type=Path, help="a run folder, one of its stage folders, or a checkpoint file")
@@ -164,7 +168,14 @@ def _clips(args) -> int:
     from torchrl_mmppo.envs import MotionLibrary
 
     try:
-        library = MotionLibrary() if args.motions is None else MotionLibrary.from_motions(args.motions)
+        if args.motions is None:
+            library = MotionLibrary()
+        elif str(args.motions).lower().endswith(".csv"):
+            library = MotionLibrary.from_trajectories(args.motions, fps=args.fps, quat_order=args.quat_order)
+        else:
+            library = MotionLibrary.from_motions(args.motions)
+        if args.save is not None:
+            library.save_hdf5(args.save)
     except (OSError, ValueError, KeyError) as err:
         print(f"error: {err.args[0] if isinstance(err, KeyError) else err}", file=sys.stderr)
         return 2
@@ -172,9 +183,12 @@ def _clips(args) -> int:
     print(f"{'clip id':<{width}} {'frames':>6} {'seconds':>7}")
     for i, clip in enumerate(library.clip_ids):
         print(f"{clip:<{width}} {int(library.lengths[i]):>6} {float(library.duration(i)):>7.2f}")
-    train_on = "" if args.motions is None else f"--set env.motions={args.motions}; "
+    source = args.save or args.motions
+    train_on = "" if source is None else f"--set env.motions={source}; "
     print(f"{library.num_clips} clips, {library.total_frames} frames. Train on them: {train_on}on some: "
           "--set env.clips=[ID,...]; hold some out: --set env.eval_clips=[ID,...]")
+    if args.save is not None:
+        print(f"wrote {args.save}")
     return 0
 
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.training.conftest import TINY
+from tests.training.conftest import TINY, tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +31,37 @@ def test_clips_command_lists_a_motion_folder(imported, capsys):
     assert out[-1].startswith(f"3 clips, 276 frames. Train on them: --set env.motions={imported}; ")
     assert main(["clips", "--motions", str(imported / "nope.h5")]) == 2
     assert "nope.h5' does not exist" in capsys.readouterr().err
+
+
+def test_clips_command_converts_a_csv_to_hdf5(tmp_path, capsys):
+    from torchrl_mmppo.__main__ import main
+    from torchrl_mmppo.envs.motions import MotionLibrary
+
+    lib = MotionLibrary(clips=["CMU_016_22"])
+    f = {k: v.double().numpy() for k, v in lib.fields.items()}
+    rows = np.concatenate([f["position"], f["quaternion"][:, [1, 2, 3, 0]], f["joints"]], 1)  # xyzw, mjlab's order
+    np.savetxt(tmp_path / "walk.csv", rows, delimiter=",")
+    assert main(["clips", "--motions", str(tmp_path / "walk.csv")]) == 2
+    assert "a CSV holds no frame rate: pass fps=" in capsys.readouterr().err
+    saved = tmp_path / "walk.h5"
+    assert main(["clips", "--motions", str(tmp_path / "walk.csv"), "--fps", str(1 / 0.03), "--save", str(saved)]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[1].split() == ["walk", "83", "2.46"] and f"--set env.motions={saved}" in out
+    back = MotionLibrary.from_hdf5(saved)
+    assert back.clip_ids == ["walk"] and np.array_equal(back.fields["joints"].numpy(), lib.fields["joints"].numpy())
+
+
+def test_make_env_and_amp_draw_on_the_motions_library(imported):
+    """The env's reference and AMP's expert pairs (``base_env.motion_library.sample_amp_pairs``) share one library."""
+    from torchrl_mmppo.training.components import make_env
+
+    cfg = tiny_config(f"env.motions={imported}", "env.eval_clips=[walk_b]")
+    env = make_env(cfg.stage2, seed=0)
+    library = env.base_env.motion_library
+    assert library.clip_ids == ["walk_a", "walk_c"] and library.sources == [str(p) for p in sorted(imported.iterdir())]
+    phi, _ = library.sample_amp_pairs(4)
+    assert phi.shape == (4, 134)
+    env.close()
 
 
 @pytest.mark.parametrize("extra, message", [

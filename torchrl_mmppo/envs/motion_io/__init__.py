@@ -42,8 +42,8 @@ def motion_files(path) -> list[str]:
             raise ValueError(f"motion folder {str(p)!r} holds no {'/'.join(MOTION_SUFFIXES)} file")
         return files
     if p.suffix.lower() not in MOTION_SUFFIXES:
-        hint = " (a CSV holds no frame rate: import it with MotionLibrary.from_trajectories(path, fps=...))" \
-            if p.suffix.lower() == ".csv" else ""
+        hint = (" (a CSV holds no frame rate: convert it with `python -m torchrl_mmppo clips --motions FILE.csv --fps N "
+                "--save FILE.h5`, or MotionLibrary.from_trajectories(path, fps=...))") if p.suffix.lower() == ".csv" else ""
         raise ValueError(f"motion file {str(p)!r}: unknown suffix {p.suffix!r}, expected one of "
                          f"{sorted(MOTION_SUFFIXES)}{hint}")
     return [str(p)]
