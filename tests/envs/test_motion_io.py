@@ -318,7 +318,7 @@ def test_folder_of_motion_files_and_duplicate_ids(native_import, shipped_h5, tmp
     finally:
         os.unlink(os.path.join(folder, "walk_tiny.h5"))
     (tmp_path / "x.csv").write_text("1,2")
-    with pytest.raises(ValueError, match="a CSV holds no frame rate: import it with MotionLibrary.from_trajectories"):
+    with pytest.raises(ValueError, match="a CSV holds no frame rate: convert it with `python -m torchrl_mmppo clips --motions"):
         read_motions(tmp_path / "x.csv")
     assert read_hdf5(shipped_h5, clips=["CMU_069_01"])[0].num_frames == 128
     from torchrl_mmppo.envs.motions import assets_dir

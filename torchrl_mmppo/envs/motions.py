@@ -168,7 +168,13 @@ class MotionLibrary:
 
     @classmethod
     def from_clips(cls, clips: Sequence[MotionClip], device="cpu", sources: Sequence[str] = ()) -> "MotionLibrary":
-        """A library of :class:`MotionClip` s from any reader (``sources``: the files they came from)."""
+        """A library of :class:`MotionClip` s from any reader (``sources``: the files they came from).
+
+        Example:
+            >>> lib = MotionLibrary(clips=["CMU_016_22", "CMU_069_01"])
+            >>> MotionLibrary.from_clips(lib.to_clips()[::-1]).clip_ids
+            ['CMU_069_01', 'CMU_016_22']
+        """
         self = cls.__new__(cls)
         self._init(list(clips), device, sources)
         return self
@@ -241,7 +247,13 @@ class MotionLibrary:
         return cls.from_clips(select_clips(found, clips, os.fspath(path)), device, sources=motion_files(path))
 
     def to_clips(self) -> list[MotionClip]:
-        """The library's clips as :class:`MotionClip` s (float32 numpy copies on the CPU)."""
+        """The library's clips as :class:`MotionClip` s (float32 numpy copies on the CPU).
+
+        Example:
+            >>> clip = MotionLibrary(clips=["CMU_016_22"]).to_clips()[0]
+            >>> clip.name, clip.num_frames, clip.fields["joints"].shape
+            ('CMU_016_22', 83, (83, 56))
+        """
         out = []
         for c, name in enumerate(self.clip_ids):
             s, n = int(self.starts[c]), int(self.lengths[c])

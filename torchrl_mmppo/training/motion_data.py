@@ -96,6 +96,11 @@ def check_run_data(cfg, stages: Sequence[int]) -> list[dict[str, Any]]:
     ``env.motions`` is made absolute in ``cfg`` (so ``eval`` from another folder finds it). A bad file or
     an unknown clip id raises :class:`~torchrl_mmppo.training.config.ConfigError` naming the key and the
     reader's message.
+
+    Example:
+        >>> from torchrl_mmppo.training import make_config
+        >>> check_run_data(make_config("smoke"), [1, 2])  # the bundled clips: nothing to record
+        []
     """
     from torchrl_mmppo.training.config import ConfigError
 
@@ -119,6 +124,10 @@ def check_checkpoint_motions(ckpt) -> None:
     """Check the motion files recorded in the ``run.json`` of a checkpoint's run folder (if it has one).
 
     Raises :class:`~torchrl_mmppo.envs.motion_io.MotionFileError` naming a missing or changed file.
+
+    Example:
+        >>> import tempfile
+        >>> check_checkpoint_motions(Path(tempfile.mkdtemp()) / "stage1" / "checkpoints" / "ckpt.pt")  # no run.json
     """
     from torchrl_mmppo.envs.motion_io import check_files
 

@@ -50,7 +50,14 @@ def motion_files(path) -> list[str]:
 
 
 def file_sha256(path) -> str:
-    """Hex sha256 of a file's bytes (what a run records of each motion file)."""
+    """Hex sha256 of a file's bytes (what a run records of each motion file).
+
+    Example:
+        >>> import os
+        >>> from torchrl_mmppo.envs.motion_io.epmocap import KNOWN_FILES, assets_dir
+        >>> file_sha256(os.path.join(assets_dir(), "mocap_2020.bin")) == KNOWN_FILES["mocap_2020.bin"].sha256
+        True
+    """
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -99,7 +106,13 @@ def read_motions(path, walker_version: str = "2020") -> list[MotionClip]:
 
 
 def select_clips(clips: Sequence[MotionClip], ids: Sequence[str] | None, where: str) -> list[MotionClip]:
-    """``clips`` restricted to ``ids`` in that order (``None``: all); an unknown id raises naming ``where``."""
+    """``clips`` restricted to ``ids`` in that order (``None``: all); an unknown id raises naming ``where``.
+
+    Example:
+        >>> from torchrl_mmppo.envs.motion_io.epmocap import known_clips
+        >>> [c.name for c in select_clips(known_clips(), ["CMU_069_01", "CMU_016_22"], "the bundled files")]
+        ['CMU_069_01', 'CMU_016_22']
+    """
     if ids is None:
         return list(clips)
     if isinstance(ids, str):

@@ -76,7 +76,14 @@ def subset_ids(subset: str) -> tuple[str, ...]:
 
 
 def hdf5_clip_ids(path) -> list[str]:
-    """The clip ids of a dm_control mocap HDF5 file, sorted (as ``HDF5TrajectoryLoader.keys()``)."""
+    """The clip ids of a dm_control mocap HDF5 file, sorted (as ``HDF5TrajectoryLoader.keys()``).
+
+    Example:
+        >>> from dm_control.locomotion.mocap import loader
+        >>> import os
+        >>> hdf5_clip_ids(os.path.join(os.path.dirname(loader.__file__), "test_trajectories.h5"))
+        ['cmuv2019_001', 'cmuv2019_002']
+    """
     with _open(os.fspath(path)) as f:
         return sorted(f.keys())
 
@@ -87,7 +94,10 @@ def _choose(path: str, available: list[str], clips: Sequence[str] | None, subset
     if isinstance(clips, str):
         raise TypeError(f"clips must be a list of clip ids, got the string {clips!r}")
     if subset is not None:
-        wanted = subset_ids(subset)
+        try:
+            wanted = subset_ids(subset)
+        except ValueError as err:
+            raise ValueError(f"{path!r}: {err}") from None
         missing = [c for c in wanted if c not in available]
         if missing:
             raise KeyError(f"{path!r} lacks {len(missing)} of the {len(wanted)} clips of subset {subset!r} (first: "

@@ -193,7 +193,8 @@ def read_trajectory(path, fps: float | None = None, quat_order: str = "xyzw", cl
     """
     path = os.fspath(path)
     if quat_order not in QUAT_ORDERS:
-        raise ValueError(f"quat_order must be one of {QUAT_ORDERS} (the CSV's root quaternion order), got {quat_order!r}")
+        raise ValueError(f"{path!r}: quat_order must be one of {QUAT_ORDERS} (the CSV's root quaternion order), "
+                         f"got {quat_order!r}")
     if not os.path.exists(path):
         raise FileNotFoundError(f"trajectory file {path!r} does not exist")
     suffix = Path(path).suffix.lower()
