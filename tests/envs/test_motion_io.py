@@ -205,7 +205,8 @@ def test_import_after_resampling(library, walker, tmp_path, fps, fmt, body_p99, 
     """Shipped poses resampled to ``fps`` (the export), imported back to 0.03 s: two linear interpolations,
     each off by up to h^2/8 * |acceleration| (h = 1/fps). Measured (mm) at 30 / 120 fps: median 0.58 / 0.15,
     p99 6.7 / 2.7, max 48 / 10.4, the max at ltoes where a toe joint jumps 0.44 rad in one frame; the root
-    follows within 4 mm. The bounds sit above these, by the margin of one more clip's worth of data."""
+    follows within 4 mm. The bounds sit above these, by the margin of one more clip's worth of data. Root speeds
+    then differ by 0.1 / 0.03 m/s (p99), within the bound the forward-difference convention implies."""
     errors = []
     for clip in library.to_clips()[::5]:
         f = {k: v.astype(np.float64) for k, v in clip.fields.items()}
@@ -219,8 +220,13 @@ def test_import_after_resampling(library, walker, tmp_path, fps, fmt, body_p99, 
             got = MotionLibrary.from_trajectories(path, fps=fps, quat_order="xyzw")
         n = got.total_frames
         assert got.clip_ids == [clip.name] and n in (clip.num_frames, clip.num_frames - 1)
-        diff = got.fields["body_positions"].double().numpy() - f["body_positions"][:n]
-        errors.append(np.linalg.norm(diff.reshape(n, 31, 3), axis=-1).ravel())
+        g = {k: v.double().numpy() for k, v in got.fields.items()}
+        errors.append(np.linalg.norm((g["body_positions"] - f["body_positions"][:n]).reshape(n, 31, 3), axis=-1).ravel())
+        # both velocities are forward differences (clipped alike for joints), so they differ by at most twice
+        # the largest pose difference over one step, plus the float32 rounding of the stored ones
+        for vel, pose, atol in (("velocity", "position", 2e-5), ("joints_velocity", "joints", 1e-5)):
+            bound = 2 * np.abs(g[pose] - f[pose][:n]).max() / clip.dt + atol
+            assert np.abs(g[vel][:n - 1] - f[vel][:n - 1]).max() <= bound, (clip.name, vel)
     errors = np.concatenate(errors)
     assert np.quantile(errors, 0.99) < body_p99 and errors.max() < body_max
 
