@@ -27,7 +27,9 @@ def _add_train(sub) -> None:
         epilog="choosing clips (python -m torchrl_mmppo clips lists the ids):\n"
                "  --set env.clips=[CMU_016_22,CMU_038_03]   train on these clips only (default: all 36)\n"
                "  --set env.eval_clips=[CMU_016_22]         hold these out: trained on the rest, evaluated\n"
-               "                                            and reported separately")
+               "                                            and reported separately\n"
+               "  --set env.motions=PATH                    your own motion data: a dm_control .h5, .npz\n"
+               "                                            trajectories, or a folder of them (docs/data.md)")
     train.add_argument("--stage", type=int, choices=(1, 2), default=None,
                        help="run only this stage (default: both; stage 2 alone needs --init-from)")
     train.add_argument("--init-from", type=Path, default=None, metavar="RUN",
