@@ -113,6 +113,8 @@ def test_a_run_trains_on_imported_trajectories_and_refuses_changed_files(importe
     ev = json.loads((root / "stage2" / "eval.json").read_text())
     assert {k: v["split"] for k, v in ev["per_clip"].items()} == {"walk_a": "train", "walk_b": "train", "walk_c": "held_out"}
 
+    with pytest.raises(RunError, match=r"stage2.env.motions .* cannot change on resume"):
+        train_run(resume=root, overrides=[f"stage2.env.motions={imported}"])
     export = tmp_path / "export"
     meta = json.loads(export_policy(root, export).read_text())
     assert meta["motions"] == record and meta["env"]["motions"] == str(folder)

@@ -114,6 +114,8 @@ _RESUMABLE_IN_STARTED_STAGE = frozenset(
 
 
 def _frozen(key: str, started: list[int]) -> bool:
+    if key.endswith(".env.motions"):  # the run's data, recorded in run.json: new data is a new run
+        return True
     head, _, rest = key.partition(".")
     if head == "network":
         return True
