@@ -12,7 +12,7 @@ import torch
 
 from torchrl_mmppo.envs.motion_io import read_motions
 from torchrl_mmppo.envs.motion_io.hdf5 import read_hdf5, read_walker_fields
-from torchrl_mmppo.envs.motion_io.trajectories import JOINT_SPEED_LIMIT, resample_qpos, write_npz
+from torchrl_mmppo.envs.motion_io.trajectories import JOINT_SPEED_LIMIT, read_trajectory, resample_qpos, write_npz
 from torchrl_mmppo.envs.motions import MotionLibrary
 
 h5py = pytest.importorskip("h5py")
@@ -267,7 +267,8 @@ def test_trajectory_bad_inputs_name_file_clip_and_fix(library, tmp_path):
         MotionLibrary.from_trajectories("missing.npz")
     np.savez(tmp_path / "fps.npz", qpos=q, fps=30.0)
     with pytest.raises(ValueError, match="fps=60 was passed but the file stores fps=30"):
-        MotionLibrary.from_trajectories(tmp_path / "fps.npz", fps=60.0)
+        read_trajectory(tmp_path / "fps.npz", fps=60.0)
+    assert MotionLibrary.from_trajectories(tmp_path / "fps.npz", fps=60.0).num_clips == 1  # fps= is the CSVs' rate
 
 
 # ---- the value checks run on every reader

@@ -224,7 +224,8 @@ class MotionLibrary:
 
         paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
         walker = build_walker_model()
-        found = [read_trajectory(p, fps=fps, quat_order=quat_order, walker=walker) for p in paths]
+        found = [read_trajectory(p, fps=fps if os.fspath(p).lower().endswith(".csv") else None, quat_order=quat_order,
+                                 walker=walker) for p in paths]
         return cls.from_clips(found, device, sources=[os.fspath(p) for p in paths])
 
     @classmethod
