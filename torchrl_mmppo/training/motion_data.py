@@ -112,10 +112,13 @@ def check_run_data(cfg, stages: Sequence[int]) -> list[dict[str, Any]]:
     for s in stages:
         e = cfg.stage(s).env
         try:
-            split_clips(e)
+            train, held_out = split_clips(e)
         except (OSError, ValueError, KeyError) as err:
             message = err.args[0] if isinstance(err, KeyError) and err.args else err
             raise ConfigError(f"stage{s}.env (motions={e.motions!r}, clips, eval_clips): {message}") from None
+        if not train:
+            raise ConfigError(f"stage{s}.env.eval_clips={held_out} holds out every clip of the library: keep at "
+                              "least one to train on (python -m torchrl_mmppo clips lists them)")
         envs.append(e)
     return motion_record(envs)
 
