@@ -3,8 +3,8 @@
 The layout is the one dm_control's ``HDF5TrajectoryLoader`` reads (``dm_control/locomotion/mocap/loader.py``):
 one group per clip, named by its id, with attributes ``num_steps`` and ``dt`` (and ``year``, ``month``,
 ``day``); ``walkers/walker_0`` with attributes ``name``, ``model`` (``mocap_pb2.Walker.Model``: 1 is the
-2019 CMU humanoid, 4 the V2020 one), ``mass``, ``end_effector_names``, ``appendage_names`` and empty-or-
-not subgroups ``scaling`` / ``markers``; one dataset per pose field (:data:`FIELD_DIMS`) stored
+2019 CMU humanoid, 4 the V2020 one), ``mass``, ``end_effector_names``, ``appendage_names``, subgroups
+``scaling`` / ``markers`` (possibly empty), and one dataset per pose field (:data:`FIELD_DIMS`) stored
 feature-major ``(dim, num_steps)``; ``props/prop_<i>`` for props. This module reads it with h5py in one
 read per dataset (dm_control's loader builds one protobuf per frame and is slow; it is the tests' oracle).
 
