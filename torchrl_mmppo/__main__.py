@@ -27,7 +27,9 @@ def _add_train(sub) -> None:
         epilog="choosing clips (python -m torchrl_mmppo clips lists the ids):\n"
                "  --set env.clips=[CMU_016_22,CMU_038_03]   train on these clips only (default: all 36)\n"
                "  --set env.eval_clips=[CMU_016_22]         hold these out: trained on the rest, evaluated\n"
-               "                                            and reported separately")
+               "                                            and reported separately\n"
+               "  --set env.motions=PATH                    your own motion data: a dm_control .h5, .npz\n"
+               "                                            trajectories, or a folder of them (docs/data.md)")
     train.add_argument("--stage", type=int, choices=(1, 2), default=None,
                        help="run only this stage (default: both; stage 2 alone needs --init-from)")
     train.add_argument("--init-from", type=Path, default=None, metavar="RUN",
@@ -70,7 +72,13 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--steps", type=int, default=None, help="control steps at most, >= 1 (default: run.render_steps)")
     rd.add_argument("--out", type=Path, default=None, metavar="DIR", help="folder (default: RUN/renders)")
 
-    sub.add_parser("clips", help="list the clip ids of the bundled library with their lengths")
+    cl = sub.add_parser("clips", help="list the clip ids of the bundled library (or of --motions) with their lengths")
+    cl.add_argument("--motions", default=None, metavar="PATH",
+                    help="a motion file (.h5, .npz, .bin) or folder of them, as env.motions takes, or a .csv (with --fps)")
+    cl.add_argument("--fps", type=float, default=None, help="frame rate of a --motions .csv joint trajectory")
+    cl.add_argument("--quat-order", default="xyzw", help="root quaternion order of a .csv: xyzw (mjlab's) or wxyz")
+    cl.add_argument("--save", default=None, metavar="FILE.h5",
+                    help="also write the clips as a dm_control HDF5 file (what env.motions and dm_control read)")
 
     ex = sub.add_parser("export", help="export a run's policy for deployment: TorchScript or ONNX + policy.json")
     ex.add_argument("run", type=Path, help="a run folder, one of its stage folders, or a checkpoint file")
@@ -161,12 +169,28 @@ def _render(args) -> int:
 def _clips(args) -> int:
     from torchrl_mmppo.envs import MotionLibrary
 
-    library = MotionLibrary()
-    print(f"{'clip id':<12} {'frames':>6} {'seconds':>7}")
+    try:
+        if args.motions is None:
+            library = MotionLibrary()
+        elif str(args.motions).lower().endswith(".csv"):
+            library = MotionLibrary.from_trajectories(args.motions, fps=args.fps, quat_order=args.quat_order)
+        else:
+            library = MotionLibrary.from_motions(args.motions)
+        if args.save is not None:
+            library.save_hdf5(args.save)
+    except (OSError, ValueError, KeyError) as err:
+        print(f"error: {err.args[0] if isinstance(err, KeyError) else err}", file=sys.stderr)
+        return 2
+    width = max(12, *(len(c) for c in library.clip_ids))
+    print(f"{'clip id':<{width}} {'frames':>6} {'seconds':>7}")
     for i, clip in enumerate(library.clip_ids):
-        print(f"{clip:<12} {int(library.lengths[i]):>6} {float(library.duration(i)):>7.2f}")
-    print(f"{library.num_clips} clips, {library.total_frames} frames. Train on some: --set env.clips=[ID,...]; "
-          "hold some out: --set env.eval_clips=[ID,...]")
+        print(f"{clip:<{width}} {int(library.lengths[i]):>6} {float(library.duration(i)):>7.2f}")
+    source = args.save or args.motions
+    train_on = "" if source is None else f"--set env.motions={source}; "
+    print(f"{library.num_clips} clips, {library.total_frames} frames. Train on them: {train_on}on some: "
+          "--set env.clips=[ID,...]; hold some out: --set env.eval_clips=[ID,...]")
+    if args.save is not None:
+        print(f"wrote {args.save}")
     return 0
 
 
@@ -214,7 +238,9 @@ def _deploy(args) -> int:
     """``export`` / ``play``; ``play`` imports no training code (nor does its error handling)."""
     from torchrl_mmppo.deploy.runtime import ExportError
 
-    errors: tuple[type[Exception], ...] = (ExportError,)
+    from torchrl_mmppo.envs.motion_io import MotionFileError
+
+    errors: tuple[type[Exception], ...] = (ExportError, MotionFileError)
     if args.command == "export":
         from torchrl_mmppo.training.checkpoint import CheckpointError
         from torchrl_mmppo.training.config import ConfigError
@@ -240,9 +266,11 @@ def main(argv: list[str] | None = None) -> int:
     from torchrl_mmppo.training.config import ConfigError
     from torchrl_mmppo.training.run import RunError
 
+    from torchrl_mmppo.envs.motion_io import MotionFileError
+
     try:
         return {"train": _train, "eval": _eval, "render": _render}[args.command](args)
-    except (ConfigError, CheckpointError, RunError) as err:
+    except (ConfigError, CheckpointError, RunError, MotionFileError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

@@ -60,6 +60,8 @@ from torchrl_mmppo.training.run_folder import (
     write_run_json,
 )
 from torchrl_mmppo.training.trainer import RunError, StageTrainer, find_stage_checkpoint
+from torchrl_mmppo.training.motion_data import check_run_data
+from torchrl_mmppo.envs.motion_io import MotionFileError, check_files
 
 __all__ = ["train_run", "evaluate_run", "render_run", "RunError", "describe_stage"]
 
@@ -116,6 +118,8 @@ _RESUMABLE_IN_STARTED_STAGE = frozenset(
 
 
 def _frozen(key: str, started: list[int]) -> bool:
+    if key.endswith(".env.motions"):  # the run's data, recorded in run.json: new data is a new run
+        return True
     head, _, rest = key.partition(".")
     if head == "network" or key.endswith(".env.physics_profile"):
         return True
@@ -163,6 +167,10 @@ class _Resume:
             raise RunError(f"--resume {str(root)!r}: " + ("is not a folder" if root.exists() else "does not exist"))
         RunLock(root).check()
         self.info = read_run_json(root)
+        try:
+            check_files(self.info.get("motions"), str(root / "run.json"))
+        except MotionFileError as err:
+            raise RunError(f"--resume {str(root)!r}: {err}") from None
         ckpts = _stage_checkpoints(root, self.info["stages"])
         self.started = sorted(ckpts)
         states = {s: CheckpointManager.load(p) for s, p in ckpts.items()}
@@ -281,7 +289,8 @@ def train_run(*, preset: str | None = None, yaml_path=None, overrides=(), precis
     try:
         if plan is None:
             root = Path(out) if out is not None else _timestamp_dir(ctx)
-            info = {"stages": stages, "init_from": init_from, "world_size": ctx.world_size, "history": []}
+            info = {"stages": stages, "init_from": init_from, "world_size": ctx.world_size, "history": [],
+                    "motions": check_run_data(cfg, stages)}  # reads and checks the data before anything is written
             ctx.barrier()  # every rank has checked the folder before rank 0 writes into it
             lock = _on_rank0(ctx, lambda: _start_folder(root, overwrite, cfg, info))
         else:
@@ -374,7 +383,8 @@ def describe_stage(cfg: TrainConfig, s: int) -> str:
             else "full physics, " + ("PPO + DAgger teacher (LoRA copy of the stage-1 actor)" if scfg.teacher.enabled
                                      else "plain PPO"))
     held_out = e.eval_clips or []
-    clips = ("every bundled clip" if e.clips is None else
+    every = "every bundled clip" if e.motions is None else f"every clip of {e.motions}"
+    clips = (every if e.clips is None else
              f"{sum(c not in held_out for c in e.clips)} clip(s)") + (" trained on" if held_out else "")
     held = f", {len(held_out)} held out for evaluation" if held_out else ""
     return (f"{_stage_label(cfg, s)}: {what}; {scfg.iterations} iterations x {frames} frames "
@@ -407,7 +417,8 @@ def finish_run(root: Path, cfg: TrainConfig, stages: list[int]) -> Path:
                "processes": asked.get("world_size", 1),
                "precision": as_trained(history, "run.precision", cfg.run.precision, iterations),
                "backbone": cfg.network.backbone,
-               "clips trained on": "every bundled clip" + (" but the held-out ones" if e.eval_clips else "")
+               "motion data (env.motions)": "the bundled clips" if e.motions is None else e.motions,
+               "clips trained on": "every clip" + (" but the held-out ones" if e.eval_clips else "")
                if e.clips is None else ", ".join(c for c in e.clips if c not in (e.eval_clips or [])),
                "held-out clips (env.eval_clips)": ", ".join(e.eval_clips) if e.eval_clips else "none",
                "training wall time (s)": round(sum((wall for _, wall in evaluated), 0.0), 1)}
