@@ -67,10 +67,10 @@ def test_make_env_and_amp_draw_on_the_motions_library(imported):
 @pytest.mark.parametrize("extra, message", [
     (["env.motions=/nowhere/walks.h5"], r"stage1.env \(motions='/nowhere/walks.h5'.*: motion path '/nowhere/walks.h5' "
                                         "does not exist"),
-    (["env.clips=[CMU_016_22]"], r"stage1.env .*unknown clip id\(s\) \['CMU_016_22'\]; available: \['walk_a', "),
+    (["env.clips=[CMU_016_22]"], r"stage1.env.clips=\['CMU_016_22'\]: unknown clip id\(s\) \['CMU_016_22'\]; available: \['walk_a', "),
     (["bad"], r"field 'position' of clip 'walk_a', frame 2, column 0: 1e\+30 is beyond the plausible 100 m"),
-    (["env.eval_clips=[walk_a,walk_b,walk_c]"], r"stage1.env.eval_clips=\['walk_a', 'walk_b', 'walk_c'\] holds out "
-                                                "every clip of the library"),
+    (["env.eval_clips=[walk_a,walk_b,walk_c]"], r"stage1.env.eval_clips holds out every clip of the library \(3 clips\), "
+                                                "leaving none to train on"),
 ])
 def test_bad_motion_data_is_refused_before_anything_is_written(imported, tmp_path, extra, message):
     from torchrl_mmppo.envs.motion_io.trajectories import write_npz

@@ -95,6 +95,8 @@ def _check_clips(env, path: str) -> None:
             raise ConfigError(f"{path}.{name}={ids}: {repeated} appear more than once; name each clip once")
     try:
         train, held_out = split_clips(env)  # the lookup the env uses
+    except (OSError, ValueError) as err:  # env.motions names a missing or bad file
+        raise ConfigError(f"{path} (motions={env.motions!r}, clips, eval_clips): {err}") from None
     except KeyError:
         for name in ("clips", "eval_clips"):  # which key: each one's ids alone
             ids = getattr(env, name)
@@ -106,7 +108,8 @@ def _check_clips(env, path: str) -> None:
                 raise ConfigError(f"{path}.{name}={ids}: {err.args[0]} ({_CLIPS_HELP})") from None
         raise
     if not train:
-        source = "every bundled clip" if env.clips is None else f"every clip of {path}.clips"
+        source = (f"every clip of {path}.clips" if env.clips is not None else "every bundled clip" if env.motions is None
+                  else "every clip of the library")
         raise ConfigError(
             f"{path}.eval_clips holds out {source} ({len(held_out)} clips), leaving none to train on: "
             f"keep at least one out of {path}.eval_clips, or name the training clips in {path}.clips ({_CLIPS_HELP})"
@@ -127,11 +130,11 @@ def _check_env_kwargs(env, path: str) -> None:
 def _check_clip_lengths(env, path: str, train: list[str]) -> None:
     """An episode starts at a frame with ``ref_steps`` reference frames and ``min_steps`` steps after it
     (``MimicTask``): some training clip must be longer than that."""
-    from torchrl_mmppo.envs import MotionLibrary
     from torchrl_mmppo.envs.mimic_task import MimicTask
+    from torchrl_mmppo.training.motion_data import run_library
 
     try:
-        lengths = dict(zip(train, MotionLibrary(clips=train).lengths.tolist()))
+        lengths = dict(zip(train, run_library(env.motions, clips=train).lengths.tolist()))  # the env's own library
     except (KeyError, ValueError, TypeError) as err:
         raise ConfigError(f"{path}.clips={env.clips}: {err.args[0] if err.args else err} ({_CLIPS_HELP})") from None
     min_steps = env.kwargs.get("min_steps", inspect.signature(MimicTask).parameters["min_steps"].default)
