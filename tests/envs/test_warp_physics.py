@@ -22,7 +22,7 @@ import torch
 
 pytest.importorskip("mujoco_warp", reason="MuJoCo Warp missing: pip install 'torchrl-mmppo[gpu]'")
 
-from torchrl_mmppo.envs.physics.warp import WarpPhysics, warp_device  # noqa: E402
+from torchrl_mmppo.envs.physics.warp import WarpPhysics, solver_graph_conditional, warp_device  # noqa: E402
 from torchrl_mmppo.envs.quaternion import quat_mul  # noqa: E402
 from torchrl_mmppo.envs.root_assist import reference_velocity, root_assist_wrench  # noqa: E402
 
@@ -242,16 +242,99 @@ def test_nonfinite_state_fails_only_that_env(walker, library, physics):
     torch.testing.assert_close(physics.qpos[1], before, rtol=0, atol=0)  # the failed env keeps its state
 
 
-def test_buffer_overflow_is_reported(walker, library):
-    """Too small a contact buffer: every env standing on the floor fails and the report names the fix."""
+def test_contact_pool_overflow_fails_every_world_and_raises(walker, library):
+    """Too small a contact pool: mujoco_warp cannot say which world lost contacts, so every world fails, the
+    pool's own counter counts the step once, and the task's read_flags raises naming the argument to raise."""
     small = WarpPhysics(walker, 2, device="cpu", nconmax=1, njmax=256)
     state = _start(walker, library)
     small.reset_envs(torch.arange(2), *(torch.from_numpy(x[:2]) for x in state))
     failed = small.step(torch.from_numpy(state[3][:2]).float())
     assert failed.all()
-    assert int(small.overflow_count.item()) >= 2
+    assert small.overflow_count.tolist() == [0, 1]
     report = small.overflow_report()
-    assert report is not None and "nconmax" in report and "terminated" in report
+    assert "contact pool shared by all 2 worlds" in report and "raise nconmax" in report
+    assert "physics_kwargs: {nconmax: 2}" in report
+
+
+def test_world_overflow_fails_only_that_world(walker, library):
+    """A constraint buffer (per world) too small for a humanoid on the floor, not for one held in the air."""
+    state = _start(walker, library)
+    state[0][1, 2] += 1.0  # env 1 a metre up: no contacts
+    small = WarpPhysics(walker, 2, device="cpu", njmax=30)
+    small.reset_envs(torch.arange(2), *(torch.from_numpy(x[:2]) for x in state))
+    before = small.qpos.clone()
+    failed = small.step(torch.from_numpy(state[3][:2]).float())
+    assert failed.tolist() == [True, False]
+    torch.testing.assert_close(small.qpos[0], before[0], rtol=0, atol=0)  # rolled back
+    assert not torch.equal(small.qpos[1], before[1])  # the other world went on
+    assert small.overflow_count.tolist() == [1, 0]
+    report = small.overflow_report()
+    assert "1 world-step(s) overflowed their own buffers" in report and "raise njmax" in report
+
+
+def test_task_raises_on_a_pool_overflow(library):
+    from torchrl_mmppo.envs.mimic_task import MimicTask
+    from torchrl_mmppo.envs.physics.warp import ContactPoolOverflow
+
+    task = MimicTask(2, motion_library=library, backend="warp", nthread=1, seed=0, physics_kwargs={"nconmax": 1})
+    task.reset()
+    task.step(task.reference_action())
+    with pytest.raises(ContactPoolOverflow, match=r"raise nconmax \(now nconmax=1"):
+        task.read_flags()
+    assert task.read_flags() == {"physics/buffer_overflows": 0.0}  # raised once per new pool overflow
+
+
+def test_backend_options(walker):
+    """What the backend sets on mujoco_warp's options (issue 32: determinism, prints, the solver loop)."""
+    import mujoco_warp as mjw
+
+    physics = WarpPhysics(walker, 1, device="cpu")
+    opt = physics._m.opt
+    assert opt.deterministic == int(mjw.DeterminismType.ALL)  # exact replay on a GPU too
+    assert opt.warn_overflow == 0  # overflows are counted by _check_worlds, not printed per world
+    assert opt.graph_conditional is True  # on the CPU the loop's condition is a host-memory read
+    assert WarpPhysics(walker, 1, device="cpu", deterministic=False)._m.opt.deterministic == 0
+    table = {(cuda, graph, nodes): solver_graph_conditional(cuda, graph, nodes)
+             for cuda in (False, True) for graph in (False, True) for nodes in (False, True)}
+    assert {k for k, v in table.items() if not v} == {(True, False, False), (True, False, True), (True, True, False)}
+
+
+@pytest.mark.parametrize("mode", ["free", "fixed", "assist"])
+def test_recorded_graph_matches_the_launches(walker, library, physics, mode):
+    """The graph path (warp's CPU graph here, a CUDA graph on a GPU) against the kernel launches, bit for bit:
+    control steps, a reset by ids, a masked reset and a state restore, replayed with new inputs each time."""
+    graphed = WarpPhysics(walker, N, device="cpu", graph=True)
+    state = _start(walker, library, lift=LIFT if mode == "fixed" else 0.0, fixed=mode == "fixed")
+    other = _start(walker, library, lift=0.5)
+    controls = _controls(state[3])
+    gains = torch.tensor(ASSIST_GAINS) if mode == "assist" else None
+    targets = {"free": None, "fixed": lambda k: _root_targets(state[0], k), "assist": lambda k: _assist_targets(state[0], k)}[mode]
+
+    def run(p):
+        out = []
+        p.reset_envs(torch.arange(N), *(torch.from_numpy(x) for x in state))
+        saved = None
+        for k, u in enumerate(controls[:4]):
+            tk = None if targets is None else tuple(torch.from_numpy(np.ascontiguousarray(x)).float() for x in targets(k))
+            failed = p.step(torch.from_numpy(u).float(), tk, gains)
+            out.append(torch.cat([p.qpos, p.qvel, p.xpos.flatten(1), failed[:, None].float()], 1).clone())
+            if k == 0:
+                p.reset_envs(torch.tensor([2]), *(torch.from_numpy(x[[1]]) for x in other))
+                saved = p.state_dict()
+            if k == 1:
+                mask = torch.tensor([True, False, False, True])
+                p.reset_masked(mask, *(torch.from_numpy(x).float() for x in other))
+            if k == 2:
+                p.load_state_dict(saved)
+            out.append(torch.cat([p.qpos, p.qvel, p.xpos.flatten(1)], 1).clone())
+        return out
+
+    eager, replayed = run(physics), run(graphed)
+    assert set(graphed._graphs) == {mode, "reset", "forward"}
+    for k, (a, b) in enumerate(zip(eager, replayed)):
+        torch.testing.assert_close(b, a, rtol=0, atol=0, msg=f"entry {k}")
+    graphed.close()
+    graphed.close()  # closing twice is harmless
 
 
 def test_bad_input(walker, physics):
@@ -272,3 +355,23 @@ def test_bad_input(walker, physics):
 def test_cuda_without_gpu_is_a_clear_error(walker):
     with pytest.raises(ValueError, match="no CUDA GPU.*device='cpu'"):
         WarpPhysics(walker, 2, device="cuda")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="torch and warp streams on a CUDA device")
+def test_one_warp_stream_per_torch_stream(walker, library):
+    """Work runs on torch's current stream through one warp Stream per torch stream, made once; the overflow
+    read runs on it too; close() waits for the device before freeing Data."""
+    physics = WarpPhysics(walker, 2, device="cuda")
+    state = _start(walker, library)
+    physics.reset_envs(torch.arange(2), *(torch.from_numpy(x[:2]) for x in state))
+    for _ in range(3):
+        physics.step(physics.ctrl.clone())
+    assert len(physics._streams) == 1
+    side = torch.cuda.Stream()
+    with torch.cuda.stream(side):
+        physics.step(physics.ctrl.clone())
+        assert physics.overflow_report() is None
+    assert len(physics._streams) == 2
+    physics.step(physics.ctrl.clone())
+    physics.close()
+    assert physics._d is None

@@ -152,6 +152,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         nthread: threads of a CPU backend's thread pool.
         physics_profile: the solver options the backend steps with (:mod:`torchrl_mmppo.envs.physics.profiles`:
             ``"dm_control"``, the default, ``"fast"``, ``"fast_noself"``).
+        physics_kwargs: further arguments of the backend (e.g. ``{"nconmax": 128}`` for ``"warp"``).
         seed: seed of the task's :class:`torch.Generator` (start states, reference masks).
         root_assist_gains: ``(kp, kd, kp_rot, kd_rot)`` of the floating base's root assist (``None``: the
             :mod:`~torchrl_mmppo.envs.root_assist` defaults); ``root_assist_scale``: its scale in [0, 1] (0: off).
@@ -201,6 +202,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         device="cpu",
         nthread: int = 2,
         physics_profile: str = "dm_control",
+        physics_kwargs: dict | None = None,
         seed: int | None = None,
         root_assist_gains: Sequence[float] | None = None,
         root_assist_scale: float = 0.0,
@@ -220,7 +222,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         self.walker: WalkerModel = build_walker_model(self.physics_dt)
         self.physics: PhysicsBackend = make_physics(
             backend, self.walker, self.num_envs, device=_device(device), n_substeps=self.n_substeps,
-            nthread=_positive_int("nthread", nthread), physics_profile=physics_profile,
+            nthread=_positive_int("nthread", nthread), physics_profile=physics_profile, **(physics_kwargs or {}),
         )
         self.device, self.dtype = self.physics.device, self.physics.dtype
         if motion_library is None:
@@ -255,7 +257,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         self._started = False
         self.sync_free = self.device.type != "cpu"
         self._nonfinite_actions = torch.zeros(n, dtype=torch.bool, device=d)  # flagged where sync_free
-        self._overflows_read = 0
+        self._overflows_read = self._pool_overflows_read = 0
         self.generator = torch.Generator(device=d)
         self.seed(seed)
 
@@ -472,6 +474,8 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         Raises:
             ValueError: non-finite actions reached :meth:`step` since the last call (only with
                 :attr:`sync_free`; on the CPU the step raises at once), naming the env indices.
+            ContactPoolOverflow: the contact pool shared by all worlds (``"warp"``) overflowed since the
+                last call: every env of that step was terminated; the message names the argument to raise.
         """
         count = getattr(self.physics, "overflow_count", None)
         parts = [self._nonfinite_actions.long()] + ([] if count is None else [count.reshape(-1).long()])
@@ -483,8 +487,13 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
                              "read_flags(); those envs were terminated)")
         if count is None:
             return {}
-        total = int(sum(values[self.num_envs:]))
-        new, self._overflows_read = total - self._overflows_read, total
+        world_steps, pooled = values[self.num_envs], sum(values[self.num_envs + 1:])
+        new, self._overflows_read = world_steps - self._overflows_read, world_steps
+        if pooled > self._pool_overflows_read:
+            self._pool_overflows_read = pooled
+            from torchrl_mmppo.envs.physics.warp import ContactPoolOverflow
+
+            raise ContactPoolOverflow(self.physics.overflow_report())
         if new:
             logger.warning("%s", self.physics.overflow_report())
         return {"physics/buffer_overflows": float(new)}

@@ -10,26 +10,47 @@ One control step is a fixed sequence of kernels: save the state, ``n_substeps`` 
 ``mujoco_warp.step`` (in fixed-base mode the root is set to the target pose with zero velocity
 before each substep and after the last one; with the root assist the root body's ``xfrc_applied`` is
 set to the assist's wrench before each substep, from the scaled gains in a device array, and zeroed
-after the last), check every world, then kinematics and centre of mass at the new state. On a CUDA device the sequence is captured once as a CUDA graph (``wp.ScopedCapture``)
-and replayed each step, so a step is one graph launch; on warp's CPU device the kernels are launched
-one by one (slow, for tests and CI). The step never waits for the host.
+after the last), check every world, then kinematics and centre of mass at the new state. A reset
+(by ids or by mask) is one masked kernel and the forward position and velocity stages, reading its
+inputs from buffers at fixed addresses. On a CUDA device each sequence (the control step per base
+mode, the reset, the forward pass of a state restore) is captured once as a CUDA graph
+(``wp.ScopedCapture``) and replayed on torch's current stream, so a step or a reset is one graph
+launch; on warp's CPU device the kernels are launched one by one (slow, for tests and CI), and
+``graph=True`` records warp's CPU graph instead, which the tests compare with the launches bit for
+bit. The step never waits for the host.
 
-Failures never pass silently. A world whose state turns non-finite, or whose contact or constraint
-buffers overflowed during the step (``Data.overflow``: more than ``nconmax`` contacts per world on
-average, more than ``njmax`` constraint rows), gets its state from before the step back and is
-reported in the returned mask, so the task terminates it while the others go on. Overflows are also
-counted on the device (:attr:`WarpPhysics.overflow_count`); :meth:`WarpPhysics.overflow_report`
-names the kinds and the argument to raise (it reads the device, so call it once per iteration, not per
-step). The default buffer sizes come from MuJoCo C on this walker: over 2,400 substeps of mocap
-starts held or driven by random actions (falls included) the most contacts in one world was 19 and
-the most constraint rows 51; ``nconmax=64`` and ``njmax=256`` (64 elliptic contacts of 3 rows plus
-the 56 joint limits) leave margin over that.
+Options set on mujoco_warp's model: ``deterministic = ALL`` (contacts and constraint rows sorted,
+float atomics order-invariant), because GPU threads otherwise add contacts and solver sums in a
+different order each run and a saved state would not replay exactly; ``warn_overflow = 0`` (this
+backend counts overflows; mujoco_warp would print once per world from inside the graph); and
+``graph_conditional`` from :func:`solver_graph_conditional` (no per-iteration host read outside a
+graph). The model stepped has its sensors disabled (:mod:`~torchrl_mmppo.envs.physics.profiles`).
+
+Failures never pass silently. A world whose state turns non-finite, or whose own buffers
+overflowed during the step (``Data.overflow``: more than ``njmax`` constraint rows, a CCD or EPA
+buffer), gets its state from before the step back and is reported in the returned mask, so the task
+terminates it while the others go on. The contacts are one pool of ``nconmax * num_envs`` shared
+by all worlds, and mujoco_warp compares its global counters (broadphase pairs, contacts) with the
+pool and flags every world: nothing says which world lost contacts, so every world is rolled back
+and terminated, the step is counted apart, and the task's ``read_flags`` raises
+:class:`ContactPoolOverflow` naming ``nconmax``. Overflows are counted on the device
+(:attr:`WarpPhysics.overflow_count`); :meth:`WarpPhysics.overflow_report` names the kinds and the
+argument to raise (it reads the device, so call it once per iteration, not per step).
+
+Buffer sizes, from what mujoco_warp counts (``benchmarks/warp_contact_counts.py``, warp's CPU device,
+16 worlds from mocap starts, 360 physics steps each of random actions, of the held reference plus
+noise and of random actions after a 0.3 m drop, profiles ``dm_control`` and ``fast``; every humanoid
+fell and lay on the floor): the most broadphase pairs in one world was 52, contacts 19, constraint
+rows 62 (pyramidal cones; 48 elliptic). ``nconmax=128`` keeps the pool's average above twice the
+largest single world's pair count, so it overflows only if the worlds together need more than twice
+their worst; ``njmax=256`` is four times the most rows.
 
 Solver iteration limits (``ITERATIONS``, ``LS_ITERATIONS``) are not failures: MuJoCo C also returns
 the last iterate when the limit is reached.
 """
 from __future__ import annotations
 
+import gc
 import logging
 from typing import ClassVar
 
@@ -48,7 +69,7 @@ except ImportError as err:  # pragma: no cover - exercised where the extra is mi
 from torchrl_mmppo.envs.physics.base import PhysicsBackend
 from torchrl_mmppo.envs.walker import WalkerModel
 
-__all__ = ["WarpPhysics", "BUFFER_OVERFLOWS", "warp_device"]
+__all__ = ["WarpPhysics", "BUFFER_OVERFLOWS", "ContactPoolOverflow", "solver_graph_conditional", "warp_device"]
 
 logger = logging.getLogger(__name__)
 # warp prints a start-up banner and one line per kernel module it loads to stdout (INFO), which would
@@ -57,6 +78,11 @@ wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
 
 # Overflows of fixed-size buffers: the physics of that world is wrong. Solver iteration limits are not.
 BUFFER_OVERFLOWS = int(mjw.OverflowType.ALL) & ~int(mjw.OverflowType.ITERATIONS | mjw.OverflowType.LS_ITERATIONS)
+# mujoco_warp compares the global pair / contact counters with the pool (nconmax * nworld) and flags every
+# world; the others (NEFC, NJMAX_NNZ, CCD, EPA_HORIZON) are a world's own
+POOL_OVERFLOWS = int(mjw.OverflowType.BROADPHASE | mjw.OverflowType.NARROWPHASE)
+WORLD_OVERFLOWS = BUFFER_OVERFLOWS & ~POOL_OVERFLOWS
+NCONMAX, NJMAX = 128, 256  # per world; sized in the module docstring
 _OVERFLOW_FIX = {
     "NEFC": "njmax", "NJMAX_NNZ": "njmax", "BROADPHASE": "nconmax", "NARROWPHASE": "nconmax",
     "CCD": "nconmax", "EPA_HORIZON": "nconmax",
@@ -91,6 +117,27 @@ def warp_device(device) -> tuple[torch.device, str]:
             "check the NVIDIA driver, or use device='cpu'"
         )
     return torch.device("cuda", index), f"cuda:{index}"
+
+
+class ContactPoolOverflow(RuntimeError):
+    """The contact pool shared by all worlds overflowed: some worlds lost contacts, which ones is unknown."""
+
+
+def solver_graph_conditional(is_cuda: bool, use_graph: bool, conditional_nodes: bool) -> bool:
+    """The ``opt.graph_conditional`` of mujoco_warp's solver loop (``wp.capture_while``) for a device and graph use.
+
+    With it the loop stops once every world converged: inside a CUDA graph as a conditional node
+    (CUDA 12.4+), on the CPU by reading its condition from host memory. Outside a graph on a CUDA
+    device that read is a host synchronisation per iteration, so there (and in a graph without
+    conditional nodes) the solver runs its ``iterations`` launches instead, converged worlds idling.
+
+    Example:
+        >>> solver_graph_conditional(is_cuda=True, use_graph=False, conditional_nodes=True)
+        False
+    """
+    if not is_cuda:
+        return True
+    return use_graph and conditional_nodes
 
 
 @wp.kernel
@@ -172,13 +219,15 @@ def _clear_root_wrench(body: int, xfrc: wp.array2d(dtype=wp.spatial_vector)):
 
 @wp.kernel
 def _check_worlds(
-    buffer_bits: int, overflow: wp.array(dtype=int),
+    world_bits: int, pool_bits: int, overflow: wp.array(dtype=int),
     qpos0: wp.array2d(dtype=float), qvel0: wp.array2d(dtype=float), act0: wp.array2d(dtype=float),
     force0: wp.array2d(dtype=float),
     qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float), act: wp.array2d(dtype=float),
     force: wp.array2d(dtype=float), warmstart: wp.array2d(dtype=float),
     failed: wp.array(dtype=wp.bool), overflow_count: wp.array(dtype=wp.int64), overflow_kinds: wp.array(dtype=int),
 ):
+    # overflow_count[0]: world-steps with an overflow of the world's own buffers; [1]: steps on which the
+    # contact pool shared by all worlds overflowed (mujoco_warp flags every world: which lost contacts is unknown)
     i = wp.tid()
     finite = bool(True)
     for j in range(qpos.shape[1]):
@@ -190,11 +239,15 @@ def _check_worlds(
     for j in range(act.shape[1]):
         if not wp.isfinite(act[i, j]):
             finite = False
-    bits = overflow[i] & buffer_bits
-    if bits != 0:
+    own = overflow[i] & world_bits
+    pooled = overflow[i] & pool_bits
+    if own != 0:
         wp.atomic_add(overflow_count, 0, wp.int64(1))
-        wp.atomic_or(overflow_kinds, 0, bits)
-    bad = (not finite) or bits != 0
+        wp.atomic_or(overflow_kinds, 0, own)
+    if pooled != 0 and i == 0:
+        wp.atomic_add(overflow_count, 1, wp.int64(1))
+        wp.atomic_or(overflow_kinds, 0, pooled)
+    bad = (not finite) or own != 0 or pooled != 0
     failed[i] = bad
     if bad:
         for j in range(qpos.shape[1]):
@@ -236,19 +289,6 @@ def _reset_world(
 
 
 @wp.kernel
-def _reset_worlds(
-    ids: wp.array(dtype=wp.int64), qpos_in: wp.array2d(dtype=float), qvel_in: wp.array2d(dtype=float),
-    act_in: wp.array2d(dtype=float), ctrl_in: wp.array2d(dtype=float),
-    qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float), act: wp.array2d(dtype=float),
-    ctrl: wp.array2d(dtype=float), warmstart: wp.array2d(dtype=float), qacc: wp.array2d(dtype=float),
-    act_dot: wp.array2d(dtype=float), qfrc_applied: wp.array2d(dtype=float), time: wp.array(dtype=float),
-    overflow: wp.array(dtype=int), failed: wp.array(dtype=wp.bool),
-):
-    r = wp.tid()
-    _reset_world(int(ids[r]), r, qpos_in, qvel_in, act_in, ctrl_in, qpos, qvel, act, ctrl, warmstart, qacc, act_dot, qfrc_applied, time, overflow, failed)
-
-
-@wp.kernel
 def _reset_masked_worlds(
     mask: wp.array(dtype=wp.bool), qpos_in: wp.array2d(dtype=float), qvel_in: wp.array2d(dtype=float),
     act_in: wp.array2d(dtype=float), ctrl_in: wp.array2d(dtype=float),
@@ -257,7 +297,7 @@ def _reset_masked_worlds(
     act_dot: wp.array2d(dtype=float), qfrc_applied: wp.array2d(dtype=float), time: wp.array(dtype=float),
     overflow: wp.array(dtype=int), failed: wp.array(dtype=wp.bool),
 ):
-    # _reset_worlds for the worlds where mask is True, rows indexed by world: no ids, no host round trip
+    # the worlds where mask is True take their row of the new state: no ids, no host round trip
     i = wp.tid()
     if mask[i]:
         _reset_world(i, i, qpos_in, qvel_in, act_in, ctrl_in, qpos, qvel, act, ctrl, warmstart, qacc, act_dot, qfrc_applied, time, overflow, failed)
@@ -279,12 +319,19 @@ class WarpPhysics(PhysicsBackend):
         nconmax: contacts allocated per world (pooled over worlds).
         njmax: constraint rows allocated per world.
         physics_profile: the option overrides of :mod:`~torchrl_mmppo.envs.physics.profiles`.
+        deterministic: mujoco_warp's ``opt.deterministic`` = ``ALL`` (sorted contacts and constraint rows,
+            order-invariant float atomics), so that the same state and controls give the same next state
+            on a GPU too (exact replay, exact resume); ``False``: ``NONE``, faster on a GPU, replay exact on
+            the CPU only.
+        graph: replay the control step and the reset as recorded graphs (``None``: on a CUDA device with
+            warp's memory pool, a CUDA graph; ``True`` on the CPU: warp's CPU graph, for tests).
 
     Attributes:
         qpos, qvel, act, ctrl, actuator_force: ``[N, nq]``, ``[N, nv]``, ``[N, na]``, ``[N, nu]``, ``[N, nu]``.
         qacc_warmstart: ``[N, nv]``, the constraint solver's warm start (part of the saved state).
         xpos, xquat, xmat, subtree_com: ``[N, nbody, 3]``, ``[N, nbody, 4]``, ``[N, nbody, 9]`` (row-major), ``[N, nbody, 3]``.
-        overflow_count: long ``[1]``: world-steps that failed on a buffer overflow since construction.
+        overflow_count: long ``[2]``: world-steps that failed on an overflow of a world's own buffers, and
+            steps on which the contact pool of all worlds overflowed (every world failed), since construction.
 
     Example:
         >>> import torch
@@ -312,9 +359,11 @@ class WarpPhysics(PhysicsBackend):
         device="cpu",
         n_substeps: int = 6,
         nthread: int = 2,
-        nconmax: int = 64,
-        njmax: int = 256,
+        nconmax: int = NCONMAX,
+        njmax: int = NJMAX,
         physics_profile: str = "dm_control",
+        deterministic: bool = True,
+        graph: bool | None = None,
     ):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -331,17 +380,27 @@ class WarpPhysics(PhysicsBackend):
         self._root_qadr, self._root_dadr = int(walker.root_qposadr[0]), int(walker.root_dofadr[0])
         self._root_body, self._dt = int(walker.root_body_id), float(mjm.opt.timestep)
         n = self.num_envs
+        is_cuda = wp.get_device(self._wp_device).is_cuda
+        self._use_graph = is_cuda and wp.is_mempool_enabled(self._wp_device) if graph is None else bool(graph)
+        if is_cuda and not self._use_graph:
+            logger.warning("warp's memory pool is off on %s: the control step runs without a CUDA graph (slower)", self._wp_device)
         with wp.ScopedDevice(self._wp_device):
             self._m = mjw.put_model(mjm)
-            self._m.opt.warn_overflow = BUFFER_OVERFLOWS
+            self._m.opt.warn_overflow = 0  # _check_worlds counts overflows; a printf per world in a graph helps no one
+            self._m.opt.deterministic = int(mjw.DeterminismType.ALL if deterministic else mjw.DeterminismType.NONE)
+            self._m.opt.graph_conditional = solver_graph_conditional(
+                is_cuda, self._use_graph, is_cuda and wp.is_conditional_graph_supported())
             self._d = mjw.put_data(mjm, mujoco.MjData(mjm), nworld=n, nconmax=self.nconmax, njmax=self.njmax)
             zeros = lambda *shape, dtype=float: wp.zeros(shape, dtype=dtype)  # noqa: E731
             self._saved = [zeros(n, mjm.nq), zeros(n, mjm.nv), zeros(n, mjm.na), zeros(n, mjm.nu)]
             self._failed = zeros(n, dtype=wp.bool)
-            self._overflow_count = zeros(1, dtype=wp.int64)
+            self._overflow_count = zeros(2, dtype=wp.int64)
             self._overflow_kinds = zeros(1, dtype=int)
             self._targets = (zeros(self.n_substeps + 1, n, 3), zeros(self.n_substeps + 1, n, 4))
             self._gains = zeros(4)  # the root assist's scaled gains, read by the graph
+            # a reset's inputs, at fixed addresses so that a recorded graph reads this call's values
+            self._reset_mask = zeros(n, dtype=wp.bool)
+            self._reset_rows = [zeros(n, mjm.nq), zeros(n, mjm.nv), zeros(n, mjm.na), zeros(n, mjm.nu)]
         d = self._d
         view = wp.to_torch
         self.qpos, self.qvel, self.act, self.ctrl = view(d.qpos), view(d.qvel), view(d.act), view(d.ctrl)
@@ -350,19 +409,21 @@ class WarpPhysics(PhysicsBackend):
         self.xmat = view(d.xmat).view(n, mjm.nbody, 9)  # row-major, as MuJoCo C stores it
         self.subtree_com, self.actuator_force = view(d.subtree_com), view(d.actuator_force)
         self.overflow_count = view(self._overflow_count)
+        self._overflow_kinds_view = view(self._overflow_kinds)
         self._target_pos, self._target_quat = view(self._targets[0]), view(self._targets[1])
         self._assist_gains = view(self._gains)
-        self._graphs: dict[str, object] = {}  # by mode: "free", "fixed", "assist"
-        self._use_graph = wp.get_device(self._wp_device).is_cuda and wp.is_mempool_enabled(self._wp_device)
-        if wp.get_device(self._wp_device).is_cuda and not self._use_graph:
-            logger.warning("warp's memory pool is off on %s: the control step runs without a CUDA graph (slower)", self._wp_device)
+        self._reset_mask_view = view(self._reset_mask)
+        self._reset_views = [view(x) for x in self._reset_rows]
+        self._graphs: dict[str, object] = {}  # "free", "fixed", "assist" (control steps), "reset", "forward"
+        self._streams: dict[int, object] = {}  # torch stream handle -> its warp Stream, made once
 
     # ------------------------------------------------------------------ contract
     def reset_envs(self, ids: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, act: torch.Tensor, ctrl: torch.Tensor) -> None:
         """Write the state of worlds ``ids`` (warmstart, time and overflow flags cleared), then their kinematics.
 
-        Forward position and velocity stages run for every world: for the others they recompute the
-        same values from an unchanged state.
+        The rows are scattered into the reset buffers on the device and reset by mask (:meth:`reset_masked`'s
+        recorded graph); forward position and velocity stages run for every world: for the others they
+        recompute the same values from an unchanged state.
         """
         m = self.walker.model
         ids = torch.as_tensor(ids, device=self.device).reshape(-1)
@@ -374,26 +435,23 @@ class WarpPhysics(PhysicsBackend):
             x = torch.as_tensor(x)
             if x.shape != (rows, dim):
                 raise ValueError(f"{name} must have shape [{rows}, {dim}] (one row per id), got {tuple(x.shape)}")
-            inputs.append(wp.from_torch(x.to(self.device, torch.float32).contiguous()))
+            inputs.append(x)
         if rows == 0:
             return
-        d = self._d
         with self._on_torch_stream():
-            wp.launch(
-                _reset_worlds, dim=rows,
-                inputs=[wp.from_torch(ids.contiguous(), dtype=wp.int64), *inputs],
-                outputs=[d.qpos, d.qvel, d.act, d.ctrl, d.qacc_warmstart, d.qacc, d.act_dot, d.qfrc_applied,
-                         d.time, d.overflow, self._failed],
-            )
-            mjw.fwd_position(self._m, d)
-            mjw.fwd_velocity(self._m, d)
+            self._reset_mask_view.zero_()
+            self._reset_mask_view[ids] = True
+            for buffer, x in zip(self._reset_views, inputs):
+                buffer[ids] = x.to(self.device, torch.float32)
+        self._run("reset", self._reset_kernels)
 
     def reset_masked(self, mask: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor, act: torch.Tensor,
                      ctrl: torch.Tensor) -> None:
         """:meth:`reset_envs` of the worlds where ``mask`` ([N] bool) is True, from full ``[N, ...]`` rows.
 
-        One kernel over every world (a world outside the mask keeps its state) and the forward stages:
-        nothing is read back to the host, so a partial reset costs no device synchronisation.
+        One kernel over every world (a world outside the mask keeps its state) and the forward stages,
+        one graph launch on a GPU: nothing is read back to the host, so a partial reset costs no device
+        synchronisation.
         """
         m, n = self.walker.model, self.num_envs
         mask = torch.as_tensor(mask, device=self.device).reshape(-1)
@@ -404,16 +462,12 @@ class WarpPhysics(PhysicsBackend):
             x = torch.as_tensor(x)
             if x.shape != (n, dim):
                 raise ValueError(f"{name} must have shape [{n}, {dim}] (one row per world), got {tuple(x.shape)}")
-            inputs.append(wp.from_torch(x.to(self.device, torch.float32).contiguous()))
-        d = self._d
+            inputs.append(x)
         with self._on_torch_stream():
-            wp.launch(
-                _reset_masked_worlds, dim=n, inputs=[wp.from_torch(mask.contiguous(), dtype=wp.bool), *inputs],
-                outputs=[d.qpos, d.qvel, d.act, d.ctrl, d.qacc_warmstart, d.qacc, d.act_dot, d.qfrc_applied,
-                         d.time, d.overflow, self._failed],
-            )
-            mjw.fwd_position(self._m, d)
-            mjw.fwd_velocity(self._m, d)
+            self._reset_mask_view.copy_(mask)
+            for buffer, x in zip(self._reset_views, inputs):
+                buffer.copy_(x)
+        self._run("reset", self._reset_kernels)
 
     def step(self, ctrl: torch.Tensor, root_targets: tuple[torch.Tensor, torch.Tensor] | None = None,
              root_assist: torch.Tensor | None = None) -> torch.Tensor:
@@ -428,10 +482,6 @@ class WarpPhysics(PhysicsBackend):
         if root_assist is not None and (root_targets is None or tuple(root_assist.shape) != (4,)):
             raise ValueError("root_assist must be the [4] gains (kp, kd, kp_rot, kd_rot) and needs root_targets, "
                              f"got {tuple(root_assist.shape)} with root_targets={'none' if root_targets is None else 'given'}")
-        self.ctrl.copy_(ctrl)
-        mode = "free" if root_targets is None else "fixed" if root_assist is None else "assist"
-        if root_assist is not None:
-            self._assist_gains.copy_(root_assist)
         if root_targets is not None:
             pos, quat = root_targets
             if tuple(pos.shape) != (s + 1, n, 3) or tuple(quat.shape) != (s + 1, n, 4):
@@ -439,42 +489,63 @@ class WarpPhysics(PhysicsBackend):
                     f"root_targets must be (pos [{s + 1}, {n}, 3], quat [{s + 1}, {n}, 4]), "
                     f"got {tuple(pos.shape)} and {tuple(quat.shape)}"
                 )
-            self._target_pos.copy_(pos)
-            self._target_quat.copy_(quat)
-        if self._use_graph and mode not in self._graphs:
-            self._capture(mode)
+        mode = "free" if root_targets is None else "fixed" if root_assist is None else "assist"
         with self._on_torch_stream():
-            if self._use_graph:
-                wp.capture_launch(self._graphs[mode])
-            else:
-                self._control_step(mode)
+            self.ctrl.copy_(ctrl)
+            if root_assist is not None:
+                self._assist_gains.copy_(root_assist)
+            if root_targets is not None:
+                self._target_pos.copy_(root_targets[0])
+                self._target_quat.copy_(root_targets[1])
+        self._run(mode, lambda: self._control_step(mode))
         return wp.to_torch(self._failed).clone()
 
     def _forward_all(self) -> None:
-        with self._on_torch_stream():
-            mjw.fwd_position(self._m, self._d)
-            mjw.fwd_velocity(self._m, self._d)
+        self._run("forward", self._forward)
 
     def close(self) -> None:
-        """Release the graphs and the warp arrays (the backend is unusable afterwards)."""
+        """Wait for the device's queued work (a graph may still be running), then release the graphs and warp arrays."""
+        if self._d is not None:
+            wp.synchronize_device(self._wp_device)
         self._graphs.clear()
+        self._streams.clear()
         self._m = self._d = None
 
     # ------------------------------------------------------------------ reporting
     def overflow_report(self) -> str | None:
         """``None`` if no buffer ever overflowed, else a message naming the kinds and what to raise (reads the device)."""
-        count = int(self.overflow_count.item())
-        if count == 0:
+        with self._on_torch_stream():
+            world_steps, pooled, kinds = torch.cat([self.overflow_count, self._overflow_kinds_view.long()]).tolist()
+        if world_steps == 0 and pooled == 0:
             return None
-        kinds = int(self._overflow_kinds.numpy()[0])
         names = [f.name for f in mjw.OverflowType if f.value and not f.value & (f.value - 1) and kinds & f.value]
         fixes = sorted({_OVERFLOW_FIX.get(k, "nconmax") for k in names})
+        what = []
+        if world_steps:
+            what.append(f"{world_steps} world-step(s) overflowed their own buffers (those envs were terminated)")
+        if pooled:
+            what.append(f"on {pooled} step(s) the contact pool shared by all {self.num_envs} worlds overflowed "
+                        "(every env was terminated: which lost contacts is unknown)")
         return (
-            f"MuJoCo Warp buffer overflow in {count} world-step(s) ({', '.join(names)}): those envs were "
-            f"terminated; raise {' and '.join(fixes)} (now nconmax={self.nconmax}, njmax={self.njmax})"
+            f"MuJoCo Warp buffer overflow ({', '.join(names)}): {'; '.join(what)}; raise {' and '.join(fixes)} "
+            f"(now nconmax={self.nconmax}, njmax={self.njmax}): env.kwargs={{physics_kwargs: {{{fixes[0]}: "
+            f"{2 * (self.nconmax if fixes[0] == 'nconmax' else self.njmax)}}}}}"
         )
 
     # ------------------------------------------------------------------ kernels
+    def _reset_kernels(self) -> None:
+        d = self._d
+        wp.launch(
+            _reset_masked_worlds, dim=self.num_envs, inputs=[self._reset_mask, *self._reset_rows],
+            outputs=[d.qpos, d.qvel, d.act, d.ctrl, d.qacc_warmstart, d.qacc, d.act_dot, d.qfrc_applied,
+                     d.time, d.overflow, self._failed],
+        )
+        self._forward()
+
+    def _forward(self) -> None:
+        mjw.fwd_position(self._m, self._d)
+        mjw.fwd_velocity(self._m, self._d)
+
     def _control_step(self, mode: str) -> None:
         m, d = self._m, self._d
         n = self.num_envs
@@ -493,28 +564,50 @@ class WarpPhysics(PhysicsBackend):
         if mode == "assist":
             wp.launch(_clear_root_wrench, dim=n, inputs=[self._root_body], outputs=[d.xfrc_applied])
         wp.launch(
-            _check_worlds, dim=n, inputs=[BUFFER_OVERFLOWS, d.overflow, *self._saved],
+            _check_worlds, dim=n, inputs=[WORLD_OVERFLOWS, POOL_OVERFLOWS, d.overflow, *self._saved],
             outputs=[d.qpos, d.qvel, d.act, d.actuator_force, d.qacc_warmstart, self._failed,
                      self._overflow_count, self._overflow_kinds],
         )
         mjw.kinematics(m, d)
         mjw.com_pos(m, d)
 
+    def _run(self, key: str, launch) -> None:
+        # ``launch`` queues kernels; with graphs they are recorded once per key and replayed after.
+        if self._use_graph and key not in self._graphs:
+            self._graphs[key] = self._capture(launch)  # records, runs nothing
+        with self._on_torch_stream():
+            if self._use_graph:
+                wp.capture_launch(self._graphs[key])
+            else:
+                launch()
+
     def _on_torch_stream(self):
         # Warp work is queued on torch's current stream: ordered with the task's torch ops and safe
-        # for torch's caching allocator, with no host synchronisation.
+        # for torch's caching allocator, with no host synchronisation; one warp Stream per torch stream.
         if self.device.type == "cpu":
             return wp.ScopedDevice("cpu")
-        return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.device)))
+        torch_stream = torch.cuda.current_stream(self.device)
+        stream = self._streams.get(torch_stream.cuda_stream)
+        if stream is None:
+            stream = self._streams[torch_stream.cuda_stream] = wp.stream_from_torch(torch_stream)
+        return wp.ScopedStream(stream)
 
-    def _capture(self, mode: str) -> None:
-        # A CUDA graph cannot be captured on torch's legacy default stream: capture on warp's own
-        # stream once, then launch it on torch's stream every step.
-        torch.cuda.current_stream(self.device).synchronize()
-        with wp.ScopedDevice(self._wp_device), wp.ScopedCapture(self._wp_device) as capture:
-            self._control_step(mode)
-        self._graphs[mode] = capture.graph
+    def _capture(self, launch):
+        # A CUDA graph cannot be captured on torch's legacy default stream: capture on warp's own stream
+        # once (after torch's queued work), then launch it on torch's stream. The garbage collector is
+        # paused: a stale graph finalised during the capture would record its destructor into the new one.
+        if self.device.type == "cuda":
+            torch.cuda.current_stream(self.device).synchronize()
+        enabled = gc.isenabled()
+        gc.disable()
+        try:
+            with wp.ScopedDevice(self._wp_device), wp.ScopedCapture(self._wp_device) as capture:
+                launch()
+        finally:
+            if enabled:
+                gc.enable()
+        return capture.graph
 
     def __repr__(self) -> str:
         return (f"WarpPhysics(num_envs={self.num_envs}, device={str(self.device)!r}, n_substeps={self.n_substeps}, "
-                f"nconmax={self.nconmax}, njmax={self.njmax})")
+                f"nconmax={self.nconmax}, njmax={self.njmax}, physics_profile={self.physics_profile!r})")
