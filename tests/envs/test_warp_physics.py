@@ -375,3 +375,22 @@ def test_one_warp_stream_per_torch_stream(walker, library):
     physics.step(physics.ctrl.clone())
     physics.close()
     assert physics._d is None
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="exact replay where GPU threads reorder contacts and sums")
+def test_state_dict_replays_exactly_on_cuda(walker, library):
+    physics = WarpPhysics(walker, N, device="cuda")
+    state = _start(walker, library)
+    physics.reset_envs(torch.arange(N, device="cuda"), *(torch.from_numpy(x).cuda() for x in state))
+    ctrl = torch.from_numpy(state[3]).float().cuda()
+    physics.step(ctrl)
+    saved = physics.state_dict()
+    for _ in range(3):
+        physics.step(ctrl)
+    after = physics.state_dict()
+    physics.load_state_dict(saved)
+    for _ in range(3):
+        physics.step(ctrl)
+    for k, v in physics.state_dict().items():
+        torch.testing.assert_close(v, after[k], rtol=0, atol=0, msg=k)
+    physics.close()
