@@ -4,19 +4,19 @@ A profile trades dm_control's careful solver settings for speed. It is applied t
 compiled walker model (:func:`stepped_walker`), which both backends (``"mujoco"`` and ``"warp"``)
 step, so they always run the same options. The profiles:
 
-============== ======================================================================================
-profile        what it changes on the compiled model (everything else is dm_control's)
-============== ======================================================================================
-``dm_control`` nothing: Newton, 100 iterations, 50 line-search iterations, elliptic cones, 5 noslip
-               iterations, Euler integrator, every self-collision pair (the env's default)
-``fast``       mjlab's tracking solver settings (``MujocoCfg`` defaults with the tracking task's
-               ``iterations=10, ls_iterations=20``): ``noslip_iterations`` 5 -> 0, ``cone``
-               elliptic -> pyramidal, ``iterations`` 100 -> 10, ``ls_iterations`` 50 -> 20,
-               ``integrator`` Euler -> implicitfast
-``fast_noself`` ``fast`` and no self-collision: ``geom_contype`` 1 -> 0 on the walker's colliding
-               geoms (their ``conaffinity`` stays 1, so they still collide with the floor, whose
-               ``contype`` is 1, and no longer with each other)
-============== ======================================================================================
+================ ======================================================================================
+profile          what it changes on the compiled model (everything else is dm_control's)
+================ ======================================================================================
+``dm_control``   nothing: Newton, 100 iterations, 50 line-search iterations, elliptic cones, 5 noslip
+                 iterations, Euler integrator, every self-collision pair (the env's default)
+``fast``         mjlab's tracking solver settings (``MujocoCfg`` defaults with the tracking task's
+                 ``iterations=10, ls_iterations=20``): ``noslip_iterations`` 5 -> 0, ``cone``
+                 elliptic -> pyramidal, ``iterations`` 100 -> 10, ``ls_iterations`` 50 -> 20,
+                 ``integrator`` Euler -> implicitfast
+``fast_noself``  ``fast`` and no self-collision: ``geom_contype`` 1 -> 0 on the walker's colliding
+                 geoms (their ``conaffinity`` stays 1, so they still collide with the floor, whose
+                 ``contype`` is 1, and no longer with each other)
+================ ======================================================================================
 
 On every profile the model also has its sensors disabled (``mjDSBL_SENSOR``): the task never reads
 ``sensordata``, and the walker's torque and accelerometer sensors cost an extra post-constraint
