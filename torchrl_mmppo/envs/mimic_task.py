@@ -83,7 +83,6 @@ plus ``alive`` per step, minus ``energy`` times the mean squared actuator force 
 """
 from __future__ import annotations
 
-import logging
 import math
 import numbers
 from collections.abc import Sequence
@@ -113,8 +112,6 @@ __all__ = [
     "RewardWeights", "MimicTask", "OBSERVATION_TERMS", "REFERENCE_TERMS", "EXTRA_PRIVILEGED_TERMS",
     "OBSERVATION_KINDS", "REFERENCE_KINDS", "BASE_TERMS", "DIAGNOSTICS", "CONTROL_TIMESTEP",
 ]
-
-logger = logging.getLogger(__name__)
 
 
 def _positive_int(name: str, value) -> int:
@@ -257,7 +254,6 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         self._started = False
         self.sync_free = self.device.type != "cpu"
         self._nonfinite_actions = torch.zeros(n, dtype=torch.bool, device=d)  # flagged where sync_free
-        self._overflows_read = self._pool_overflows_read = 0
         self.generator = torch.Generator(device=d)
         self.seed(seed)
 
@@ -469,7 +465,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         """Read what the device flagged since the last call (one host synchronisation: once per iteration).
 
         Returns ``{"physics/buffer_overflows": n}``, the world-steps since the last call that failed on a
-        contact or constraint buffer overflow, for a backend that counts them (``"warp"``), else ``{}``.
+        buffer overflow, for a backend that counts them (``"warp"``: ``new_overflows``), else ``{}``.
 
         Raises:
             ValueError: non-finite actions reached :meth:`step` since the last call (only with
@@ -487,16 +483,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
                              "read_flags(); those envs were terminated)")
         if count is None:
             return {}
-        world_steps, pooled = values[self.num_envs], sum(values[self.num_envs + 1:])
-        new, self._overflows_read = world_steps - self._overflows_read, world_steps
-        if pooled > self._pool_overflows_read:
-            self._pool_overflows_read = pooled
-            from torchrl_mmppo.envs.physics.warp import ContactPoolOverflow
-
-            raise ContactPoolOverflow(self.physics.overflow_report())
-        if new:
-            logger.warning("%s", self.physics.overflow_report())
-        return {"physics/buffer_overflows": float(new)}
+        return {"physics/buffer_overflows": float(self.physics.new_overflows(values[self.num_envs:]))}
 
     def set_state(self, qpos: torch.Tensor, qvel: torch.Tensor, act: torch.Tensor | None = None) -> None:
         """Overwrite every env's physics state and recompute its kinematics (the solver's warm start is cleared).
