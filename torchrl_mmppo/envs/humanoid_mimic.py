@@ -263,7 +263,8 @@ class HumanoidMimicEnv(GymLikeEnv):
         """What the device flagged since the last call (:meth:`MimicTask.read_flags`): call it once per iteration.
 
         Returns the physics buffer overflows of a ``"warp"`` env as a metric; raises ``ValueError``
-        naming the envs that got non-finite actions on a device.
+        naming the envs that got non-finite actions on a device, and ``ContactPoolOverflow`` where the
+        ``"warp"`` contact pool overflowed (naming ``nconmax``).
         """
         return self._env.read_flags()
 
