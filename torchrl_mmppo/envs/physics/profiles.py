@@ -24,8 +24,8 @@ pass per physics step. Sensors never feed back into the dynamics, so the states,
 observation and reward, are bit-identical with them on (``tests/envs/test_physics_profiles.py``).
 
 ``tolerance`` (1e-8) and ``ls_tolerance`` (0.01) are the same in mjlab and dm_control; mjlab's
-``ccd_iterations=50`` is left at the model's 35, since no geom pair of this walker uses convex
-collision detection. Whether a faster profile learns as well per frame is a training question
+``ccd_iterations=50`` is not taken: the model's 35 only caps the convex collision iterations of
+pairs such as the hands' ellipsoids, and a higher cap costs time where it changes anything. Whether a faster profile learns as well per frame is a training question
 (``benchmarks/README.md``); the env's default stays ``"dm_control"``.
 
 Example:
