@@ -83,7 +83,6 @@ plus ``alive`` per step, minus ``energy`` times the mean squared actuator force 
 """
 from __future__ import annotations
 
-import logging
 import math
 import numbers
 from collections.abc import Sequence
@@ -113,8 +112,6 @@ __all__ = [
     "RewardWeights", "MimicTask", "OBSERVATION_TERMS", "REFERENCE_TERMS", "EXTRA_PRIVILEGED_TERMS",
     "OBSERVATION_KINDS", "REFERENCE_KINDS", "BASE_TERMS", "DIAGNOSTICS", "CONTROL_TIMESTEP",
 ]
-
-logger = logging.getLogger(__name__)
 
 
 def _positive_int(name: str, value) -> int:
@@ -152,6 +149,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         nthread: threads of a CPU backend's thread pool.
         physics_profile: the solver options the backend steps with (:mod:`torchrl_mmppo.envs.physics.profiles`:
             ``"dm_control"``, the default, ``"fast"``, ``"fast_noself"``).
+        physics_kwargs: further arguments of the backend (e.g. ``{"nconmax": 128}`` for ``"warp"``).
         seed: seed of the task's :class:`torch.Generator` (start states, reference masks).
         root_assist_gains: ``(kp, kd, kp_rot, kd_rot)`` of the floating base's root assist (``None``: the
             :mod:`~torchrl_mmppo.envs.root_assist` defaults); ``root_assist_scale``: its scale in [0, 1] (0: off).
@@ -201,6 +199,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         device="cpu",
         nthread: int = 2,
         physics_profile: str = "dm_control",
+        physics_kwargs: dict | None = None,
         seed: int | None = None,
         root_assist_gains: Sequence[float] | None = None,
         root_assist_scale: float = 0.0,
@@ -220,7 +219,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         self.walker: WalkerModel = build_walker_model(self.physics_dt)
         self.physics: PhysicsBackend = make_physics(
             backend, self.walker, self.num_envs, device=_device(device), n_substeps=self.n_substeps,
-            nthread=_positive_int("nthread", nthread), physics_profile=physics_profile,
+            nthread=_positive_int("nthread", nthread), physics_profile=physics_profile, **(physics_kwargs or {}),
         )
         self.device, self.dtype = self.physics.device, self.physics.dtype
         if motion_library is None:
@@ -255,7 +254,6 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         self._started = False
         self.sync_free = self.device.type != "cpu"
         self._nonfinite_actions = torch.zeros(n, dtype=torch.bool, device=d)  # flagged where sync_free
-        self._overflows_read = 0
         self.generator = torch.Generator(device=d)
         self.seed(seed)
 
@@ -467,11 +465,13 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
         """Read what the device flagged since the last call (one host synchronisation: once per iteration).
 
         Returns ``{"physics/buffer_overflows": n}``, the world-steps since the last call that failed on a
-        contact or constraint buffer overflow, for a backend that counts them (``"warp"``), else ``{}``.
+        buffer overflow, for a backend that counts them (``"warp"``: ``new_overflows``), else ``{}``.
 
         Raises:
             ValueError: non-finite actions reached :meth:`step` since the last call (only with
                 :attr:`sync_free`; on the CPU the step raises at once), naming the env indices.
+            ContactPoolOverflow: the contact pool shared by all worlds (``"warp"``) overflowed since the
+                last call: every env of that step was terminated; the message names the argument to raise.
         """
         count = getattr(self.physics, "overflow_count", None)
         parts = [self._nonfinite_actions.long()] + ([] if count is None else [count.reshape(-1).long()])
@@ -483,11 +483,7 @@ class MimicTask(TaskEpisodes, TaskFeatures, TaskRootAssist):
                              "read_flags(); those envs were terminated)")
         if count is None:
             return {}
-        total = int(sum(values[self.num_envs:]))
-        new, self._overflows_read = total - self._overflows_read, total
-        if new:
-            logger.warning("%s", self.physics.overflow_report())
-        return {"physics/buffer_overflows": float(new)}
+        return {"physics/buffer_overflows": float(self.physics.new_overflows(values[self.num_envs:]))}
 
     def set_state(self, qpos: torch.Tensor, qvel: torch.Tensor, act: torch.Tensor | None = None) -> None:
         """Overwrite every env's physics state and recompute its kinematics (the solver's warm start is cleared).

@@ -4,19 +4,19 @@ A profile trades dm_control's careful solver settings for speed. It is applied t
 compiled walker model (:func:`stepped_walker`), which both backends (``"mujoco"`` and ``"warp"``)
 step, so they always run the same options. The profiles:
 
-============== ======================================================================================
-profile        what it changes on the compiled model (everything else is dm_control's)
-============== ======================================================================================
-``dm_control`` nothing: Newton, 100 iterations, 50 line-search iterations, elliptic cones, 5 noslip
-               iterations, Euler integrator, every self-collision pair (the env's default)
-``fast``       mjlab's tracking solver settings (``MujocoCfg`` defaults with the tracking task's
-               ``iterations=10, ls_iterations=20``): ``noslip_iterations`` 5 -> 0, ``cone``
-               elliptic -> pyramidal, ``iterations`` 100 -> 10, ``ls_iterations`` 50 -> 20,
-               ``integrator`` Euler -> implicitfast
-``fast_noself`` ``fast`` and no self-collision: ``geom_contype`` 1 -> 0 on the walker's colliding
-               geoms (their ``conaffinity`` stays 1, so they still collide with the floor, whose
-               ``contype`` is 1, and no longer with each other)
-============== ======================================================================================
+================ ======================================================================================
+profile          what it changes on the compiled model (everything else is dm_control's)
+================ ======================================================================================
+``dm_control``   nothing: Newton, 100 iterations, 50 line-search iterations, elliptic cones, 5 noslip
+                 iterations, Euler integrator, every self-collision pair (the env's default)
+``fast``         mjlab's tracking solver settings (``MujocoCfg`` defaults with the tracking task's
+                 ``iterations=10, ls_iterations=20``): ``noslip_iterations`` 5 -> 0, ``cone``
+                 elliptic -> pyramidal, ``iterations`` 100 -> 10, ``ls_iterations`` 50 -> 20,
+                 ``integrator`` Euler -> implicitfast
+``fast_noself``  ``fast`` and no self-collision: ``geom_contype`` 1 -> 0 on the walker's colliding
+                 geoms (their ``conaffinity`` stays 1, so they still collide with the floor, whose
+                 ``contype`` is 1, and no longer with each other)
+================ ======================================================================================
 
 On every profile the model also has its sensors disabled (``mjDSBL_SENSOR``): the task never reads
 ``sensordata``, and the walker's torque and accelerometer sensors cost an extra post-constraint
@@ -24,8 +24,8 @@ pass per physics step. Sensors never feed back into the dynamics, so the states,
 observation and reward, are bit-identical with them on (``tests/envs/test_physics_profiles.py``).
 
 ``tolerance`` (1e-8) and ``ls_tolerance`` (0.01) are the same in mjlab and dm_control; mjlab's
-``ccd_iterations=50`` is left at the model's 35, since no geom pair of this walker uses convex
-collision detection. Whether a faster profile learns as well per frame is a training question
+``ccd_iterations=50`` is not taken: the model's 35 only caps the convex collision iterations of
+pairs such as the hands' ellipsoids, and a higher cap costs time where it changes anything. Whether a faster profile learns as well per frame is a training question
 (``benchmarks/README.md``); the env's default stays ``"dm_control"``.
 
 Example:
