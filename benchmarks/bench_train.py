@@ -1,7 +1,7 @@
 """End-to-end training throughput: frames/s of the trainer, split into collection, learner and other.
 
 Runs the trainer's two stages (:class:`~torchrl_mmppo.training.StageTrainer`) at the default
-configuration (preset ``quickstart``: 64 humanoids x 32 steps = 2048 frames per iteration, MLP
+configuration (preset ``clips36``, the demo before 2026-12-22: 64 humanoids x 32 steps = 2048 frames per iteration, MLP
 networks, 5 epochs x 4 mini-batches; stage 2 = DAgger-MMPPO initialised from stage 1), for a short
 budget of iterations per stage, and splits each iteration's wall time with the trainer's own timers:
 
@@ -129,7 +129,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--json", type=Path, default=None, help="write the results to this JSON file")
     parser.add_argument("--iterations", type=int, default=12, help="iterations per stage (the budget)")
     parser.add_argument("--skip", type=int, default=2, help="warm-up iterations per stage left out of the split")
-    parser.add_argument("--preset", default="quickstart")
+    parser.add_argument("--preset", default="clips36")
     parser.add_argument("--quick", action="store_true", help="smoke preset, 3 iterations per stage, skip 1")
     parser.add_argument("--config", type=Path, default=None, help="a YAML config applied over the preset (e.g. configs/gpu.yaml)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")

@@ -33,7 +33,7 @@ def trace(overrides: list[str], iterations: int, seed: int) -> list[dict]:
     """Per update: the (kl, lr) of each mini-batch step and the metrics the trainer logged."""
     from torchrl_mmppo.training import StageTrainer, make_config
 
-    cfg = make_config("quickstart", overrides=["stage2.teacher.enabled=false", "run.progress=false",
+    cfg = make_config("clips36", overrides=["stage2.teacher.enabled=false", "run.progress=false",
                                                f"stage2.iterations={iterations}", f"run.seed={seed}",
                                                "ppo.desired_kl=0.01", *overrides])
     trainer = StageTrainer(cfg, 2, tempfile.mkdtemp())

@@ -24,7 +24,7 @@ Schema (every key but ``preset``, ``budget`` and ``arms`` optional)::
       scratch: {}
       dagger: {stage1_iterations: 100, overrides: [stage2.assist.enabled=true], label: DAgger-MMPPO}
       walk: {reuse: recipe/walk}      # read another study's arm (never trained here)
-      old: {preset: quickstart, overrides: [env.num_envs=64]}   # an arm may start from another preset
+      old: {preset: clips36, overrides: [env.num_envs=64]}   # an arm may start from another preset
 
 Every (arm, seed) trains in chunks of ``eval.every`` iterations; after each chunk the latest
 checkpoint is evaluated deterministically from every clip's first frame and the point is appended
@@ -220,7 +220,10 @@ def legacy_learning_overrides(protocol: dict, arm: str, seed: int) -> tuple[str,
         over += ["stage2.teacher.enabled=false", f"stage2.iterations={s1 + s2}"]
     else:
         over += ["run.stages=[1,2]", "stage2.teacher.enabled=true", *p.get("dagger_overrides", ())]
-    return p.get("preset", "quickstart"), over
+    # every such record predates 2026-12-22, when the quickstart preset (the demo) became today's; the
+    # recipe it ran then is the clips36 preset
+    preset = p.get("preset", "quickstart")
+    return ("clips36" if preset == "quickstart" else preset), over
 
 
 def _legacy_eval(protocol: dict) -> dict:

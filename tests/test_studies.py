@@ -17,7 +17,7 @@ from torchrl_mmppo.training.config import EnvConfig  # noqa: E402
 # ---- the protocols and arms as learning.py and recipe_study.py defined them before the runner (frozen) ----
 CLIPS = ("CMU_016_22", "CMU_016_31", "CMU_069_01", "CMU_069_20")
 QUICKSTART = dict(clips=CLIPS, num_envs=64, steps_per_env=32, stage1_iterations=150, stage2_iterations=150,
-                  eval_every=25, preset="quickstart", overrides=(), dagger_overrides=())
+                  eval_every=25, preset="clips36", overrides=(), dagger_overrides=())
 WALK = dict(QUICKSTART, num_envs=256, stage1_iterations=100, stage2_iterations=575, preset="walk",
             overrides=("ppo.schedule=fixed", "ppo.lr=3e-4", "curriculum.enabled=true", "env.nthread=1",
                        "run.update_threads=1"))
@@ -73,7 +73,7 @@ def recipe_config(arm: str, seed: int, iterations: int, eval_every: int = 25):
     tail = [f"stage2.iterations={iterations}", f"run.seed={seed}", f"run.checkpoint_interval={eval_every}"]
     if arm in RECIPE_PRESET_ARMS:
         return make_config("walk", overrides=[*RECIPE_RUNTIME, *RECIPE_PRESET_ARMS[arm], *tail])
-    return make_config("quickstart", overrides=[*RECIPE_BASE, *RECIPE_ARMS[arm], *tail])
+    return make_config("clips36", overrides=[*RECIPE_BASE, *RECIPE_ARMS[arm], *tail])
 
 
 def trained(cfg, two_stage):
@@ -203,7 +203,7 @@ def test_an_interrupted_learning_py_run_is_recognised_as_its_yaml_arm(tmp_path):
 
 
 TINY = """
-preset: quickstart
+preset: clips36
 base: [ppo.num_epochs=1, ppo.num_minibatches=2]
 clips: [CMU_016_22, CMU_016_31]
 seeds: [0]
@@ -331,7 +331,7 @@ def test_learning_py_and_recipe_study_py_are_the_runner_with_their_old_command_l
     recipe_study.main(["--list"])
     listed = capsys.readouterr().out
     assert "walk_lr1e-3: PPO from scratch (400), preset walk: ppo.lr=1e-3" in listed
-    assert "base64: PPO from scratch (400), preset quickstart: ppo.schedule=fixed ppo.lr=3e-4 env.num_envs=64" in listed
+    assert "base64: PPO from scratch (400), preset clips36: ppo.schedule=fixed ppo.lr=3e-4 env.num_envs=64" in listed
 
 
 @pytest.mark.parametrize("module", ["study", "learning"])

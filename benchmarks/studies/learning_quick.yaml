@@ -1,6 +1,6 @@
 # Toy sizes of the learning comparison: checks the whole pipeline in a couple of minutes (numbers meaningless).
 # `python benchmarks/learning.py --quick` runs this study (benchmarks/study.py).
-preset: quickstart
+preset: clips36
 base: [ppo.num_epochs=1, ppo.num_minibatches=2]
 clips: [CMU_016_22, CMU_016_31]
 seeds: [0, 1]

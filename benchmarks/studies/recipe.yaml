@@ -9,11 +9,11 @@ seeds: [0, 1]
 budget: {iterations: 400, num_envs: 256, steps_per_env: 32}
 eval: {every: 25, episodes: 1, final_episodes: 1, max_steps: null}
 arms:
-  base256: {preset: quickstart, overrides: [ppo.schedule=fixed, ppo.lr=3e-4]}
-  base64: {preset: quickstart, overrides: [ppo.schedule=fixed, ppo.lr=3e-4, env.num_envs=64]}
-  adaptive_kl: {preset: quickstart, overrides: [ppo.schedule=adaptive, ppo.lr=3e-4, ppo.desired_kl=0.01, ppo.min_lr=5e-5]}
-  gamma0.98: {preset: quickstart, overrides: [ppo.schedule=fixed, ppo.lr=3e-4, ppo.gamma=0.98]}
-  epochs2: {preset: quickstart, overrides: [ppo.schedule=fixed, ppo.lr=3e-4, ppo.num_epochs=2]}
+  base256: {preset: clips36, overrides: [ppo.schedule=fixed, ppo.lr=3e-4]}
+  base64: {preset: clips36, overrides: [ppo.schedule=fixed, ppo.lr=3e-4, env.num_envs=64]}
+  adaptive_kl: {preset: clips36, overrides: [ppo.schedule=adaptive, ppo.lr=3e-4, ppo.desired_kl=0.01, ppo.min_lr=5e-5]}
+  gamma0.98: {preset: clips36, overrides: [ppo.schedule=fixed, ppo.lr=3e-4, ppo.gamma=0.98]}
+  epochs2: {preset: clips36, overrides: [ppo.schedule=fixed, ppo.lr=3e-4, ppo.num_epochs=2]}
   walk: {}
   walk_no_curriculum: {overrides: [curriculum.enabled=false]}
   # the assisted floating base: a PD wrench on the root toward the reference, fading out over 300 iterations

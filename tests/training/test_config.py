@@ -16,7 +16,7 @@ from torchrl_mmppo.training.config import (
 
 def test_presets_validate_and_differ():
     smoke, quick = make_config("smoke"), make_config("quickstart")
-    assert set(PRESETS) == {"smoke", "quickstart", "walk"}
+    assert set(PRESETS) == {"smoke", "quickstart", "walk", "clips36"}
     assert smoke.stage1.fixed_base and not smoke.stage2.fixed_base
     assert not smoke.stage1.teacher.enabled and smoke.stage2.teacher.enabled
     frames = lambda c: sum(s.iterations * s.env.num_envs * s.ppo.steps_per_env for s in (c.stage1, c.stage2))  # noqa: E731
@@ -30,7 +30,35 @@ def test_walk_preset_is_ppo_from_scratch_on_the_benchmark_walks():
     assert walk.run.stages == [2] and not walk.stage2.teacher.enabled and not walk.stage2.fixed_base
     assert walk.stage2.env.clips == list(BENCHMARK_CLIPS)
     assert (walk.stage2.env.num_envs, walk.stage2.ppo.steps_per_env, walk.stage2.ppo.schedule) == (256, 32, "fixed")
-    assert walk.stage2.curriculum.enabled and not make_config("quickstart").stage2.curriculum.enabled
+    assert walk.stage2.curriculum.enabled and not make_config("smoke").stage2.curriculum.enabled
+
+
+def test_the_demo_is_two_stage_dagger_mmppo_on_the_shortest_walks_with_two_held_out():
+    from torchrl_mmppo.envs import MotionLibrary
+    from torchrl_mmppo.training.config import DEMO_CLIPS, DEMO_HELD_OUT
+    from torchrl_mmppo.training.components import split_clips
+
+    demo = make_config("quickstart")
+    assert demo.run.stages == [1, 2] and demo.stage1.fixed_base and demo.stage2.teacher.enabled
+    assert split_clips(demo.stage2.env) == (list(DEMO_CLIPS), list(DEMO_HELD_OUT))
+    lib = MotionLibrary()
+    lengths = sorted((int(n), c) for c, n in zip(lib.clip_ids, lib.lengths))
+    assert [c for _, c in lengths[:2]] == list(DEMO_CLIPS)  # the two shortest bundled walks
+    assert {s.env.physics_profile for s in (demo.stage1, demo.stage2)} == {"fast"}
+    assert demo.stage1.env.kwargs == {"fixed_base_lift": 0.0} and demo.stage2.assist.enabled  # the best hand-off
+    assert demo.stage2.teacher.teacher_loss_coef_range == (0.0, 1.0)
+    frames = sum(s.iterations * s.env.num_envs * s.ppo.steps_per_env for s in (demo.stage1, demo.stage2))
+    assert frames == 150 * 8192
+
+
+def test_a_config_saved_before_physics_profiles_ran_dm_control():
+    from torchrl_mmppo.training.config import config_from_dict, config_to_dict
+
+    data = config_to_dict(make_config("quickstart"))  # today's quickstart runs the fast profile
+    for s in ("stage1", "stage2"):
+        del data[s]["env"]["physics_profile"]
+    cfg = config_from_dict(data)
+    assert {s.env.physics_profile for s in (cfg.stage1, cfg.stage2)} == {"dm_control"}
 
 
 def test_dotted_overrides_typed_and_stage_shorthand():

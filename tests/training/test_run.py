@@ -174,7 +174,7 @@ def test_cli_help_and_clips(capsys):
         (["--stage", "2", "--init-from", "{tmp}/missing"], "does not exist"),
         (["--stage", "2", "--init-from", "{tmp}"], "no stage-1 checkpoint found"),
         (["--preset", "smoke", "--set", "ppo.clip_epsilon=2"], "stage1.ppo.clip_epsilon=2.0: must be in (0, 1)"),
-        (["--preset", "tiny"], "preset='tiny': must be one of ['quickstart', 'smoke', 'walk']"),
+        (["--preset", "tiny"], "preset='tiny': must be one of ['clips36', 'quickstart', 'smoke', 'walk']"),
         (["--resume", "{tmp}"], "run.json' does not exist"),
         (["--resume", "{tmp}/missing"], "does not exist"),
         (["--resume", "{tmp}", "--out", "{tmp}/r"], "drop --out"),

@@ -24,6 +24,7 @@ Example:
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -223,9 +224,45 @@ def _check_finite(obj: Any, path: str) -> None:
                 raise ConfigError(f"{key}={value!r}: must be a finite number")
 
 
+# the demo's clips: the two shortest bundled walks (1.95 s and 2.13 s) to train on, the next two held out
+DEMO_CLIPS = ("CMU_016_27", "CMU_016_30")
+DEMO_HELD_OUT = ("CMU_016_26", "CMU_016_28")
+
+
 def _quickstart() -> TrainConfig:
-    """Both stages on the bundled walking clips in ~10-15 min on 2 CPU cores (MLP backbone)."""
+    """The main job (``make demo``): two-stage DAgger-MMPPO on the two shortest bundled walks, <= 15 min on 2 CPU cores.
+
+    What it can learn in its budget rather than 36 clips it cannot: the two shortest walks, with the next
+    two held out and evaluated apart. 256 humanoids x 32 steps per iteration, the ``fast`` physics profile
+    (mjlab's solver settings), a fixed lr of 3e-4 and the failure curriculum. The hand-off is the best
+    measured one (``benchmarks/README.md``): a short stage 1 with the root held at the reference height
+    (feet on the floor), then stage 2 on the assisted floating base (the assist fading out over 50
+    iterations) with the imitation weight lambda_I decaying to 0. 10 + 140 iterations, 1.23M frames.
+    """
     cfg = TrainConfig(preset="quickstart")
+    cfg.run.checkpoint_interval = 25
+    cfg.stage1.iterations = 10
+    cfg.stage2.iterations = 140
+    for stage in (cfg.stage1, cfg.stage2):
+        stage.env.clips = list(DEMO_CLIPS + DEMO_HELD_OUT)
+        stage.env.eval_clips = list(DEMO_HELD_OUT)
+        stage.env.num_envs = 256
+        stage.env.physics_profile = "fast"
+        stage.ppo.steps_per_env = 32
+        stage.ppo.lr = 3e-4
+        stage.ppo.schedule = "fixed"
+        stage.curriculum.enabled = True
+    cfg.stage1.env.kwargs = {"fixed_base_lift": 0.0}
+    cfg.stage2.assist.enabled = True
+    cfg.stage2.assist.decay_iterations = 50
+    cfg.stage2.teacher.teacher_loss_coef_range = (0.0, 1.0)
+    return cfg
+
+
+def _clips36() -> TrainConfig:
+    """The demo until 2026-12-22: both stages (150 + 150 iterations of 64 x 32 frames) on all 36 bundled
+    clips, ~8 min on 2 CPU cores; stage 2 falls after ~1.7 s on every clip. The base of the older studies."""
+    cfg = TrainConfig(preset="clips36")
     cfg.run.checkpoint_interval = 25
     cfg.stage1.iterations = 150
     cfg.stage2.iterations = 150
@@ -284,7 +321,7 @@ def _walk() -> TrainConfig:
     return cfg
 
 
-PRESETS = {"quickstart": _quickstart, "smoke": _smoke, "walk": _walk}
+PRESETS = {"quickstart": _quickstart, "smoke": _smoke, "walk": _walk, "clips36": _clips36}
 
 
 def config_to_dict(cfg: Any) -> dict:
@@ -361,9 +398,19 @@ def read_yaml(path: str | Path) -> dict:
 
 
 def config_from_dict(data: dict) -> TrainConfig:
-    """Inverse of :func:`config_to_dict` (validated)."""
+    """Inverse of :func:`config_to_dict` (validated).
+
+    A key missing from ``data`` takes its preset's value, except the settings whose value before they
+    existed is known: a config saved before ``env.physics_profile`` existed ran dm_control's physics
+    (whatever its preset uses today), and renamed keys are read under their new names.
+    """
     preset = data.get("preset", "quickstart")
     cfg = PRESETS[preset]() if preset in PRESETS else TrainConfig()
+    data = copy.deepcopy(data)
+    for stage in ("stage1", "stage2"):
+        env = data.get(stage, {}).get("env") if isinstance(data.get(stage), dict) else None
+        if isinstance(env, dict):
+            env.setdefault("physics_profile", "dm_control")
     return apply_overrides(cfg, {k: v for k, v in data.items()})
 
 
