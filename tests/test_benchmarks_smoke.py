@@ -156,3 +156,16 @@ def test_teacher_probe_evaluates_student_and_dagger_network_of_a_stage2_checkpoi
     stage1 = CheckpointManager(tmp_path / "run" / "stage1" / "checkpoints").latest()
     with pytest.raises(SystemExit, match="not a stage-2 checkpoint"):
         teacher_probe.main([str(stage1)])
+
+
+def test_zero_action_controls_act_zero_in_each_mode():
+    """The reference-residual control is eval's baseline; the default-offset one holds the standing pose
+    (a larger joint error than holding the reference); absolute mid-range targets fall first."""
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.zero_action_controls import controls
+
+    rows = controls(preset="walk", clips=["CMU_016_22"], max_steps=60)
+    assert [r["name"] for r in rows.values()] == ["zero_residual", "zero_offset", "zero_action"]
+    o = {m: r["overall"] for m, r in rows.items()}
+    assert o["default_offset"]["joint_error_rad"] > o["reference_residual"]["joint_error_rad"] + 0.02
+    assert o["absolute"]["episode_s"] < min(o["default_offset"]["episode_s"], o["reference_residual"]["episode_s"])
