@@ -85,7 +85,8 @@ def main(args: Args) -> None:
     policy = load_module(meta_path.parent, meta)
     doc = meta["reference_action"]
     low, high, to_mocap = np.array(doc["low"]), np.array(doc["high"]), doc["actuator_to_mocap"]
-    settings = {k: v for k, v in meta["env"].items() if k != "reward_weights"}  # the loop ignores rewards
+    # the loop ignores rewards; this run trained on the bundled clips (env.motions null: no motion file to read)
+    settings = {k: v for k, v in meta["env"].items() if k not in ("reward_weights", "motions")}
     env = HumanoidMimicEnv(num_envs=2, seed=0, **settings)
     td = env.reset(clip_index=[0, 1], frame_index=0, ref_mask=True)
     worst_formula_error, steps = 0.0, 0
