@@ -236,7 +236,7 @@ def _quickstart() -> TrainConfig:
     two held out and evaluated apart. 256 humanoids x 32 steps per iteration, the ``fast`` physics profile
     (mjlab's solver settings), a fixed lr of 3e-4 and the failure curriculum. The hand-off is the best
     measured one (``benchmarks/README.md``): a short stage 1 with the root held at the reference height
-    (feet on the floor), then stage 2 on the assisted floating base (the assist fading out over 50
+    (feet on the floor), then stage 2 on the assisted floating base (the assist fading out over 20
     iterations) with the imitation weight lambda_I decaying to 0. 10 + 140 iterations, 1.23M frames.
     """
     cfg = TrainConfig(preset="quickstart")
@@ -254,7 +254,7 @@ def _quickstart() -> TrainConfig:
         stage.curriculum.enabled = True
     cfg.stage1.env.kwargs = {"fixed_base_lift": 0.0}
     cfg.stage2.assist.enabled = True
-    cfg.stage2.assist.decay_iterations = 50
+    cfg.stage2.assist.decay_iterations = 20
     cfg.stage2.teacher.teacher_loss_coef_range = (0.0, 1.0)
     return cfg
 
