@@ -35,7 +35,7 @@ def _add_train(sub) -> None:
     train.add_argument("--init-from", type=Path, default=None, metavar="RUN",
                        help="stage 2: a run (or its stage1 folder) whose stage-1 actor, critic and normaliser to start from")
     train.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (default runs/<timestamp>)")
-    train.add_argument("--preset", default=None, help="quickstart (default, the demo: both stages on the two shortest walks, <= 15 min on 2 CPU cores), smoke (< 60 s) or walk (PPO from scratch on the 4 benchmark walks, ~2 h, stage 2 only)")
+    train.add_argument("--preset", default=None, help="quickstart (default, the demo: both stages on the two shortest walks, <= 15 min on 2 CPU cores), smoke (< 60 s), walk (PPO from scratch on the 4 benchmark walks, ~2 h, stage 2 only) or clips36 (the demo before 2026-12-22: both stages on all 36 clips)")
     train.add_argument("--config", type=Path, default=None, metavar="YAML", help="YAML overrides (same nesting as config.yaml)")
     train.add_argument("--resume", type=Path, default=None, metavar="RUN",
                        help="continue RUN from its last checkpoints with its own config.yaml; --set / --config / "
