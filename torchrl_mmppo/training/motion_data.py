@@ -2,8 +2,8 @@
 
 ``env.motions`` is ``None`` (the 36 bundled clips) or a motion file or folder
 (:func:`~torchrl_mmppo.envs.motion_io.motion_files`). A new run reads and checks every stage's data and
-clip ids before it writes anything (:func:`check_run_data`), then records each file's absolute path and
-sha256 in ``run.json`` (``"motions"``); ``--resume``, ``eval``, ``render`` and ``export`` check the files
+clip ids before it writes anything (:func:`~torchrl_mmppo.training.preflight.check_run_inputs`), then
+records each file's absolute path and sha256 in ``run.json`` (:func:`record_run_data`, ``"motions"``); ``--resume``, ``eval``, ``render`` and ``export`` check the files
 against that record (:func:`check_checkpoint_motions`), ``play`` against the copy in ``policy.json``, and
 refuse, naming the file, when one is missing or changed: a policy is evaluated on the data it was trained on.
 """
@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["run_library", "split_clips", "motion_record", "check_run_data", "check_checkpoint_motions"]
+__all__ = ["run_library", "split_clips", "motion_record", "record_run_data", "check_checkpoint_motions"]
 
 _CACHE: dict[tuple, tuple[list, list[str]]] = {}
 
@@ -90,37 +90,24 @@ def motion_record(env_configs) -> list[dict[str, Any]]:
     return [{"path": p, "sha256": h} for p, h in seen.items()]
 
 
-def check_run_data(cfg, stages: Sequence[int]) -> list[dict[str, Any]]:
-    """Read and check every stage's motion data and clip ids; return the run's :func:`motion_record`.
+def record_run_data(cfg, stages: Sequence[int]) -> list[dict[str, Any]]:
+    """Make ``env.motions`` absolute in ``cfg`` (so ``eval`` from another folder finds it) and return the
+    run's :func:`motion_record` for ``stages``.
 
-    ``env.motions`` is made absolute in ``cfg`` (so ``eval`` from another folder finds it). A bad file or
-    an unknown clip id raises :class:`~torchrl_mmppo.training.config.ConfigError` naming the key and the
-    reader's message.
+    The data itself (readable files, known clip ids, something left to train on) is checked before this,
+    with every other data-dependent setting, by
+    :func:`~torchrl_mmppo.training.preflight.check_run_inputs`.
 
     Example:
         >>> from torchrl_mmppo.training import make_config
-        >>> check_run_data(make_config("smoke"), [1, 2])  # the bundled clips: nothing to record
+        >>> record_run_data(make_config("smoke"), [1, 2])  # the bundled clips: nothing to record
         []
     """
-    from torchrl_mmppo.training.config import ConfigError
-
     for s in (1, 2):
         e = cfg.stage(s).env
         if e.motions is not None:
             e.motions = str(Path(e.motions).expanduser().resolve())
-    envs = []
-    for s in stages:
-        e = cfg.stage(s).env
-        try:
-            train, held_out = split_clips(e)
-        except (OSError, ValueError, KeyError) as err:
-            message = err.args[0] if isinstance(err, KeyError) and err.args else err
-            raise ConfigError(f"stage{s}.env (motions={e.motions!r}, clips, eval_clips): {message}") from None
-        if not train:
-            raise ConfigError(f"stage{s}.env.eval_clips={held_out} holds out every clip of the library: keep at "
-                              "least one to train on (python -m torchrl_mmppo clips lists them)")
-        envs.append(e)
-    return motion_record(envs)
+    return motion_record([cfg.stage(s).env for s in stages])
 
 
 def check_checkpoint_motions(ckpt) -> None:

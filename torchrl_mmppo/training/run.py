@@ -60,7 +60,7 @@ from torchrl_mmppo.training.run_folder import (
     write_run_json,
 )
 from torchrl_mmppo.training.trainer import RunError, StageTrainer, find_stage_checkpoint
-from torchrl_mmppo.training.motion_data import check_run_data
+from torchrl_mmppo.training.motion_data import record_run_data
 from torchrl_mmppo.envs.motion_io import MotionFileError, check_files
 
 __all__ = ["train_run", "evaluate_run", "render_run", "RunError", "describe_stage"]
@@ -290,7 +290,7 @@ def train_run(*, preset: str | None = None, yaml_path=None, overrides=(), precis
         if plan is None:
             root = Path(out) if out is not None else _timestamp_dir(ctx)
             info = {"stages": stages, "init_from": init_from, "world_size": ctx.world_size, "history": [],
-                    "motions": check_run_data(cfg, stages)}  # reads and checks the data before anything is written
+                    "motions": record_run_data(cfg, stages)}  # the data was checked by _new_run's preflight
             ctx.barrier()  # every rank has checked the folder before rank 0 writes into it
             lock = _on_rank0(ctx, lambda: _start_folder(root, overwrite, cfg, info))
         else:
