@@ -137,6 +137,21 @@ def test_action_modes_is_the_two_by_two_of_the_runs_it_reuses():
         assert sorted(runner.arm_overrides(study, arms[name], 0)) == sorted(runner.arm_overrides(other, other.arms[arm], 0))
 
 
+@pytest.mark.parametrize("profile", ["fast", "fast_noself"])
+def test_physics_profiles_arms_are_the_walk_run_with_only_the_profile_changed(profile):
+    """Issue 30's per-frame check: each faster arm is the recipe study's walk run (which it reuses as the
+    dm_control arm) with env.physics_profile changed in both stages and nothing else."""
+    study = runner.load_study("physics_profiles")
+    assert study.arms["walk"].reuse == "recipe/walk" and study.seeds == (0, 1) and study.clips == CLIPS
+    assert study.iterations * study.num_envs * study.steps_per_env == 5_529_600
+    for seed in (0, 1):
+        ours = trained(runner.arm_config(study, f"walk_{profile}", seed), False)
+        walk = trained(recipe_config("walk", seed, 675), False)
+        assert ours["stage2"]["env"]["physics_profile"] == profile and walk["stage2"]["env"]["physics_profile"] == "dm_control"
+        ours["stage2"]["env"]["physics_profile"] = "dm_control"
+        assert ours == walk
+
+
 @pytest.mark.skipif(not HAS_ACTION_MODE, reason="env.action_mode is not an EnvConfig key in this tree yet (issue 29 "
                                                "item 1 adds it); the override lists are compared above")
 def test_default_offset_arms_are_the_walk_protocols_in_the_default_offset_mode():
