@@ -90,6 +90,8 @@ def _parse(argv) -> argparse.Namespace:
                         help="take the ppo_scratch runs from the recipe study's walk arm (benchmarks/results/recipe)")
     parser.add_argument("--stage1-from", type=Path, default=None, metavar="RUNS_DIR",
                         help="DAgger-MMPPO: copy each seed's finished stage 1 from another protocol's run folders")
+    parser.add_argument("--carry", action="store_true",
+                        help="keep each run's latest checkpoints beside its curve (<out>/<arm>_seed<s>/resume/)")
     parser.add_argument("--report-only", action="store_true", help="train nothing: tabulate and plot what is stored")
     return parser.parse_args(argv)
 
@@ -98,7 +100,7 @@ def main(argv=None) -> dict:
     args = _parse(argv)
     study = protocol_study(args.protocol, quick=args.quick, scale=args.scale, reuse_scratch=args.reuse_scratch)
     return runner.run_study(study, arms=args.arms, seeds=args.seeds, out=args.out, runs=args.runs,
-                            stage1_from=args.stage1_from, report_only=args.report_only)
+                            stage1_from=args.stage1_from, carry=args.carry, report_only=args.report_only)
 
 
 if __name__ == "__main__":

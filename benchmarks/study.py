@@ -280,19 +280,28 @@ def same_run(record: dict, study: Study, arm: str, seed: int, extra=()) -> bool:
 
 
 def _evaluate(ckpt, study: Study, episodes: int) -> dict:
+    """Evaluate ``ckpt`` without touching the global RNGs: training goes on from the states the
+    checkpoint recorded, so a run resumed from it continues exactly as the one that evaluated it."""
     from torchrl_mmppo.training import evaluate_checkpoint
+    from torchrl_mmppo.training.checkpoint import rng_state, set_rng_state
 
-    return evaluate_checkpoint(ckpt, episodes=episodes, max_steps=study.eval["max_steps"], baseline=False)
+    before = rng_state()
+    try:
+        return evaluate_checkpoint(ckpt, episodes=episodes, max_steps=study.eval["max_steps"], baseline=False)
+    finally:
+        set_rng_state(before)
 
 
 def _train_stage(cfg, stage: int, directory: Path, study: Study, record: dict, save, *, init_from=None,
-                 frame_offset: int = 0) -> int:
+                 frame_offset: int = 0, carry: Path | None = None) -> int:
     """Train one stage in chunks of ``eval.every`` iterations, evaluating the checkpoint after each (also
-    right after a resume, when a kill left the latest checkpoint unevaluated); return its frames."""
+    right after a resume, when a kill left the latest checkpoint unevaluated); return its frames.
+    ``carry``: copy each evaluated checkpoint to ``carry/<stage folder>/`` (see :func:`carry_checkpoint`)."""
     from torchrl_mmppo.training import CheckpointManager, StageTrainer
 
     ckpts = CheckpointManager(directory / "checkpoints")
     trainer = StageTrainer(cfg, stage, directory, init_from=init_from, resume=ckpts.latest() is not None)
+    _drop_points_after(record, stage, trainer.iteration, trainer.iteration >= cfg.stage(stage).iterations)
     done = {(p["stage"], p["iteration"]) for p in record["points"]}
     try:
         while True:
@@ -304,6 +313,8 @@ def _train_stage(cfg, stage: int, directory: Path, study: Study, record: dict, s
                                          "per_clip": ev["per_clip"]})
                 done.add((stage, trainer.iteration))
                 save()
+                if carry is not None:
+                    carry_checkpoint(ckpts.latest(), carry / directory.name)
             if trainer.iteration >= cfg.stage(stage).iterations:
                 return trainer.frames
             t0 = time.perf_counter()
@@ -311,6 +322,51 @@ def _train_stage(cfg, stage: int, directory: Path, study: Study, record: dict, s
             record["wall_time_s"] += time.perf_counter() - t0
     finally:
         trainer.close()
+
+
+def _drop_points_after(record: dict, stage: int, iteration: int, finished: bool) -> None:
+    """Forget the points a lost run folder had reached beyond the checkpoint this stage restarts from
+    (``iteration``; 0 when it starts anew), and every later stage's unless this one is ``finished``, so
+    that a curve is never two runs spliced together: the retrained iterations are evaluated again."""
+    kept = [p for p in record["points"] if p["stage"] < stage or (p["stage"] == stage and p["iteration"] <= iteration)
+            or (p["stage"] > stage and finished)]
+    if len(kept) < len(record["points"]):
+        lost = len(record["points"]) - len(kept)
+        print(f"{record['arm']} seed {record['seed']}: stage {stage} restarts at iteration {iteration}; "
+              f"{lost} stored point(s) beyond it are dropped and will be evaluated again", flush=True)
+        record["points"] = kept
+        record["wall_time_s"] = kept[-1]["train_wall_s"] if kept else 0.0
+        for key in ("final", "final_per_clip", "final_iteration", "complete"):
+            record.pop(key, None)
+
+
+def carry_checkpoint(ckpt: Path, target: Path) -> Path:
+    """Copy ``ckpt`` atomically into ``target/checkpoints/`` as the only checkpoint there, so the
+    results folder alone (committed, cloned on another machine) holds what resuming the run needs."""
+    from torchrl_mmppo.training.atomic import atomic_write
+
+    folder = target / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = atomic_write(folder / ckpt.name, ckpt.read_bytes())
+    for old in folder.glob("ckpt_*.pt"):
+        if old.name != ckpt.name:
+            old.unlink()
+    return path
+
+
+def restore_carried(carried: Path, folder: Path) -> list[str]:
+    """Copy each stage's carried checkpoint (``carried/<stage>/checkpoints/``) into the run folder
+    ``folder`` where that stage has no checkpoint; return the stages restored."""
+    from torchrl_mmppo.training import CheckpointManager
+
+    restored = []
+    for stage in ("stage1", "stage2"):
+        ckpt = CheckpointManager(carried / stage / "checkpoints").latest()
+        if ckpt is not None and CheckpointManager(folder / stage / "checkpoints").latest() is None:
+            (folder / stage / "checkpoints").mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ckpt, folder / stage / "checkpoints" / ckpt.name)
+            restored.append(f"{stage} {ckpt.name}")
+    return restored
 
 
 def take_stage1(source_runs: Path, study: Study, arm: str, seed: int, cfg, runs: Path) -> list[dict]:
@@ -363,9 +419,13 @@ def _start_record(study: Study, arm: str, seed: int, extra, runs: Path, out: Pat
 
 
 def run_arm(study: Study, arm: str, seed: int, *, extra=(), out: Path | None = None, runs: Path | None = None,
-            stage1_from: Path | None = None) -> dict:
+            stage1_from: Path | None = None, carry: bool = False) -> dict:
     """Train (or continue) one (arm, seed), evaluating after every chunk, then its final checkpoint;
-    return its record (also ``<out>/<arm>_seed<seed>/curve.json``)."""
+    return its record (also ``<out>/<arm>_seed<seed>/curve.json``).
+
+    ``carry``: also keep each stage's latest evaluated checkpoint in ``<out>/<arm>_seed<seed>/resume/``.
+    Whenever that folder holds a checkpoint of a stage the run folder lacks (a fresh clone of the
+    results), the run continues from it."""
     from torchrl_mmppo.training import CheckpointManager
 
     a = study.arms[arm]
@@ -381,14 +441,21 @@ def run_arm(study: Study, arm: str, seed: int, *, extra=(), out: Path | None = N
 
     if record.get("complete") and _budget_reached(record, study, a):
         return record  # finished: nothing to train or evaluate
+    carried = out / f"{arm}_seed{seed}" / "resume"
+    restored = restore_carried(carried, folder)
+    if restored:
+        print(f"{arm} seed {seed}: continuing from the carried checkpoints {restored} ({carried})", flush=True)
+    carry_to = carried if carry else None
     frames1 = 0
     if a.two_stage:
         if stage1_from is not None and CheckpointManager(folder / "stage1" / "checkpoints").latest() is None:
             record["points"] = take_stage1(stage1_from, study, arm, seed, cfg, runs)
             save()
-        frames1 = _train_stage(cfg, 1, folder / "stage1", study, record, save)
+        frames1 = _train_stage(cfg, 1, folder / "stage1", study, record, save, carry=carry_to)
+        if carry_to is not None:  # stage 2's resume needs stage 1's final checkpoint (its init_from)
+            carry_checkpoint(CheckpointManager(folder / "stage1" / "checkpoints").latest(), carry_to / "stage1")
     _train_stage(cfg, 2, folder / "stage2", study, record, save, init_from=folder / "stage1" if a.two_stage else None,
-                 frame_offset=frames1)
+                 frame_offset=frames1, carry=carry_to)
     last = [p for p in record["points"] if p["stage"] == 2][-1]
     if record.get("final_iteration") != last["iteration"]:
         if study.eval["final_episodes"] == study.eval["episodes"]:  # deterministic: the last point is the final one
@@ -559,16 +626,19 @@ def main(argv=None) -> dict:
     parser.add_argument("--runs", type=Path, default=None)
     parser.add_argument("--stage1-from", type=Path, default=None, metavar="RUNS",
                         help="two-stage arms: copy each seed's finished stage 1 from these run folders")
+    parser.add_argument("--carry", action="store_true",
+                        help="keep each run's latest checkpoints in <out>/<arm>_seed<s>/resume/ (commit them to "
+                             "resume the study from a clone of the results)")
     parser.add_argument("--report", action="store_true", help="train nothing: tabulate and plot what is stored")
     parser.add_argument("--list", action="store_true", help="print the arms and stop")
     args = parser.parse_args(argv)
     return run_study(load_study(args.study), arms=args.arms, seeds=args.seeds, iterations=args.iterations,
                      extra=args.set, out=args.out, runs=args.runs, stage1_from=args.stage1_from,
-                     report_only=args.report, list_only=args.list)
+                     carry=args.carry, report_only=args.report, list_only=args.list)
 
 
 def run_study(study: Study, *, arms=None, seeds=None, iterations=None, extra=(), out=None, runs=None,
-              stage1_from=None, report_only=False, list_only=False) -> dict:
+              stage1_from=None, carry=False, report_only=False, list_only=False) -> dict:
     """Train every (arm, seed) not reused or finished, then report (see :func:`main`'s options)."""
     if iterations is not None:
         study = dataclasses.replace(study, iterations=iterations)
@@ -586,7 +656,8 @@ def run_study(study: Study, *, arms=None, seeds=None, iterations=None, extra=(),
         for seed in seeds or study.seeds:
             for arm in arms or study.arms:
                 if not study.arms[arm].reuse:
-                    r = run_arm(study, arm, seed, extra=extra, out=out, runs=runs, stage1_from=stage1_from)
+                    r = run_arm(study, arm, seed, extra=extra, out=out, runs=runs, stage1_from=stage1_from,
+                                carry=carry)
                     print(f"{arm} seed {seed}: final {r['final']}", flush=True)
     payload = report(study, arms, seeds, out, runs)
     print(payload["table"])

@@ -2,6 +2,7 @@
 YAML arm, stored results of every format are read, and a tiny study trains, resumes, tabulates and plots."""
 import dataclasses
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -273,7 +274,62 @@ def test_a_tiny_study_trains_resumes_tabulates_and_plots(tmp_path, monkeypatch):
     curve["scratch"].write_text(json.dumps(cut))
     again = runner.run_arm(study, "scratch", 0)
     assert [p["iteration"] for p in again["points"]] == [1, 2] and again["points"][0] == scratch["points"][0]
+    assert _evaluations(again) == _evaluations(scratch)  # exactly: the evaluations leave the RNGs as they were
     assert again["final_iteration"] == 2
+
+
+def _evaluations(record):  # the training time differs between runs, the evaluations must not
+    return [{k: v for k, v in p.items() if k != "train_wall_s"} for p in record["points"]]
+
+
+def test_a_lost_run_folder_retrains_and_reevaluates_instead_of_splicing_old_points(tmp_path):
+    """The curve survived (committed) but the run folder did not (a new machine): training restarts from
+    iteration 0, and the stored points it passes are evaluated again, never kept beside the new run's."""
+    path = tmp_path / "tiny.yaml"
+    path.write_text(TINY.replace("OUT", str(tmp_path / "out")).replace("RUNS", str(tmp_path / "runs")))
+    study = runner.load_study(path)
+    first = runner.run_arm(study, "dagger", 0)
+    stale = {**first, "complete": False,
+             "points": [{**p, "success_rate": -1.0} for p in first["points"]]}  # marks what was not redone
+    (tmp_path / "out" / "dagger_seed0" / "curve.json").write_text(json.dumps(stale))
+    shutil.rmtree(tmp_path / "runs")
+    again = runner.run_arm(study, "dagger", 0)
+    assert all(p["success_rate"] >= 0.0 for p in again["points"])
+    assert _evaluations(again) == _evaluations(first) and again["final"] == first["final"]
+
+
+def test_carried_checkpoints_resume_a_study_from_its_results_folder_alone(tmp_path, monkeypatch):
+    """--carry keeps each stage's latest checkpoint beside the curve; a clone of the results (no run
+    folder) of a run killed half-way continues it from there, as if it had never stopped."""
+    def tiny(name):
+        path = tmp_path / f"{name}.yaml"
+        path.write_text(TINY.replace("OUT", str(tmp_path / name)).replace("RUNS", str(tmp_path / f"{name}_runs")))
+        return runner.load_study(path)
+
+    straight, study = tiny("straight"), tiny("out")
+    evaluate = runner._evaluate
+    for arm in study.arms:
+        calls = []
+
+        def killed_at_the_second_evaluation(*args, **kwargs):
+            calls.append(1)
+            if len(calls) == 2:
+                raise RuntimeError("killed")
+            return evaluate(*args, **kwargs)
+
+        with monkeypatch.context() as m:
+            m.setattr(runner, "_evaluate", killed_at_the_second_evaluation)
+            with pytest.raises(RuntimeError, match="killed"):
+                runner.run_arm(study, arm, 0, carry=True)
+    carried = {arm: {s.name: [c.name for c in (s / "checkpoints").iterdir()]
+                     for s in (tmp_path / "out" / f"{arm}_seed0" / "resume").iterdir()} for arm in study.arms}
+    assert carried == {"scratch": {"stage2": ["ckpt_00000001.pt"]}, "dagger": {"stage1": ["ckpt_00000001.pt"]}}
+    shutil.rmtree(tmp_path / "out_runs")  # the machine is gone; the results folder was committed
+    for arm in study.arms:
+        assert _evaluations(runner.run_arm(study, arm, 0, carry=True)) == _evaluations(runner.run_arm(straight, arm, 0))
+    assert not (tmp_path / "out_runs" / "dagger_seed0" / "stage1" / "metrics.csv").exists()  # stage 1 not retrained
+    assert [c.name for c in (tmp_path / "out" / "dagger_seed0" / "resume" / "stage2" / "checkpoints").iterdir()] \
+        == ["ckpt_00000001.pt"]
 
 
 def test_stage1_from_copies_a_same_config_stage1_and_refuses_another(tmp_path):
