@@ -29,7 +29,9 @@ Schema (every key but ``preset``, ``budget`` and ``arms`` optional)::
 Every (arm, seed) trains in chunks of ``eval.every`` iterations; after each chunk the latest
 checkpoint is evaluated deterministically from every clip's first frame and the point is appended
 to ``<out>/<arm>_seed<seed>/curve.json`` (written atomically), so an interrupted study continues
-where it stopped when the same command runs again, and a finished one trains nothing. The report
+where it stopped when the same command runs again, and a finished one trains nothing. ``--carry``
+also keeps each run's latest checkpoints in ``<out>/<arm>_seed<seed>/resume/``, so a clone of the
+results alone (committed, on another machine) continues the study. The report
 (``study.json``, ``study.png``) tabulates every arm at equal frames (:data:`TABLE_FRAMES`: success,
 seconds survived, root-relative MPJPE; mean over seeds, each seed in brackets) and plots those
 three against frames.
