@@ -19,6 +19,13 @@ The learner is ``update + learner_other``; target: at most 30% of the wall time.
 Run ``python benchmarks/bench_train.py --json benchmarks/results/bench_train.json`` (about 3 minutes
 on 2 cores with the default 12 iterations per stage); ``--iterations N`` sets the budget, ``--quick``
 a seconds-long smoke run, ``--set KEY=VALUE`` any trainer override (e.g. ``network.backbone=transformer``).
+
+``--profiles dm_control fast_noself`` times the same run once per physics profile
+(``env.physics_profile``), ``--rounds`` times each, interleaved, and reports each stage's frames/s
+per profile and its ratio to the first profile's, measured in the one run: the factor that turns a
+curve's training wall time under one profile into the other's on this machine, e.g.
+``python benchmarks/bench_train.py --preset walk --profiles dm_control fast_noself --set env.nthread=1
+--set run.update_threads=1 --iterations 6 --json benchmarks/results/bench_train_profiles.json``.
 """
 from __future__ import annotations
 
@@ -102,6 +109,7 @@ def run(preset: str, iterations: int, overrides: list[str], skip: int, out: Path
             "iterations_per_stage": iterations, "overrides": overrides, "device": str(trainer.device),
             "backbone": cfg.network.backbone, "precision": cfg.run.precision,
             "num_threads": cfg.run.num_threads, "update_threads": trainer.update_threads, "env_nthread": s1.env.nthread, "num_envs": s1.env.num_envs,
+            "physics_profile": s1.env.physics_profile,
             "steps_per_env": s1.ppo.steps_per_env, "epochs": s1.ppo.num_epochs,
             "minibatches": s1.ppo.num_minibatches, "schedule": s1.ppo.schedule,
             "stage2_teacher_apply_interval": s2.teacher.teacher_apply_interval,
@@ -124,6 +132,44 @@ def format_result(result: dict) -> str:
               f"torch threads {m['torch_threads']}, load {m['load_average_1_5_15']}")
 
 
+def run_profiles(preset: str, iterations: int, overrides: list[str], skip: int, out: Path, profiles: list[str],
+                 rounds: int = 1, config: Path | None = None) -> dict:
+    """:func:`run` once per physics profile and round (interleaved, so a change of load hits every
+    profile alike); each stage's median frames/s per profile and its ratio to ``profiles[0]``'s."""
+    import statistics
+
+    from torchrl_mmppo.envs.physics.profiles import PHYSICS_PROFILES
+
+    unknown = [p for p in profiles if p not in PHYSICS_PROFILES]
+    if unknown:
+        raise SystemExit(f"--profiles: unknown physics profiles {unknown}; known: {sorted(PHYSICS_PROFILES)}")
+    load_start = load_average()
+    runs = {p: [] for p in profiles}
+    for r in range(rounds):
+        for p in profiles:
+            runs[p].append(run(preset, iterations, [*overrides, f"env.physics_profile={p}"], skip,
+                               out / f"round{r}_{p}", config=config))
+    fps = {p: {stage: statistics.median(x["stages"][stage]["frames_per_s"] for x in runs[p])
+               for stage in runs[p][0]["stages"]} for p in profiles}
+    return {
+        "frames_per_s": fps,
+        "ratio_to_first": {p: {stage: v / fps[profiles[0]][stage] for stage, v in fps[p].items()} for p in profiles},
+        "rounds": {p: [{"physics_profile": x["config"]["physics_profile"], "stages": x["stages"]} for x in runs[p]]
+                   for p in profiles},
+        "machine": machine_info(load_start),
+        "config": {**runs[profiles[0]][0]["config"], "profiles": profiles, "rounds": rounds},
+    }
+
+
+def format_profiles(result: dict) -> str:
+    first = result["config"]["profiles"][0]
+    rows = [[p, *(f"{v:.0f} ({result['ratio_to_first'][p][stage]:.2f}x)" for stage, v in stages.items())]
+            for p, stages in result["frames_per_s"].items()]
+    m = result["machine"]
+    return (format_table(["profile", *(f"{s} frames/s (to {first})" for s in result["frames_per_s"][first])], rows)
+            + f"\n\n{m['cpu']}, {m['cpu_count']} cores, load {m['load_average_1_5_15']}")
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--json", type=Path, default=None, help="write the results to this JSON file")
@@ -134,12 +180,19 @@ def main(argv=None) -> dict:
     parser.add_argument("--config", type=Path, default=None, help="a YAML config applied over the preset (e.g. configs/gpu.yaml)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one)")
+    parser.add_argument("--profiles", nargs="+", default=None, metavar="PROFILE",
+                        help="time the run once per physics profile; ratios to the first")
+    parser.add_argument("--rounds", type=int, default=1, help="with --profiles: runs per profile, interleaved")
     args = parser.parse_args(argv)
     preset, iterations, skip = args.preset, args.iterations, args.skip
     if args.quick:
         preset, iterations, skip = "smoke", 3, 1
     with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
         out = args.out if args.out is not None else Path(tmp)
+        if args.profiles:
+            result = run_profiles(preset, iterations, args.overrides, skip, out, args.profiles, args.rounds,
+                                  config=args.config)
+            return report(result, args.json, format_profiles(result))
         result = run(preset, iterations, args.overrides, skip, out, config=args.config)
     return report(result, args.json, format_result(result))
 

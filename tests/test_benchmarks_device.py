@@ -71,3 +71,22 @@ def test_bench_env_warp_backend_on_cpu(tmp_path):
 def test_bench_env_cuda_without_gpu_is_a_clear_error():
     proc = _run("bench_env.py", "--backend", "warp", "--device", "cuda", "--num-envs", "2", check=False)
     assert proc.returncode == 2 and "no CUDA GPU" in proc.stderr
+
+
+def test_bench_train_profiles_times_each_profile_and_its_ratio(tmp_path):
+    """--profiles: one timed run per profile under that profile (recorded per round), the ratios to the
+    first profile computed from the medians; an unknown profile is refused with the known ones."""
+    out = tmp_path / "profiles.json"
+    _run("bench_train.py", "--quick", "--profiles", "dm_control", "fast_noself", "--json", str(out))
+    result = json.loads(out.read_text())
+    assert result["config"]["profiles"] == ["dm_control", "fast_noself"]
+    fps = result["frames_per_s"]
+    for stage in ("stage1", "stage2"):
+        assert result["ratio_to_first"]["dm_control"][stage] == 1.0
+        assert result["ratio_to_first"]["fast_noself"][stage] == fps["fast_noself"][stage] / fps["dm_control"][stage]
+        assert fps["fast_noself"][stage] == result["rounds"]["fast_noself"][0]["stages"][stage]["frames_per_s"]
+    assert [r["physics_profile"] for p in ("dm_control", "fast_noself") for r in result["rounds"][p]] == \
+        ["dm_control", "fast_noself"]
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_train.py"), "--quick", "--profiles", "fastest"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "unknown physics profiles ['fastest']" in proc.stderr and "fast_noself" in proc.stderr
