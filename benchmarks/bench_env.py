@@ -20,7 +20,9 @@ shared, noisy CPU affects every variant alike; the best round of each is reporte
 
 With ``--profiles``, instead: env steps/s (``step_and_maybe_reset``, the same policy) of one env per
 physics profile (``torchrl_mmppo/envs/physics/profiles.py``) at each ``num_envs``, the profiles'
-rounds interleaved, and each profile's ratio to ``"dm_control"`` measured in the same run.
+rounds interleaved, and each profile's ratio to ``"dm_control"`` measured in the same run; beside it
+the physics alone under each profile (``mujoco.batch`` from the round's start states with its actions,
+no resets) and its ratio, so the table shows how much of a profile's physics speed-up the env keeps.
 
 Either way the JSON is written after every ``num_envs`` (a run cut short keeps the sizes it finished).
 
@@ -227,26 +229,38 @@ def bench_profiles(num_envs, profiles, steps, rounds, threads, noise=0.1) -> dic
     from torchrl_mmppo.envs import HumanoidMimicEnv
 
     envs = {p: HumanoidMimicEnv(num_envs=num_envs, nthread=threads, seed=0, physics_profile=p) for p in profiles}
+    ceilings = {p: _Ceiling(env.task, threads) for p, env in envs.items()}
     tds = {p: env.reset() for p, env in envs.items()}
     rngs = {p: np.random.default_rng(0) for p in profiles}
-    best, episodes = dict.fromkeys(profiles, 0.0), dict.fromkeys(profiles, 0)
+    best, physics = dict.fromkeys(profiles, 0.0), dict.fromkeys(profiles, 0.0)
+    episodes = dict.fromkeys(profiles, 0)
     for round_index in range(rounds + 1):  # round 0 warms up and is not counted
         order = profiles if round_index % 2 == 0 else profiles[::-1]  # neither profile always runs first
         for p in order:
             env, td = envs[p], tds[p]
+            start_states, actions = np.array(env.task.physics._batch.state), []
             t0 = time.perf_counter()
             for _step in range(steps):
-                td["action"] = torch.from_numpy(_hold_actions(env.task, rngs[p], noise))
+                actions.append(_hold_actions(env.task, rngs[p], noise))
+                td["action"] = torch.from_numpy(actions[-1])
                 out, td = env.step_and_maybe_reset(td)
                 episodes[p] += int(out["next", "done"].sum())
             elapsed = time.perf_counter() - t0
             tds[p] = td
+            # the physics alone under this profile: the same start states and actions, no resets
+            ceilings[p].load(start_states)
+            t0 = time.perf_counter()
+            ceilings[p].run_batch(actions)
+            t_physics = time.perf_counter() - t0
             if round_index > 0:
                 best[p] = max(best[p], num_envs * steps / elapsed)
-    for env in envs.values():
+                physics[p] = max(physics[p], num_envs * steps / t_physics)
+    for p, env in envs.items():
+        ceilings[p].close()
         env.close()
     return {p: {"env_steps_per_s": best[p], "ratio_to_dm_control": best[p] / best["dm_control"],
-                "episodes_ended": episodes[p]} for p in profiles}
+                "physics_steps_per_s": physics[p], "physics_ratio_to_dm_control": physics[p] / physics["dm_control"],
+                "env_to_physics": best[p] / physics[p], "episodes_ended": episodes[p]} for p in profiles}
 
 
 def _main_profiles(args) -> dict:
@@ -275,9 +289,11 @@ def _main_profiles(args) -> dict:
         payload["machine"]["load_average_1_5_15"] = list(os.getloadavg())
         if args.json:
             write_json(args.json, payload)
-    header = ["num_envs", *(f"{p} steps/s" for p in profiles), *(f"{p} / dm_control" for p in profiles[1:])]
+    header = ["num_envs", *(f"{p} steps/s" for p in profiles), *(f"{p} / dm_control" for p in profiles[1:]),
+              *(f"{p} physics / dm_control" for p in profiles[1:])]
     rows = [[r["num_envs"], *(r["profiles"][p]["env_steps_per_s"] for p in profiles),
-             *(r["profiles"][p]["ratio_to_dm_control"] for p in profiles[1:])] for r in payload["results"]]
+             *(r["profiles"][p]["ratio_to_dm_control"] for p in profiles[1:]),
+             *(r["profiles"][p]["physics_ratio_to_dm_control"] for p in profiles[1:])] for r in payload["results"]]
     text = format_table(header, rows) + (f"\nload average before/after: {info['load_average_before']} / "
                                          f"{payload['machine']['load_average_1_5_15']} on {info['cpu_count']} cores")
     return report(payload, args.json, text)

@@ -22,7 +22,31 @@ def test_profiles_and_ratios(tmp_path):
         dm, fast = r["profiles"]["dm_control"], r["profiles"]["fast"]
         assert dm["ratio_to_dm_control"] == 1.0 and fast["env_steps_per_s"] > 0
         assert fast["ratio_to_dm_control"] == pytest.approx(fast["env_steps_per_s"] / dm["env_steps_per_s"])
+        assert dm["physics_ratio_to_dm_control"] == 1.0 and fast["physics_steps_per_s"] > 0
+        assert fast["physics_ratio_to_dm_control"] == pytest.approx(
+            fast["physics_steps_per_s"] / dm["physics_steps_per_s"])
+        assert fast["env_to_physics"] == pytest.approx(fast["env_steps_per_s"] / fast["physics_steps_per_s"])
     assert set(result["ratio"]) == {"2", "4"}
+
+
+@pytest.mark.parametrize("profile", ["dm_control", "fast", "fast_noself"])
+def test_the_physics_alone_is_timed_on_the_profiles_own_model(profile):
+    """The ceiling beside each env steps the model that env's backend steps: that profile's options."""
+    from torchrl_mmppo.envs import HumanoidMimicEnv
+    from torchrl_mmppo.envs.physics.profiles import PHYSICS_PROFILES
+
+    env = HumanoidMimicEnv(num_envs=2, seed=0, physics_profile=profile)
+    try:
+        ceiling = bench_env._Ceiling(env.task, threads=1)
+        try:
+            for option, value in PHYSICS_PROFILES[profile].options.items():
+                assert int(getattr(ceiling.model.opt, option)) == value, option
+            assert ceiling.model is env.task.physics.walker.model
+            assert ceiling.batch.model.opt.noslip_iterations == ceiling.model.opt.noslip_iterations
+        finally:
+            ceiling.close()
+    finally:
+        env.close()
 
 
 def test_json_is_written_after_every_size(tmp_path, monkeypatch):
