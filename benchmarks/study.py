@@ -532,9 +532,29 @@ def at_frames(records: list[dict], frames=TABLE_FRAMES) -> dict:
     return table
 
 
+def _last_frames(record: dict) -> float:
+    return max((p["frames"] for p in record["points"] if p.get("stage", 2) == 2), default=0.0)
+
+
+def split_in_progress(records: list[dict], arm: str) -> tuple[list[dict], list[dict]]:
+    """``arm``'s records as (those that reached its furthest frames, those still short of them): a seed
+    still training would otherwise cut the mean curve, and its "final" success, at its own last point.
+
+    >>> recs = [{"arm": "a", "seed": s, "points": [{"frames": f, "success_rate": 1.0} for f in fs]}
+    ...         for s, fs in ((0, (1, 2, 3)), (1, (1,)))]
+    >>> [[r["seed"] for r in part] for part in split_in_progress(recs, "a")]
+    [[0], [1]]
+    """
+    mine = [r for r in records if r["arm"] == arm]
+    furthest = max((_last_frames(r) for r in mine), default=0.0)
+    return [r for r in mine if _last_frames(r) >= furthest], [r for r in mine if _last_frames(r) < furthest]
+
+
 def _mean_curve(records: list[dict], arm: str, key: str = "success_rate") -> tuple[list, list]:
-    """(frames, mean over seeds) of ``arm``'s stage-2 ``key`` at the frames every seed reached."""
-    per_seed = [{p["frames"]: p for p in r["points"] if p.get("stage", 2) == 2} for r in records if r["arm"] == arm]
+    """(frames, mean over seeds) of ``arm``'s stage-2 ``key`` at the frames every seed reached, over the
+    seeds that reached the arm's furthest frames (:func:`split_in_progress`)."""
+    per_seed = [{p["frames"]: p for p in r["points"] if p.get("stage", 2) == 2}
+                for r in split_in_progress(records, arm)[0]]
     xs = sorted(set.intersection(*(set(s) for s in per_seed))) if per_seed else []
     return xs, [statistics.fmean(s[x].get(key, math.nan) for s in per_seed) for x in xs]
 
@@ -551,7 +571,8 @@ def reach(records: list[dict]) -> dict:
     arms = list(dict.fromkeys(r["arm"] for r in records))
     curves = {arm: _mean_curve(records, arm) for arm in arms}
     final = {arm: ys[-1] for arm, (_, ys) in curves.items() if ys}
-    return {arm: {"final_success": final.get(arm),
+    seeds = {arm: [[r["seed"] for r in part] for part in split_in_progress(records, arm)] for arm in arms}
+    return {arm: {"final_success": final.get(arm), "seeds": seeds[arm][0], "seeds_in_progress": seeds[arm][1],
                   "frames_to_reach": {other: next((x for x, y in zip(*curves[arm]) if y >= target - 1e-9), None)
                                       for other, target in final.items()}} for arm in arms}
 
@@ -574,7 +595,8 @@ def markdown_table(records: list[dict], frames=TABLE_FRAMES) -> str:
 
 def plot(records: list[dict], study: Study, path: Path) -> Path:
     """Success, seconds survived and root-relative MPJPE against frames (stage 2): one curve per arm,
-    the mean over its seeds at the frames all of them reached, with a min-max band."""
+    the mean over its seeds at the frames all of them reached, with a min-max band; a seed still short
+    of the arm's furthest frames is drawn alone, dashed, and left out of the mean."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -582,14 +604,19 @@ def plot(records: list[dict], study: Study, path: Path) -> Path:
 
     fig, axes = plt.subplots(1, len(METRICS), figsize=(5 * len(METRICS), 3.8))
     for i, arm in enumerate(dict.fromkeys(r["arm"] for r in records)):
-        per_seed = [{p["frames"]: p for p in r["points"] if p.get("stage", 2) == 2} for r in records if r["arm"] == arm]
+        done, running = split_in_progress(records, arm)
+        per_seed = [{p["frames"]: p for p in r["points"] if p.get("stage", 2) == 2} for r in done]
+        label = f"{study.arms[arm].label or arm} ({len(done)} seed{'s' * (len(done) != 1)})"
         for ax, key in zip(axes, METRICS):
             xs, mean = _mean_curve(records, arm, key)
             vals = [[s[x].get(key, math.nan) for s in per_seed] for x in xs]
-            ax.plot([x / 1e6 for x in xs], mean, color=f"C{i}",
-                    label=f"{study.arms[arm].label or arm} ({len(per_seed)} seeds)")
+            ax.plot([x / 1e6 for x in xs], mean, color=f"C{i}", label=label)
             ax.fill_between([x / 1e6 for x in xs], [min(v) for v in vals], [max(v) for v in vals], color=f"C{i}",
                             alpha=0.15)
+            for r in running:
+                stage2 = [p for p in r["points"] if p.get("stage", 2) == 2]
+                ax.plot([p["frames"] / 1e6 for p in stage2], [p.get(key, math.nan) for p in stage2], color=f"C{i}",
+                        ls="--", lw=0.8, label=f"seed {r['seed']}, training" if ax is axes[0] else None)
     for ax, key in zip(axes, METRICS):
         ax.set_title(f"{METRICS[key]} (eval)")
         ax.set_xlabel("frames (M), stage 1 included")

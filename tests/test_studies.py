@@ -426,3 +426,24 @@ def test_every_committed_learning_json_is_read_as_its_yaml_study(protocol, tmp_p
         record = runner.read_record(tmp_path, tmp_path, arm, int(seed))
         assert record["points"] == stored["curves"][key]["eval"]
         assert runner.same_run(record, study, arm, int(seed)), key
+
+
+def test_a_seed_still_training_is_left_out_of_the_final_success_and_the_mean_curve(tmp_path):
+    """Seed 1 has one point so far: the arm's final success and frames-to-reach are seed 0's, and the
+    report says that seed 1 is in progress (it used to cut the mean curve at seed 1's first point)."""
+    def record(arm, seed, successes):
+        return {"arm": arm, "seed": seed, "points": [{"stage": 2, "iteration": i + 1, "frames": (i + 1) * 100,
+                                                      "success_rate": v, "episode_s": 1.0, "mpjpe_local_mm": 50.0}
+                                                     for i, v in enumerate(successes)]}
+
+    records = [record("scratch", 0, (0.0, 0.5, 1.0)), record("scratch", 1, (0.0,)),
+               record("dagger", 0, (0.5, 1.0, 1.0)), record("dagger", 1, (0.0, 0.5, 0.5))]
+    got = runner.reach(records)
+    assert got["scratch"]["final_success"] == 1.0 and got["scratch"]["seeds"] == [0]
+    assert got["scratch"]["seeds_in_progress"] == [1]
+    assert got["dagger"]["final_success"] == 0.75 and got["dagger"]["seeds"] == [0, 1]
+    assert got["dagger"]["frames_to_reach"] == {"scratch": None, "dagger": 200}
+    assert got["scratch"]["frames_to_reach"] == {"scratch": 300, "dagger": 300}
+    study = runner.Study(name="t", preset="walk", arms={a: runner.Arm(a) for a in ("scratch", "dagger")},
+                         iterations=3, out=tmp_path, runs=tmp_path)
+    assert runner.plot(records, study, tmp_path / "study.png").stat().st_size > 0
