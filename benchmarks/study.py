@@ -318,6 +318,8 @@ def _train_stage(cfg, stage: int, directory: Path, study: Study, record: dict, s
                 if carry is not None:
                     carry_checkpoint(ckpts.latest(), carry / directory.name)
             if trainer.iteration >= cfg.stage(stage).iterations:
+                if carry is not None:  # also a stage finished before --carry was given: stage 2 resumes from it
+                    carry_checkpoint(ckpts.latest(), carry / directory.name)
                 return trainer.frames
             t0 = time.perf_counter()
             trainer.train(stop_after=study.eval["every"])
@@ -348,8 +350,11 @@ def carry_checkpoint(ckpt: Path, target: Path) -> Path:
     from torchrl_mmppo.training.atomic import atomic_write
 
     folder = target / "checkpoints"
+    path = folder / ckpt.name
+    if path.is_file():
+        return path  # carried already (checkpoints are never rewritten under the same name)
     folder.mkdir(parents=True, exist_ok=True)
-    path = atomic_write(folder / ckpt.name, ckpt.read_bytes())
+    atomic_write(path, ckpt.read_bytes())
     for old in folder.glob("ckpt_*.pt"):
         if old.name != ckpt.name:
             old.unlink()
@@ -454,8 +459,6 @@ def run_arm(study: Study, arm: str, seed: int, *, extra=(), out: Path | None = N
             record["points"] = take_stage1(stage1_from, study, arm, seed, cfg, runs)
             save()
         frames1 = _train_stage(cfg, 1, folder / "stage1", study, record, save, carry=carry_to)
-        if carry_to is not None:  # stage 2's resume needs stage 1's final checkpoint (its init_from)
-            carry_checkpoint(CheckpointManager(folder / "stage1" / "checkpoints").latest(), carry_to / "stage1")
     _train_stage(cfg, 2, folder / "stage2", study, record, save, init_from=folder / "stage1" if a.two_stage else None,
                  frame_offset=frames1, carry=carry_to)
     last = [p for p in record["points"] if p["stage"] == 2][-1]
