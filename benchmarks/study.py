@@ -19,6 +19,7 @@ Schema (every key but ``preset``, ``budget`` and ``arms`` optional)::
     budget: {iterations: 675, num_envs: 256, steps_per_env: 32}   # iterations per run, stage 1 included
     eval: {every: 25, episodes: 1, final_episodes: 1, max_steps: null}   # null: to each clip's end
     out: benchmarks/results/NAME      # default; curves, study.json, study.png
+    speed: benchmarks/results/bench_train_profiles.json   # optional: also compare at equal training time
     runs: runs/NAME                   # default; the trainer's run folders
     arms:
       scratch: {}
@@ -34,7 +35,10 @@ also keeps each run's latest checkpoints in ``<out>/<arm>_seed<seed>/resume/``, 
 results alone (committed, on another machine) continues the study. The report
 (``study.json``, ``study.png``) tabulates every arm at equal frames (:data:`TABLE_FRAMES`: success,
 seconds survived, root-relative MPJPE; mean over seeds, each seed in brackets) and plots those
-three against frames.
+three against frames. With ``speed`` (a ``bench_train.py --profiles`` JSON, every profile timed in
+one run on one machine) it also tabulates and plots them at equal training time
+(:func:`training_seconds`), so that arms trained on different machines compare through one
+machine's measured ratio, never through two machines' clocks.
 
 Results stored before this runner are read where they lie (:func:`read_record`): the recipe
 study's ``curve.json``, and ``learning.py``'s run folders (``progress.json`` / ``result.json``,
@@ -71,7 +75,7 @@ STUDIES = Path(__file__).resolve().parent / "studies"
 CURVE = "curve.json"
 TABLE_FRAMES = (1.0e6, 2.5e6, 5.5e6)
 METRICS = {"success_rate": "success", "episode_s": "seconds survived", "mpjpe_local_mm": "MPJPE root-relative (mm)"}
-_STUDY_KEYS = {"preset", "base", "clips", "seeds", "budget", "eval", "out", "runs", "arms"}
+_STUDY_KEYS = {"preset", "base", "clips", "seeds", "budget", "eval", "out", "runs", "arms", "speed"}
 _ARM_KEYS = {"overrides", "stage1_iterations", "preset", "reuse", "label"}
 _EVAL_KEYS = {"every", "episodes", "final_episodes", "max_steps"}
 _BUDGET_KEYS = {"iterations", "num_envs", "steps_per_env"}
@@ -114,6 +118,9 @@ class Study:
     num_envs: int | None = None
     steps_per_env: int | None = None
     eval: dict = dataclasses.field(default_factory=lambda: dict(EVAL_DEFAULTS))
+    speed: Path | None = None
+    """A ``bench_train.py --profiles`` JSON: the report also compares the arms at equal training time,
+    each arm's frames turned into seconds at its physics profile's trainer frames/s measured there."""
 
 
 def _unknown(where: str, got: dict, known: set) -> None:
@@ -160,7 +167,7 @@ def load_study(name: str | Path) -> Study:
                  base=tuple(data.get("base") or ()), clips=tuple(data.get("clips") or ()),
                  seeds=tuple(data.get("seeds") or (0,)), num_envs=budget.get("num_envs"),
                  steps_per_env=budget.get("steps_per_env"),
-                 eval={**EVAL_DEFAULTS, **ev},
+                 eval={**EVAL_DEFAULTS, **ev}, speed=root / data["speed"] if data.get("speed") else None,
                  out=root / data.get("out", f"benchmarks/results/{name}"), runs=root / data.get("runs", f"runs/{name}"))
 
 
@@ -505,15 +512,20 @@ def arm_records(study: Study, arm: str, seeds=None, out: Path | None = None, run
     return records
 
 
-def _nearest(points: list[dict], frames: float) -> dict | None:
-    """The stage-2 point nearest ``frames``, if within 10% of it."""
+def _nearest(points: list[dict], target: float, x: str = "frames") -> dict | None:
+    """The stage-2 point whose ``x`` is nearest ``target``, if within 10% of it."""
     stage2 = [p for p in points if p.get("stage", 2) == 2]
-    best = min(stage2, key=lambda p: abs(p["frames"] - frames), default=None)
-    return best if best is not None and abs(best["frames"] - frames) <= 0.1 * frames else None
+    best = min(stage2, key=lambda p: abs(p[x] - target), default=None)
+    return best if best is not None and abs(best[x] - target) <= 0.1 * target else None
 
 
-def at_frames(records: list[dict], frames=TABLE_FRAMES) -> dict:
+def _mega(frames: float) -> str:
+    return f"{frames / 1e6:.1f}M"
+
+
+def at_frames(records: list[dict], frames=TABLE_FRAMES, x: str = "frames", name=_mega) -> dict:
     """Per arm and target frame count: each metric's mean over the seeds that reached it, and each seed's.
+    ``x="train_s"``, ``name``: the same at equal training time (see :func:`at_training_time`).
 
     >>> recs = [{"arm": "a", "seed": s, "points": [{"frames": 1.02e6, "iteration": 1, "success_rate": v,
     ...          "episode_s": 2.0, "mpjpe_local_mm": 50.0}]} for s, v in ((0, 1.0), (1, 0.5))]
@@ -523,10 +535,10 @@ def at_frames(records: list[dict], frames=TABLE_FRAMES) -> dict:
     table: dict = {}
     for r in sorted(records, key=lambda r: r["seed"]):
         for f in frames:
-            p = _nearest(r["points"], f)
+            p = _nearest(r["points"], f, x)
             if p is None:
                 continue
-            cell = table.setdefault(r["arm"], {}).setdefault(f"{f / 1e6:.1f}M", {})
+            cell = table.setdefault(r["arm"], {}).setdefault(name(f), {})
             for key in METRICS:
                 c = cell.setdefault(key, {"mean": None, "per_seed": [], "frames": []})
                 c["per_seed"].append(p.get(key, math.nan))
@@ -553,10 +565,10 @@ def split_in_progress(records: list[dict], arm: str) -> tuple[list[dict], list[d
     return [r for r in mine if _last_frames(r) >= furthest], [r for r in mine if _last_frames(r) < furthest]
 
 
-def _mean_curve(records: list[dict], arm: str, key: str = "success_rate") -> tuple[list, list]:
-    """(frames, mean over seeds) of ``arm``'s stage-2 ``key`` at the frames every seed reached, over the
+def _mean_curve(records: list[dict], arm: str, key: str = "success_rate", x: str = "frames") -> tuple[list, list]:
+    """(``x``, mean over seeds) of ``arm``'s stage-2 ``key`` at the ``x`` every seed reached, over the
     seeds that reached the arm's furthest frames (:func:`split_in_progress`)."""
-    per_seed = [{p["frames"]: p for p in r["points"] if p.get("stage", 2) == 2}
+    per_seed = [{p[x]: p for p in r["points"] if p.get("stage", 2) == 2}
                 for r in split_in_progress(records, arm)[0]]
     xs = sorted(set.intersection(*(set(s) for s in per_seed))) if per_seed else []
     return xs, [statistics.fmean(s[x].get(key, math.nan) for s in per_seed) for x in xs]
@@ -580,10 +592,11 @@ def reach(records: list[dict]) -> dict:
                                       for other, target in final.items()}} for arm in arms}
 
 
-def markdown_table(records: list[dict], frames=TABLE_FRAMES) -> str:
-    """The arms at equal frames as a markdown table: ``mean (seed 0 / seed 1 / ...)`` per cell."""
-    table = at_frames(records, frames)
-    cols = [(f"{f / 1e6:.1f}M", key) for f in frames for key in METRICS]
+def markdown_table(records: list[dict], frames=TABLE_FRAMES, x: str = "frames", name=_mega) -> str:
+    """The arms at equal frames (or ``x``, see :func:`at_frames`) as a markdown table:
+    ``mean (seed 0 / seed 1 / ...)`` per cell."""
+    table = at_frames(records, frames, x, name)
+    cols = [(name(f), key) for f in frames for key in METRICS]
     rows = ["| arm | " + " | ".join(f"{METRICS[k]} at {f}" for f, k in cols) + " |", "|---" * (1 + len(cols)) + "|"]
     fmt = {"success_rate": ".2f", "episode_s": ".2f", "mpjpe_local_mm": ".0f"}
     for arm in dict.fromkeys(r["arm"] for r in records):
@@ -596,33 +609,36 @@ def markdown_table(records: list[dict], frames=TABLE_FRAMES) -> str:
     return "\n".join(rows)
 
 
-def plot(records: list[dict], study: Study, path: Path) -> Path:
+def plot(records: list[dict], study: Study, path: Path, x: str = "frames") -> Path:
     """Success, seconds survived and root-relative MPJPE against frames (stage 2): one curve per arm,
     the mean over its seeds at the frames all of them reached, with a min-max band; a seed still short
-    of the arm's furthest frames is drawn alone, dashed, and left out of the mean."""
+    of the arm's furthest frames is drawn alone, dashed, and left out of the mean. ``x="train_s"``:
+    against training time instead (:func:`at_training_time`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    scale, xlabel = (1e6, "frames (M), stage 1 included") if x == "frames" else \
+        (60.0, f"minutes of training at the trainer frames/s of {study.speed.name}")
     fig, axes = plt.subplots(1, len(METRICS), figsize=(5 * len(METRICS), 3.8))
     for i, arm in enumerate(dict.fromkeys(r["arm"] for r in records)):
         done, running = split_in_progress(records, arm)
-        per_seed = [{p["frames"]: p for p in r["points"] if p.get("stage", 2) == 2} for r in done]
+        per_seed = [{p[x]: p for p in r["points"] if p.get("stage", 2) == 2} for r in done]
         label = f"{study.arms[arm].label or arm} ({len(done)} seed{'s' * (len(done) != 1)})"
         for ax, key in zip(axes, METRICS):
-            xs, mean = _mean_curve(records, arm, key)
-            vals = [[s[x].get(key, math.nan) for s in per_seed] for x in xs]
-            ax.plot([x / 1e6 for x in xs], mean, color=f"C{i}", label=label)
-            ax.fill_between([x / 1e6 for x in xs], [min(v) for v in vals], [max(v) for v in vals], color=f"C{i}",
+            xs, mean = _mean_curve(records, arm, key, x)
+            vals = [[s[v].get(key, math.nan) for s in per_seed] for v in xs]
+            ax.plot([v / scale for v in xs], mean, color=f"C{i}", label=label)
+            ax.fill_between([v / scale for v in xs], [min(v) for v in vals], [max(v) for v in vals], color=f"C{i}",
                             alpha=0.15)
             for r in running:
                 stage2 = [p for p in r["points"] if p.get("stage", 2) == 2]
-                ax.plot([p["frames"] / 1e6 for p in stage2], [p.get(key, math.nan) for p in stage2], color=f"C{i}",
+                ax.plot([p[x] / scale for p in stage2], [p.get(key, math.nan) for p in stage2], color=f"C{i}",
                         ls="--", lw=0.8, label=f"seed {r['seed']}, training" if ax is axes[0] else None)
     for ax, key in zip(axes, METRICS):
         ax.set_title(f"{METRICS[key]} (eval)")
-        ax.set_xlabel("frames (M), stage 1 included")
+        ax.set_xlabel(xlabel, fontsize=8 if x != "frames" else None)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.suptitle(f"study {study.name}: clips {', '.join(study.clips) or study.preset + ' preset'}", fontsize=9)
@@ -633,14 +649,71 @@ def plot(records: list[dict], study: Study, path: Path) -> Path:
     return path
 
 
+def training_speed(study: Study, arms) -> dict[str, dict]:
+    """Per arm: the trainer frames/s of each stage under its physics profile, read from ``study.speed``
+    (``bench_train.py --profiles``: every profile timed in one run, on one machine)."""
+    data = json.loads(study.speed.read_text())
+    speed = {}
+    for arm in arms:
+        profile = arm_config(study, arm, study.seeds[0]).stage(2).env.physics_profile
+        if profile not in data.get("frames_per_s", {}):
+            raise SystemExit(f"study {study.name}: {study.speed} has no frames/s of physics profile {profile!r} (arm "
+                             f"{arm}; it has {sorted(data.get('frames_per_s', {}))}); time it with "
+                             f"`python benchmarks/bench_train.py --preset {study.preset} --profiles dm_control "
+                             f"{profile} --json {study.speed}`")
+        speed[arm] = {"profile": profile, **data["frames_per_s"][profile]}
+    return speed
+
+
+def training_seconds(points: list[dict], speed: dict) -> list[float]:
+    """Each point's training time at ``speed``'s frames/s: its stage-1 frames at stage 1's rate (the
+    last stage-1 point's frames end stage 1), the rest at stage 2's.
+
+    >>> training_seconds([{"stage": 1, "frames": 100}, {"stage": 2, "frames": 300}], {"stage1": 50, "stage2": 100})
+    [2.0, 4.0]
+    """
+    f1 = max((p["frames"] for p in points if p.get("stage", 2) == 1), default=0.0)
+    return [min(p["frames"], f1) / speed["stage1"] + max(p["frames"] - f1, 0.0) / speed["stage2"] for p in points]
+
+
+def at_training_time(records: list[dict], study: Study) -> tuple[list[dict], tuple[float, ...]]:
+    """The records with each point's ``train_s`` (:func:`training_seconds` at its arm's profile), and the
+    times to compare them at: those the first arm takes for 1.0M and 2.5M frames, and the shortest
+    training time any arm's seeds have reached (a faster profile ends its budget sooner: beyond that
+    time it has no point)."""
+    speed = training_speed(study, dict.fromkeys(r["arm"] for r in records))
+    timed = [{**r, "points": [{**p, "train_s": t} for p, t in zip(r["points"], training_seconds(r["points"],
+                                                                                               speed[r["arm"]]))]}
+             for r in records]
+    first = timed[0]["arm"]
+    times = [training_seconds([{"frames": f}], speed[first])[0] for f in TABLE_FRAMES[:2]]
+    ends = [max(p["train_s"] for p in r["points"]) for arm in speed for r in split_in_progress(timed, arm)[0]]
+    return timed, tuple(times + [min(ends)])
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.0f} min"
+
+
 def report(study: Study, arms=None, seeds=None, out: Path | None = None, runs: Path | None = None) -> dict:
-    """Tabulate and plot every arm from what is stored (``<out>/study.json``, ``<out>/study.png``)."""
+    """Tabulate and plot every arm from what is stored (``<out>/study.json``, ``<out>/study.png``; with
+    ``study.speed`` also at equal training time, ``<out>/study_time.png``)."""
     out = out or study.out
     records = [r for arm in arms or study.arms for r in arm_records(study, arm, seeds, out, runs)]
     payload = {"study": study.name, "arms": {a: dataclasses.asdict(study.arms[a]) for a in arms or study.arms},
                "at_frames": at_frames(records), "table": markdown_table(records), "reach": reach(records),
                "curves": {f"{r['arm']}_seed{r['seed']}": [{k: v for k, v in p.items() if k != "per_clip"}
                                                           for p in r["points"]] for r in records}}
+    if study.speed is not None and records:
+        timed, times = at_training_time(records, study)
+        payload["at_training_time"] = {
+            "speed_from": str(study.speed.relative_to(repo_root()) if study.speed.is_relative_to(repo_root())
+                              else study.speed),
+            "frames_per_s": training_speed(study, dict.fromkeys(r["arm"] for r in records)),
+            "times_s": [round(t, 1) for t in times],
+            "table": at_frames(timed, times, "train_s", _minutes),
+            "markdown": markdown_table(timed, times, "train_s", _minutes)}
+        plot(timed, study, out / "study_time.png", x="train_s")
     write_json(out / "study.json", payload)
     if records:
         plot(records, study, out / "study.png")
@@ -693,6 +766,9 @@ def run_study(study: Study, *, arms=None, seeds=None, iterations=None, extra=(),
                     print(f"{arm} seed {seed}: final {r['final']}", flush=True)
     payload = report(study, arms, seeds, out, runs)
     print(payload["table"])
+    if "at_training_time" in payload:
+        print(f"\nat equal training time ({payload['at_training_time']['speed_from']}):")
+        print(payload["at_training_time"]["markdown"])
     return payload
 
 

@@ -144,6 +144,7 @@ def test_physics_profiles_arms_are_the_walk_run_with_only_the_profile_changed(pr
     dm_control arm) with env.physics_profile changed in both stages and nothing else."""
     study = runner.load_study("physics_profiles")
     assert study.arms["walk"].reuse == "recipe/walk" and study.seeds == (0, 1) and study.clips == CLIPS
+    assert study.speed == ROOT / "benchmarks/results/bench_train_profiles.json" and study.speed.is_file()
     assert study.iterations * study.num_envs * study.steps_per_env == 5_529_600
     for seed in (0, 1):
         ours = trained(runner.arm_config(study, f"walk_{profile}", seed), False)
@@ -447,3 +448,37 @@ def test_a_seed_still_training_is_left_out_of_the_final_success_and_the_mean_cur
     study = runner.Study(name="t", preset="walk", arms={a: runner.Arm(a) for a in ("scratch", "dagger")},
                          iterations=3, out=tmp_path, runs=tmp_path)
     assert runner.plot(records, study, tmp_path / "study.png").stat().st_size > 0
+
+
+def test_equal_training_time_converts_each_arms_frames_at_its_profiles_measured_rate(tmp_path):
+    """Issue 30: the fast arm trains 1.5x the frames/s (one bench_train run), both learn the same per
+    frame; at equal training time the fast arm is ahead by exactly that factor, and the comparison ends at
+    the time the fast arm ends its budget (3,667 s, where the dm_control arm has 3.67M frames)."""
+    speed = tmp_path / "speed.json"
+    speed.write_text(json.dumps({"frames_per_s": {"dm_control": {"stage1": 800.0, "stage2": 1000.0},
+                                                  "fast_noself": {"stage1": 900.0, "stage2": 1500.0}}}))
+    study = runner.Study(name="t", preset="walk", iterations=3, out=tmp_path, runs=tmp_path, speed=speed,
+                         arms={"walk": runner.Arm("walk"),
+                               "fast": runner.Arm("fast", overrides=("env.physics_profile=fast_noself",))})
+    frames = [0.25e6 * k for k in range(1, 23)]  # to 5.5M
+    records = [{"arm": arm, "seed": s, "points": [{"stage": 2, "iteration": i, "frames": f, "success_rate": f / 5.5e6,
+                                                   "episode_s": 1.0, "mpjpe_local_mm": 50.0}
+                                                  for i, f in enumerate(frames)]} for arm in ("walk", "fast") for s in (0, 1)]
+    timed, times = runner.at_training_time(records, study)
+    assert [round(t) for t in times] == [1000, 2500, 3667]
+    table = runner.at_frames(timed, times, "train_s", runner._minutes)
+    assert list(table["walk"]) == ["17 min", "42 min", "61 min"]
+    for cell, walk_frames, fast_frames in (("17 min", 1.0e6, 1.5e6), ("42 min", 2.5e6, 3.75e6), ("61 min", 3.75e6, 5.5e6)):
+        assert table["walk"][cell]["success_rate"]["frames"] == [walk_frames] * 2
+        assert table["fast"][cell]["success_rate"]["frames"] == [fast_frames] * 2
+        assert table["fast"][cell]["success_rate"]["mean"] == pytest.approx(fast_frames / 5.5e6)
+    # at equal frames the two are level
+    assert runner.at_frames(records)["fast"]["2.5M"]["success_rate"] == runner.at_frames(records)["walk"]["2.5M"]["success_rate"]
+    assert "| fast | 0.27 (0.27 / 0.27)" in runner.markdown_table(timed, times, "train_s", runner._minutes)
+    assert runner.plot(timed, study, tmp_path / "study_time.png", x="train_s").stat().st_size > 0
+    # a stage-1 prefix is charged at stage 1's rate
+    assert runner.training_seconds([{"stage": 1, "frames": 8e5}, {"stage": 2, "frames": 1.8e6}],
+                                   {"stage1": 800.0, "stage2": 1000.0}) == [1000.0, 2000.0]
+    speed.write_text(json.dumps({"frames_per_s": {"dm_control": {"stage1": 800.0, "stage2": 1000.0}}}))
+    with pytest.raises(SystemExit, match="no frames/s of physics profile 'fast_noself'.*bench_train.py"):
+        runner.at_training_time(records, study)

@@ -6,6 +6,7 @@
 # beyond the seeds' spread. Train: `python benchmarks/study.py physics_profiles --arms walk_fast_noself
 # --seeds 0` (one core per run, resumable); report: `python benchmarks/study.py physics_profiles --report`.
 preset: walk
+speed: benchmarks/results/bench_train_profiles.json   # equal training time: each profile's trainer frames/s, one run
 base: [env.nthread=1, run.update_threads=1]
 clips: [CMU_016_22, CMU_016_31, CMU_069_01, CMU_069_20]
 seeds: [0, 1]
