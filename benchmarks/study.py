@@ -676,12 +676,12 @@ def training_seconds(points: list[dict], speed: dict) -> list[float]:
     return [min(p["frames"], f1) / speed["stage1"] + max(p["frames"] - f1, 0.0) / speed["stage2"] for p in points]
 
 
-def at_training_time(records: list[dict], study: Study) -> tuple[list[dict], tuple[float, ...]]:
+def at_training_time(records: list[dict], study: Study, speed: dict | None = None) -> tuple[list[dict], tuple[float, ...]]:
     """The records with each point's ``train_s`` (:func:`training_seconds` at its arm's profile), and the
     times to compare them at: those the first arm takes for 1.0M and 2.5M frames, and the shortest
     training time any arm's seeds have reached (a faster profile ends its budget sooner: beyond that
     time it has no point)."""
-    speed = training_speed(study, dict.fromkeys(r["arm"] for r in records))
+    speed = speed or training_speed(study, dict.fromkeys(r["arm"] for r in records))
     timed = [{**r, "points": [{**p, "train_s": t} for p, t in zip(r["points"], training_seconds(r["points"],
                                                                                                speed[r["arm"]]))]}
              for r in records]
@@ -705,11 +705,12 @@ def report(study: Study, arms=None, seeds=None, out: Path | None = None, runs: P
                "curves": {f"{r['arm']}_seed{r['seed']}": [{k: v for k, v in p.items() if k != "per_clip"}
                                                           for p in r["points"]] for r in records}}
     if study.speed is not None and records:
-        timed, times = at_training_time(records, study)
+        speed = training_speed(study, dict.fromkeys(r["arm"] for r in records))
+        timed, times = at_training_time(records, study, speed)
         payload["at_training_time"] = {
             "speed_from": str(study.speed.relative_to(repo_root()) if study.speed.is_relative_to(repo_root())
                               else study.speed),
-            "frames_per_s": training_speed(study, dict.fromkeys(r["arm"] for r in records)),
+            "frames_per_s": speed,
             "times_s": [round(t, 1) for t in times],
             "table": at_frames(timed, times, "train_s", _minutes),
             "markdown": markdown_table(timed, times, "train_s", _minutes)}
